@@ -1,0 +1,190 @@
+"""The authority table: which service holds which capability, from whom. The launcher obeys it.
+
+This is the one place that says who may do what (DESIGN §2). `docs/architecture.md` is
+generated from it, and a test checks the two agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+LAUNCHER = "launcher"
+
+
+@dataclass(frozen=True, slots=True)
+class Grant:
+    """One capability a service receives: the field name and the service that serves it."""
+
+    capability: str
+    issuer: str
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceSpec:
+    """One row: a service process, what it holds, what it serves, what network it may touch."""
+
+    name: str
+    module: str
+    holds: tuple[Grant, ...]
+    serves: tuple[str, ...]
+    network: str
+    purpose: str
+
+    @property
+    def depends_on(self) -> frozenset[str]:
+        """The services whose capabilities this one needs before it can start."""
+        return frozenset(g.issuer for g in self.holds if g.issuer != LAUNCHER)
+
+
+def _g(capability: str, issuer: str) -> Grant:
+    return Grant(capability, issuer)
+
+
+AUDIT = "cell.audit"
+PLC = "gateways.plc"
+APPROVAL = "cell.approval"
+JOBS = "jobs"
+ALARMS = "alarms"
+MES = "gateways.mes"
+WEB = "web"
+
+# `auditWriter` is minted by the launcher per service through `cell.audit`'s AuditMinter, so each
+# writer carries its holder's name; that is why its issuer reads `cell.audit` but each holder gets
+# its own.
+AUTHORITY: tuple[ServiceSpec, ...] = (
+    ServiceSpec(
+        name=AUDIT,
+        module="cell.audit",
+        holds=(),
+        serves=("auditMinter", "auditReader"),
+        network="none",
+        purpose="the ledger file; one writer",
+    ),
+    ServiceSpec(
+        name=PLC,
+        module="gateways.plc",
+        holds=(_g("auditWriter", AUDIT),),
+        serves=("safetyState", "cellStatus", "cellCommand", "stop"),
+        network="to the PLC only",
+        purpose="the only connection to the PLC",
+    ),
+    ServiceSpec(
+        name=APPROVAL,
+        module="cell.approval",
+        holds=(
+            _g("cellCommand", PLC),
+            _g("safetyState", PLC),
+            _g("cellStatus", PLC),
+            _g("auditWriter", AUDIT),
+        ),
+        serves=("approvalDesk", "approvalRequests", "identity"),
+        network="none",
+        purpose="operator approval, identity store, mints cycle leases",
+    ),
+    ServiceSpec(
+        name=JOBS,
+        module="jobs",
+        holds=(
+            _g("approvalRequests", APPROVAL),
+            _g("cellStatus", PLC),
+            _g("safetyState", PLC),
+            _g("stop", PLC),
+            _g("auditWriter", AUDIT),
+        ),
+        serves=("jobOrders", "jobResults"),
+        network="none",
+        purpose="job store and sequencer",
+    ),
+    ServiceSpec(
+        name=ALARMS,
+        module="alarms",
+        holds=(
+            _g("safetyState", PLC),
+            _g("cellStatus", PLC),
+            _g("auditWriter", AUDIT),
+        ),
+        serves=("alarmView", "alarmActions"),
+        network="none",
+        purpose="ISA-18.2 alarm engine and journal",
+    ),
+    ServiceSpec(
+        name=MES,
+        module="gateways.mes",
+        holds=(
+            _g("jobOrders", JOBS),
+            _g("jobResults", JOBS),
+            _g("cellStatus", PLC),
+            _g("safetyState", PLC),
+            _g("alarmView", ALARMS),
+            _g("stop", PLC),
+            _g("auditWriter", AUDIT),
+        ),
+        serves=(),
+        network="plant network (OPC UA server)",
+        purpose="OPC UA server for the MES",
+    ),
+    ServiceSpec(
+        name=WEB,
+        module="web",
+        holds=(
+            _g("approvalDesk", APPROVAL),
+            _g("jobOrders", JOBS),
+            _g("cellStatus", PLC),
+            _g("safetyState", PLC),
+            _g("alarmView", ALARMS),
+            _g("alarmActions", ALARMS),
+            _g("stop", PLC),
+            _g("auditReader", AUDIT),
+            _g("identity", APPROVAL),
+            _g("auditWriter", AUDIT),
+        ),
+        serves=(),
+        network="operator network (HTTP)",
+        purpose="operator console and HTTP API",
+    ),
+)
+
+# Physical authority: the capabilities that move something. No service that interprets outside
+# input (web pages, MES requests, job logic) may hold one; a test checks the table against this.
+PHYSICAL_CAPABILITIES = frozenset({"cellCommand", "driveCommand"})
+INTERPRETING_SERVICES = frozenset({JOBS, MES, WEB, ALARMS})
+
+
+def service(name: str) -> ServiceSpec:
+    """The row for one service."""
+    for spec in AUTHORITY:
+        if spec.name == name:
+            return spec
+    raise KeyError(f"no service {name!r} in the authority table")
+
+
+def start_order() -> tuple[ServiceSpec, ...]:
+    """The rows in an order where every issuer starts before its holders."""
+    done: list[ServiceSpec] = []
+    names: set[str] = set()
+    pending = list(AUTHORITY)
+    while pending:
+        ready = [s for s in pending if s.depends_on <= names]
+        if not ready:
+            raise ValueError("the authority table has a cycle: " + ", ".join(s.name for s in pending))
+        for spec in ready:
+            done.append(spec)
+            names.add(spec.name)
+            pending.remove(spec)
+    return tuple(done)
+
+
+def render_markdown() -> str:
+    """The authority table as Markdown, for docs/architecture.md."""
+    lines = [
+        "| service (process) | module | holds (capability ← issuer) | serves | network |",
+        "|---|---|---|---|---|",
+    ]
+    for spec in start_order():
+        holds = ", ".join(f"`{g.capability}` ← {g.issuer}" for g in spec.holds) or "—"
+        serves = ", ".join(f"`{c}`" for c in spec.serves) or "—"
+        lines.append(
+            f"| `{spec.name}` ({spec.purpose}) | `{spec.module}` | {holds} | {serves} | "
+            f"{spec.network} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,101 @@
+"""The `cell` command line: run the cell, drive the mock PLC, check the ledger, render docs."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import sys
+from pathlib import Path
+
+from cell._authority import render_markdown
+from cell._config import ConfigError, Settings, load_settings
+
+_RUN_FLAGS = {
+    "state_dir": ("--state-dir", str, "databases, keys and logs (sim default: ./.cell-sim)"),
+    "web_host": ("--web-host", str, "console bind address (default 127.0.0.1)"),
+    "web_port": ("--web-port", int, "console port (default 8080)"),
+    "opcua_host": ("--opcua-host", str, "OPC UA bind address (default 127.0.0.1)"),
+    "opcua_port": ("--opcua-port", int, "OPC UA port (default 4840)"),
+    "plc_host": ("--plc-host", str, "PLC address (sim: the mock binds here; default 127.0.0.1)"),
+    "plc_port": ("--plc-port", int, "PLC Modbus TCP port (sim default 5020)"),
+    "poll_period_ms": ("--poll-ms", int, "PLC poll period in ms (default 20)"),
+    "mockplc_control": ("--mockplc-control", str, "control socket of the mock PLC (sim)"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cell",
+        description="Supervisor for one robot cell. It is NOT a safety function: the safety PLC, "
+        "the robot's safety controller and the hard-wired e-stop remain the safety layer.",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands.required = True
+
+    run = commands.add_parser("run", help="start every service of the cell")
+    run.add_argument("--sim", action="store_true", help="also start the mock PLC and simulated cell")
+    run.add_argument("--config", type=Path, default=None, help="TOML config file")
+    for key, (flag, kind, text) in _RUN_FLAGS.items():
+        run.add_argument(flag, dest=key, type=kind, default=None, help=text)
+
+    commands.add_parser(
+        "mockplc",
+        help="run or drive the mock PLC: serve | inject KIND ... | clear KIND|--all | status",
+        add_help=False,
+    )
+
+    docs = commands.add_parser("docs", help="print generated documentation")
+    docs.add_argument("which", choices=["authority"], help="authority: the table as built")
+
+    from cell.audit import add_audit_commands
+
+    add_audit_commands(commands)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `cell` command."""
+    args_list = sys.argv[1:] if argv is None else argv
+    if args_list[:1] == ["mockplc"]:
+        # The mock is its own program (it imports nothing of the supervisor); hand over to it.
+        os.execv(sys.executable, [sys.executable, "-m", "mockplc", *args_list[1:]])
+    parser = _parser()
+    args = parser.parse_args(args_list)
+    if args.command == "run":
+        return _run(args)
+    if args.command == "docs":
+        sys.stdout.write(render_markdown())
+        return 0
+    if args.command == "audit":
+        from cell.audit import run_audit_command
+
+        if getattr(args, "state_dir", None) is None:
+            args.state_dir = Path(Settings().state_dir)
+        return run_audit_command(args)
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    overrides = {key: getattr(args, key) for key in _RUN_FLAGS}
+    overrides["sim"] = bool(args.sim)
+    try:
+        settings = load_settings(args.config, overrides)
+    except ConfigError as err:
+        print(f"cell run: {err}", file=sys.stderr)
+        return 2
+    if not settings.sim and args.config is None:
+        print(
+            "cell run: outside --sim a config file is required (--config FILE); "
+            "see deploy/cell.example.toml",
+            file=sys.stderr,
+        )
+        return 2
+    from cell._launcher import run_cell
+
+    return run_cell(settings)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,133 @@
+"""Settings for a whole cell: one TOML file, flags on top; `--sim` needs none."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(Exception):
+    """The configuration cannot be used; the message says which key and why."""
+
+
+@dataclass(frozen=True, slots=True)
+class Settings:
+    """Everything a service needs to know about where it runs. Defaults are the sim defaults."""
+
+    sim: bool = False
+    cell_name: str = "Cell1"
+    state_dir: str = ".cell-sim"
+    web_host: str = "127.0.0.1"
+    web_port: int = 8080
+    opcua_host: str = "127.0.0.1"
+    opcua_port: int = 4840
+    plc_protocol: str = "modbus"
+    plc_host: str = "127.0.0.1"
+    plc_port: int = 5020
+    plc_unit: int = 1
+    plc_timeout_s: float = 0.3
+    poll_period_ms: int = 20
+    mockplc_opcua_port: int = 4841
+    mockplc_control: str = ""
+    mockplc_seed: int = 1
+
+    @property
+    def state_path(self) -> Path:
+        """The folder for databases, keys and logs."""
+        return Path(self.state_dir)
+
+    @property
+    def log_dir(self) -> Path:
+        """One JSON-lines file per service lives here."""
+        return self.state_path / "logs"
+
+    def to_json(self) -> str:
+        """Serialise for handing to a service process."""
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> Settings:
+        """Read what `to_json` wrote."""
+        return cls(**json.loads(text))
+
+
+_KEYS = {f.name: f.type for f in dataclasses.fields(Settings)}
+_TOML_SECTIONS = {
+    "web": {"host": "web_host", "port": "web_port"},
+    "opcua": {"host": "opcua_host", "port": "opcua_port"},
+    "plc": {
+        "protocol": "plc_protocol",
+        "host": "plc_host",
+        "port": "plc_port",
+        "unit": "plc_unit",
+        "timeout_s": "plc_timeout_s",
+        "poll_period_ms": "poll_period_ms",
+    },
+    "mockplc": {"opcua_port": "mockplc_opcua_port", "control": "mockplc_control"},
+}
+
+
+def _coerce(key: str, value: Any) -> Any:
+    kind = _KEYS[key]
+    expected = {"int": int, "float": (int, float), "str": str, "bool": bool}[str(kind)]
+    if isinstance(value, bool) and kind != "bool":
+        raise ConfigError(f"{key}: expected {kind}, got a boolean")
+    if not isinstance(value, expected):
+        raise ConfigError(f"{key}: expected {kind}, got {type(value).__name__} {value!r}")
+    return float(value) if kind == "float" else value
+
+
+def load_settings(path: Path | None, overrides: dict[str, Any]) -> Settings:
+    """Read the TOML file (if any), apply flag overrides, and check the result."""
+    values: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError as err:
+            raise ConfigError(f"config file {path} does not exist") from err
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"config file {path} is not valid TOML: {err}") from err
+        for top, value in data.items():
+            if top in _TOML_SECTIONS and isinstance(value, dict):
+                for sub, sub_value in value.items():
+                    if sub not in _TOML_SECTIONS[top]:
+                        raise ConfigError(f"unknown config key [{top}] {sub}")
+                    key = _TOML_SECTIONS[top][sub]
+                    values[key] = _coerce(key, sub_value)
+            elif top in _KEYS and top != "sim":
+                values[top] = _coerce(top, value)
+            else:
+                raise ConfigError(f"unknown config key {top!r}")
+    for key, value in overrides.items():
+        if value is not None:
+            values[key] = _coerce(key, value)
+    settings = Settings(**values)
+    _check(settings)
+    return settings
+
+
+def _check(settings: Settings) -> None:
+    for name in ("web_port", "opcua_port", "plc_port", "mockplc_opcua_port"):
+        port = getattr(settings, name)
+        if not 0 < port < 65536:
+            raise ConfigError(f"{name}: {port} is not a TCP port")
+    for name in ("web_host", "opcua_host", "plc_host"):
+        if not getattr(settings, name):
+            raise ConfigError(f"{name}: a bind or peer address must be given explicitly")
+    if settings.plc_protocol not in {"modbus", "opcua"}:
+        raise ConfigError(f"plc protocol {settings.plc_protocol!r}: expected modbus or opcua")
+    if not 5 <= settings.poll_period_ms <= 1000:
+        raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
+
+
+def default_mockplc_control() -> str:
+    """Where `cell mockplc` and the sim launcher find the running mock's control socket."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime:
+        return str(Path(runtime) / "cell-mockplc.sock")
+    return f"/tmp/cell-mockplc-{os.getuid()}/control.sock"

@@ -1,0 +1,470 @@
+"""The composition root: starts each service as its own process and hands it its capabilities.
+
+The launcher follows the authority table and nothing else. Each service gets one Unix socket in
+a run directory only the owner can open; over it the service receives exactly its row's grants,
+each wrapped in a revocable membrane, and exports what it serves. When a service dies, every
+wrapper it held and every wrapper of what it served is cut, the crash is recorded in the ledger,
+and it is restarted with backoff and fresh grants.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import json
+import logging
+import os
+import shutil
+import signal
+import socket
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import capnp
+
+from cell import _schema as schema
+from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order
+from cell._caps import AuditWriterClient
+from cell._config import Settings, default_mockplc_control
+from cell._membrane import Revoker, revocable
+from cell._types import AuditEntryDraft
+
+log = logging.getLogger("cell.launcher")
+
+READY_TIMEOUT_S = 30.0
+STOP_GRACE_S = 3.0
+BACKOFF_FIRST_S = 0.5
+BACKOFF_MAX_S = 30.0
+# A service that stayed up this long is considered healthy again; its backoff starts over.
+BACKOFF_RESET_AFTER_S = 60.0
+
+
+class LaunchError(Exception):
+    """The cell could not be brought up; the message says which part and why."""
+
+
+def _die_with_parent() -> None:
+    # Linux: the child gets SIGKILL when the launcher dies, even by SIGKILL, so nothing is left.
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    pr_set_pdeathsig = 1
+    libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+
+
+@dataclass
+class _Wrapper:
+    revoker: Revoker
+    issuer: str
+    holder: str
+    capability: str
+
+
+@dataclass
+class _Instance:
+    spec: ServiceSpec
+    generation: int
+    process: asyncio.subprocess.Process | None = None
+    server: asyncio.AbstractServer | None = None
+    exports: dict[str, Any] = field(default_factory=dict)
+    ready: asyncio.Event = field(default_factory=asyncio.Event)
+    connected: bool = False
+    started_at: float = 0.0
+
+
+class _Host(schema.host.ServiceHost.Server):  # type: ignore[misc]
+    """The launcher's side of one service connection."""
+
+    def __init__(self, launcher: Launcher, instance: _Instance) -> None:
+        self._launcher = launcher
+        self._instance = instance
+
+    async def grants(self, _context: Any, **_: Any) -> None:
+        """Hand over the row's capabilities, each freshly wrapped."""
+        caps = _context.results.init("caps")
+        for grant in self._instance.spec.holds:
+            wrapped = await self._launcher._wrap_grant(self._instance.spec.name, grant.capability)
+            setattr(caps, grant.capability, wrapped)
+
+    async def regrant(self, name: str, _context: Any, **_: Any) -> None:
+        """A fresh wrapper for one granted capability, once its issuer is back."""
+        held = {g.capability for g in self._instance.spec.holds}
+        if name not in held:
+            raise PermissionError(f"{self._instance.spec.name} holds no {name!r}")
+        wrapped = await self._launcher._wrap_grant(self._instance.spec.name, str(name), wait=True)
+        setattr(_context.results.init("caps"), str(name), wrapped)
+
+    async def export(self, caps: Any, **_: Any) -> None:
+        """Take the capabilities the service serves; anything outside its row is refused."""
+        spec = self._instance.spec
+        offered = {f for f in schema.CAPABILITY_INTERFACES if caps._has(f)}
+        extra = offered - set(spec.serves)
+        if extra:
+            raise PermissionError(f"{spec.name} may not serve {sorted(extra)}")
+        for name in offered:
+            self._instance.exports[name] = getattr(caps, name)
+
+    async def ready(self, **_: Any) -> None:
+        """The service is up."""
+        self._instance.ready.set()
+
+
+class Launcher:
+    """Starts, wires, watches and stops the services of one cell."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        table: tuple[ServiceSpec, ...] = AUTHORITY,
+        python: str = sys.executable,
+        start_mock_plc: bool | None = None,
+    ) -> None:
+        self._settings = settings
+        self._table = table
+        self._python = python
+        self._start_mock = settings.sim if start_mock_plc is None else start_mock_plc
+        self._instances: dict[str, _Instance] = {}
+        self._up: dict[str, asyncio.Event] = {spec.name: asyncio.Event() for spec in table}
+        self._wrappers: list[_Wrapper] = []
+        self._restarts: dict[str, int] = {spec.name: 0 for spec in table}
+        self._run_dir = Path()
+        self._settings_path = Path()
+        self._mock: asyncio.subprocess.Process | None = None
+        self._stopping = False
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._launcher_audit: AuditWriterClient | None = None
+        self._pending_audit: list[AuditEntryDraft] = []
+        self._log_files: dict[str, Any] = {}
+        self.ready_after_s = 0.0
+
+    # ----------------------------------------------------------------- lifecycle
+
+    async def __aenter__(self) -> Launcher:
+        started = time.monotonic()
+        self._settings.log_dir.mkdir(parents=True, exist_ok=True)
+        self._run_dir = Path(
+            tempfile.mkdtemp(prefix="cell-run-", dir=os.environ.get("XDG_RUNTIME_DIR"))
+        )
+        os.chmod(self._run_dir, 0o700)
+        self._settings_path = self._run_dir / "settings.json"
+        fd = os.open(self._settings_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as out:
+            out.write(self._settings.to_json())
+        try:
+            if self._start_mock:
+                await self._start_mock_plc()
+            for spec in start_order() if self._table is AUTHORITY else self._table:
+                await self._start(spec)
+        except BaseException:
+            await self.aclose()
+            raise
+        self.ready_after_s = time.monotonic() - started
+        self._write_run_file()
+        log.info("cell ready", extra={"ready_after_s": round(self.ready_after_s, 3)})
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        """Stop every service (holders first, the ledger last) and the mock PLC. Idempotent."""
+        if self._stopping:
+            return
+        self._stopping = True
+        for task in list(self._tasks):
+            task.cancel()
+        for spec in reversed(start_order()):
+            instance = self._instances.get(spec.name)
+            if instance is None:
+                continue
+            if spec.name == AUDIT:
+                await self._record("launcher.stop", "ok", {"services": len(self._instances)})
+            await self._terminate(instance)
+        if self._mock is not None:
+            await self._terminate_process(self._mock)
+        for handle in self._log_files.values():
+            handle.close()
+        shutil.rmtree(self._run_dir, ignore_errors=True)
+        with contextlib.suppress(FileNotFoundError):
+            (self._settings.state_path / "run.json").unlink()
+
+    def statistics(self) -> dict[str, object]:
+        """What runs, with pids and restart counts, for diagnostics and tests."""
+        return {
+            "launcher_pid": os.getpid(),
+            "run_dir": str(self._run_dir),
+            "ready_after_s": self.ready_after_s,
+            "mockplc_pid": self._mock.pid if self._mock else None,
+            "services": {
+                name: {
+                    "pid": inst.process.pid if inst.process else None,
+                    "generation": inst.generation,
+                    "restarts": self._restarts[name],
+                    "up": self._up[name].is_set(),
+                }
+                for name, inst in self._instances.items()
+            },
+        }
+
+    async def wait_up(self, name: str, timeout_s: float = READY_TIMEOUT_S) -> None:
+        """Wait until the named service is (again) up."""
+        await asyncio.wait_for(self._up[name].wait(), timeout_s)
+
+    # ----------------------------------------------------------------- grants
+
+    async def _wrap_grant(self, holder: str, capability: str, wait: bool = False) -> Any:
+        spec = next(s for s in self._table if s.name == holder)
+        grant = next(g for g in spec.holds if g.capability == capability)
+        if wait:
+            await self._up[grant.issuer].wait()
+        issuer = self._instances.get(grant.issuer)
+        if issuer is None or not issuer.ready.is_set():
+            raise LookupError(f"{grant.issuer} is not up; {capability} cannot be granted yet")
+        if capability == "auditWriter":
+            target = (await issuer.exports["auditMinter"].writerFor(holder)).writer
+        else:
+            target = issuer.exports[capability]
+        interface = schema.CAPABILITY_INTERFACES[capability]
+        label = f"{capability} from {grant.issuer} to {holder}"
+        wrapper, revoker = revocable(interface, target, label)
+        self._wrappers.append(_Wrapper(revoker, grant.issuer, holder, capability))
+        return wrapper
+
+    def _revoke_for(self, name: str, reason: str) -> int:
+        cut = 0
+        for wrapper in self._wrappers:
+            if name in (wrapper.issuer, wrapper.holder) and not wrapper.revoker.revoked:
+                wrapper.revoker.revoke(reason)
+                cut += 1
+        self._wrappers = [w for w in self._wrappers if not w.revoker.revoked]
+        return cut
+
+    # ----------------------------------------------------------------- processes
+
+    async def _start(self, spec: ServiceSpec) -> None:
+        generation = self._instances[spec.name].generation + 1 if spec.name in self._instances else 1
+        instance = _Instance(spec=spec, generation=generation)
+        self._instances[spec.name] = instance
+        socket_path = self._run_dir / f"{spec.name}.sock"
+        with contextlib.suppress(FileNotFoundError):
+            socket_path.unlink()
+
+        async def on_connect(stream: Any) -> None:
+            if instance.connected:
+                return  # one connection per service instance; anything else is refused
+            instance.connected = True
+            server = capnp.TwoPartyServer(stream, bootstrap=_Host(self, instance))
+            await server.on_disconnect()
+
+        instance.server = await capnp.AsyncIoStream.create_unix_server(
+            on_connect, str(socket_path)
+        )
+        os.chmod(socket_path, 0o600)
+        instance.process = await asyncio.create_subprocess_exec(
+            self._python,
+            "-m",
+            spec.module,
+            "--host-socket",
+            str(socket_path),
+            "--settings",
+            str(self._settings_path),
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            preexec_fn=_die_with_parent,
+        )
+        instance.started_at = time.monotonic()
+        self._spawn(self._pump_log(spec.name, instance.process))
+        exited = asyncio.ensure_future(instance.process.wait())
+        ready = asyncio.ensure_future(instance.ready.wait())
+        done, _ = await asyncio.wait({exited, ready}, timeout=READY_TIMEOUT_S, return_when="FIRST_COMPLETED")
+        if ready not in done:
+            ready.cancel()
+            code = instance.process.returncode
+            exited.cancel()
+            await self._terminate(instance)
+            raise LaunchError(
+                f"service {spec.name} did not become ready"
+                + (f" (exited with code {code}; see its log)" if code is not None else "")
+            )
+        exited.cancel()
+        self._up[spec.name].set()
+        if spec.name == AUDIT:
+            minted = await instance.exports["auditMinter"].writerFor("launcher")
+            self._launcher_audit = AuditWriterClient(minted.writer)
+            await self._flush_audit()
+        action = "service.start" if generation == 1 else "service.restart"
+        await self._record(
+            action, "ok", {"service": spec.name, "pid": instance.process.pid, "generation": generation}
+        )
+        log.info(
+            "service up",
+            extra={"service_name": spec.name, "pid": instance.process.pid, "generation": generation},
+        )
+        self._spawn(self._watch(instance))
+        self._write_run_file()
+
+    async def _watch(self, instance: _Instance) -> None:
+        assert instance.process is not None
+        code = await instance.process.wait()
+        if self._stopping or self._instances.get(instance.spec.name) is not instance:
+            return
+        name = instance.spec.name
+        self._up[name].clear()
+        cut = self._revoke_for(name, f"{name} exited with code {code}")
+        if instance.server is not None:
+            instance.server.close()
+        log.error(
+            "service died; its capabilities are revoked and it will be restarted",
+            extra={"service_name": name, "exit_code": code, "revoked": cut},
+        )
+        await self._record("service.crash", "crashed", {"service": name, "exit_code": code, "revoked": cut})
+        if time.monotonic() - instance.started_at > BACKOFF_RESET_AFTER_S:
+            self._restarts[name] = 0
+        delay = min(BACKOFF_FIRST_S * 2 ** self._restarts[name], BACKOFF_MAX_S)
+        self._restarts[name] += 1
+        while not self._stopping:
+            await asyncio.sleep(delay)
+            try:
+                await self._start(instance.spec)
+                return
+            except LaunchError as err:
+                log.error("restart failed: %s", err, extra={"service_name": name})
+                delay = min(delay * 2, BACKOFF_MAX_S)
+
+    async def _terminate(self, instance: _Instance) -> None:
+        self._up[instance.spec.name].clear()
+        self._revoke_for(instance.spec.name, f"{instance.spec.name} stopped")
+        if instance.process is not None:
+            await self._terminate_process(instance.process)
+        if instance.server is not None:
+            instance.server.close()
+
+    async def _terminate_process(self, process: asyncio.subprocess.Process) -> None:
+        if process.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                process.terminate()
+            try:
+                await asyncio.wait_for(process.wait(), STOP_GRACE_S)
+            except TimeoutError:
+                with contextlib.suppress(ProcessLookupError):
+                    process.kill()
+                await process.wait()
+
+    async def _pump_log(self, name: str, process: asyncio.subprocess.Process) -> None:
+        assert process.stderr is not None
+        path = self._settings.log_dir / f"{name}.jsonl"
+        handle = self._log_files.get(name)
+        if handle is None:
+            handle = self._log_files[name] = path.open("a", buffering=1)
+        while line := await process.stderr.readline():
+            text = line.decode(errors="replace").rstrip("\n")
+            if not text.startswith("{"):
+                # A crash traceback or a library print: keep it, as a JSON line.
+                text = json.dumps({"service": name, "level": "error", "msg": text})
+            handle.write(text + "\n")
+            sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+
+    async def _start_mock_plc(self) -> None:
+        control = self._settings.mockplc_control or default_mockplc_control()
+        self._mock = await asyncio.create_subprocess_exec(
+            self._python,
+            "-m",
+            "mockplc",
+            "serve",
+            "--address",
+            self._settings.plc_host,
+            "--port",
+            str(self._settings.plc_port),
+            "--control",
+            control,
+            "--seed",
+            str(self._settings.mockplc_seed),
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            preexec_fn=_die_with_parent,
+        )
+        self._spawn(self._pump_log("mockplc", self._mock))
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline:
+            if self._mock.returncode is not None:
+                raise LaunchError(
+                    f"the mock PLC exited with code {self._mock.returncode} "
+                    f"(is port {self._settings.plc_port} already in use?)"
+                )
+            if _port_open(self._settings.plc_host, self._settings.plc_port):
+                return
+            await asyncio.sleep(0.05)
+        raise LaunchError("the mock PLC did not open its Modbus port within 15 s")
+
+    # ----------------------------------------------------------------- ledger
+
+    async def _record(self, action: str, result: str, parameters: dict[str, object]) -> None:
+        draft = AuditEntryDraft(action=action, result=result, parameters=parameters)
+        self._pending_audit.append(draft)
+        await self._flush_audit()
+
+    async def _flush_audit(self) -> None:
+        # Entries made while the ledger service is down wait here and go in once it is back.
+        if self._launcher_audit is None or not self._up[AUDIT].is_set():
+            return
+        while self._pending_audit:
+            try:
+                await self._launcher_audit.append(self._pending_audit[0])
+            except Exception as err:
+                log.warning("ledger not reachable; %d entries wait: %s", len(self._pending_audit), err)
+                self._launcher_audit = None
+                return
+            self._pending_audit.pop(0)
+
+    # ----------------------------------------------------------------- helpers
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    def _write_run_file(self) -> None:
+        path = self._settings.state_path / "run.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.statistics(), indent=2))
+        tmp.replace(path)
+
+
+def _port_open(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.settimeout(0.2)
+        return probe.connect_ex((host, port)) == 0
+
+
+async def run_until_signalled(settings: Settings) -> int:
+    """`cell run`: bring the cell up, print where it is, and run until SIGINT/SIGTERM."""
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(signum, stop.set)
+    try:
+        async with Launcher(settings) as launcher:
+            print(
+                f"cell ready in {launcher.ready_after_s:.1f} s: console http://{settings.web_host}:"
+                f"{settings.web_port}/  (not a safety function; Ctrl-C stops everything)",
+                file=sys.stderr,
+                flush=True,
+            )
+            await stop.wait()
+            print("stopping the cell ...", file=sys.stderr, flush=True)
+    except LaunchError as err:
+        print(f"cell run: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_cell(settings: Settings) -> int:
+    """Run the cell in this process until signalled; returns the exit status."""
+    return int(asyncio.run(capnp.run(run_until_signalled(settings))))

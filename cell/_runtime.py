@@ -1,0 +1,170 @@
+"""The service side of the launcher connection: receive grants, export, report ready, serve.
+
+A service module's `__main__` calls `run_service(name, build)`. `build` gets a ServiceContext
+(settings, clock, grants) and returns an async context manager that yields the capabilities the
+service serves. The process ends when it is told to stop or when the launcher goes away, so a
+dead launcher leaves no service behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from collections.abc import AsyncIterator, Callable, Coroutine
+from contextlib import AbstractAsyncContextManager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import capnp
+
+from cell import _schema as schema
+from cell._caps import AuditWriterClient
+from cell._clock import Clock, SystemClock
+from cell._config import Settings
+from cell._errors import CapabilityError, rpc_call
+from cell._logging import configure_logging
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Exports:
+    """The capability servers a service hands to the launcher, by Capabilities field name."""
+
+    servers: dict[str, Any] = field(default_factory=dict)
+
+
+class Grants:
+    """The capabilities the launcher granted this service; asking for any other one fails."""
+
+    def __init__(self, caps: Any, granted: frozenset[str], host: Any) -> None:
+        self._caps = caps
+        self._granted = granted
+        self._host = host
+        self._fresh: dict[str, Any] = {}
+
+    @property
+    def names(self) -> frozenset[str]:
+        """The names of the granted capabilities."""
+        return self._granted
+
+    def raw(self, name: str) -> Any:
+        """The capability client for `name`, for a typed facade to wrap."""
+        if name not in self._granted:
+            raise PermissionError(f"this service holds no {name!r} capability")
+        if name in self._fresh:
+            return self._fresh[name]
+        return getattr(self._caps, name)
+
+    @rpc_call
+    async def regrant(self, name: str) -> Any:
+        """A fresh wrapper for `name` after the old one was revoked; waits for its issuer."""
+        if name not in self._granted:
+            raise PermissionError(f"this service holds no {name!r} capability")
+        response = await self._host.regrant(name)
+        fresh = getattr(response.caps, name)
+        self._fresh[name] = fresh
+        return fresh
+
+
+@dataclass
+class ServiceContext:
+    """What a service gets at start: who it is, its settings, its clock and its grants."""
+
+    name: str
+    settings: Settings
+    clock: Clock
+    grants: Grants
+    tasks: ServiceTasks
+
+    def audit(self) -> AuditWriterClient:
+        """The ledger writer minted for this service."""
+        return AuditWriterClient(self.grants.raw("auditWriter"))
+
+
+class ServiceTasks:
+    """The long-lived tasks of a service, in its TaskGroup; cancelled together at shutdown."""
+
+    def __init__(self, group: asyncio.TaskGroup) -> None:
+        self._group = group
+        self._tasks: set[asyncio.Task[Any]] = set()
+
+    def create_task(self, coro: Coroutine[Any, Any, T]) -> asyncio.Task[T]:
+        """Start a task owned by the service."""
+        task = self._group.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    def cancel_all(self) -> None:
+        """Cancel every task still running."""
+        for task in list(self._tasks):
+            task.cancel()
+
+
+BuildService = Callable[[ServiceContext], AbstractAsyncContextManager[Exports]]
+
+
+def _parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description="a cell supervisor service (started by `cell run`)")
+    parser.add_argument("--host-socket", required=True, help="the launcher's socket for us")
+    parser.add_argument("--settings", required=True, help="settings file written by the launcher")
+    return parser.parse_args(argv)
+
+
+def run_service(name: str, build: BuildService, argv: list[str] | None = None) -> None:
+    """Run one service process until SIGTERM/SIGINT or until the launcher goes away."""
+    args = _parse_args(sys.argv[1:] if argv is None else argv)
+    configure_logging(name)
+    settings = Settings.from_json(Path(args.settings).read_text())
+    try:
+        asyncio.run(capnp.run(_serve(name, build, settings, Path(args.host_socket))))
+    except KeyboardInterrupt:
+        pass
+    except CapabilityError as err:
+        log.error("service %s stopped: %s", name, err)
+        sys.exit(3)
+
+
+async def _serve(name: str, build: BuildService, settings: Settings, socket_path: Path) -> None:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(signum, stop.set)
+    stream = await capnp.AsyncIoStream.create_unix_connection(str(socket_path))
+    client = capnp.TwoPartyClient(stream)
+    host = client.bootstrap().cast_as(schema.host.ServiceHost)
+    response = await host.grants()
+    caps = response.caps
+    granted = frozenset(f for f in schema.CAPABILITY_INTERFACES if caps._has(f))
+    grants = Grants(caps, granted, host)
+    async with asyncio.TaskGroup() as group:
+        tasks = ServiceTasks(group)
+        context = ServiceContext(name, settings, SystemClock(), grants, tasks)
+        async with build(context) as exports:
+            bundle = schema.host.Capabilities.new_message()
+            for cap_name, server in exports.servers.items():
+                setattr(bundle, cap_name, server)
+            await host.export(bundle)
+            await host.ready()
+            log.info("service ready", extra={"holds": sorted(granted)})
+            launcher_gone = asyncio.ensure_future(client.on_disconnect())
+            stop_wait = asyncio.ensure_future(stop.wait())
+            done, _ = await asyncio.wait({launcher_gone, stop_wait}, return_when="FIRST_COMPLETED")
+            if launcher_gone in done:
+                log.warning("launcher connection lost; shutting down")
+            for pending in (launcher_gone, stop_wait):
+                pending.cancel()
+            tasks.cancel_all()
+
+
+@contextlib.asynccontextmanager
+async def no_exports() -> AsyncIterator[Exports]:
+    """For services that serve nothing over the launcher (they serve a network protocol)."""
+    yield Exports()

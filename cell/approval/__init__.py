@@ -1,0 +1,1 @@
+"""The operator-approval service: requests, signatures, leases and the identity store."""

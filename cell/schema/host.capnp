@@ -1,0 +1,45 @@
+@0xa3f8d74943450bf0;
+# Internal: the launcher's side of a service connection. Not a public interface.
+
+using Safety = import "/safety.capnp";
+using Cell = import "/cell.capnp";
+using Jobs = import "/jobs.capnp";
+using Approval = import "/approval.capnp";
+using Alarms = import "/alarms.capnp";
+using Audit = import "/audit.capnp";
+using Identity = import "/identity.capnp";
+using Drives = import "/drives.capnp";
+
+struct Capabilities {
+  # A bundle of capabilities. In `grants` only the fields of the service's row in the authority
+  # table are set; in `export` only the ones the service serves.
+  safetyState @0 :Safety.SafetyState;
+  cellStatus @1 :Cell.CellStatus;
+  cellCommand @2 :Cell.CellCommand;
+  stop @3 :Cell.Stop;
+  driveStatus @4 :Drives.DriveStatus;
+  driveCommand @5 :Drives.DriveCommand;
+  approvalDesk @6 :Approval.ApprovalDesk;
+  approvalRequests @7 :Approval.ApprovalRequests;
+  jobOrders @8 :Jobs.JobOrders;
+  jobResults @9 :Jobs.JobResults;
+  alarmView @10 :Alarms.AlarmView;
+  alarmActions @11 :Alarms.AlarmActions;
+  auditWriter @12 :Audit.AuditWriter;
+  auditReader @13 :Audit.AuditReader;
+  auditMinter @14 :Audit.AuditMinter;
+  identity @15 :Identity.Identity;
+}
+
+interface ServiceHost {
+  # Holding this cap is what a service process gets from the launcher at start: its grants, and
+  # a place to hand over what it serves. It grants nothing beyond the service's row.
+  grants @0 () -> (caps :Capabilities);
+  # The capabilities of this service's row, each wrapped in a revocable membrane.
+  regrant @1 (name :Text) -> (caps :Capabilities);
+  # A fresh wrapper for one granted capability after the old one was revoked; waits until the
+  # exporting service is back.
+  export @2 (caps :Capabilities) -> ();
+  ready @3 () -> ();
+  # The service is up; the launcher starts the services that depend on it.
+}

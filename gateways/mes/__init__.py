@@ -1,0 +1,1 @@
+"""The MES gateway: an OPC UA server on the Machinery Job Management model."""

@@ -1,0 +1,1 @@
+"""The jobs service: ISA-95 job orders, their store and the sequencer."""

@@ -11,8 +11,15 @@ import logging
 from collections.abc import AsyncIterator
 from typing import Any
 
-from cell import Feed, SafetySnapshot, ServiceContext, mirror_safety, schema, unknown_safety
-from cell import Exports
+from cell import (
+    Exports,
+    Feed,
+    SafetySnapshot,
+    ServiceContext,
+    mirror_safety,
+    schema,
+    unknown_safety,
+)
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +49,16 @@ class _View(schema.alarms.AlarmView.Server):  # type: ignore[misc]
 
 
 class _Actions(schema.alarms.AlarmActions.Server):  # type: ignore[misc]
-    async def act(self, key: str, action: Any, actor: Any, comment: str, durationS: int, _context: Any, **_: Any) -> None:
+    async def act(
+        self,
+        key: str,
+        action: Any,
+        actor: Any,
+        comment: str,
+        durationS: int,
+        _context: Any,
+        **_: Any,
+    ) -> None:
         _context.results.done = False
         _context.results.reason = "alarm actions are not available in this version"
 

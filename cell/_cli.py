@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import os
 import sys
 from pathlib import Path
 
-from cell._authority import render_markdown
+from cell._authority import render_markdown, splice_into
 from cell._config import ConfigError, Settings, load_settings
 
 _RUN_FLAGS = {
@@ -34,7 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     commands.required = True
 
     run = commands.add_parser("run", help="start every service of the cell")
-    run.add_argument("--sim", action="store_true", help="also start the mock PLC and simulated cell")
+    run.add_argument(
+        "--sim", action="store_true", help="also start the mock PLC and simulated cell"
+    )
     run.add_argument("--config", type=Path, default=None, help="TOML config file")
     for key, (flag, kind, text) in _RUN_FLAGS.items():
         run.add_argument(flag, dest=key, type=kind, default=None, help=text)
@@ -47,6 +48,7 @@ def _parser() -> argparse.ArgumentParser:
 
     docs = commands.add_parser("docs", help="print generated documentation")
     docs.add_argument("which", choices=["authority"], help="authority: the table as built")
+    docs.add_argument("--write", type=Path, default=None, help="update this Markdown file in place")
 
     from cell.audit import add_audit_commands
 
@@ -65,7 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "run":
         return _run(args)
     if args.command == "docs":
-        sys.stdout.write(render_markdown())
+        if args.write is None:
+            sys.stdout.write(render_markdown())
+        else:
+            args.write.write_text(splice_into(args.write.read_text()))
         return 0
     if args.command == "audit":
         from cell.audit import run_audit_command

@@ -72,14 +72,24 @@ _TOML_SECTIONS = {
 }
 
 
+_PYTHON_TYPES: dict[str, type | tuple[type, ...]] = {
+    "int": int,
+    "float": (int, float),
+    "str": str,
+    "bool": bool,
+}
+
+
 def _coerce(key: str, value: Any) -> Any:
     kind = _KEYS[key]
-    expected = {"int": int, "float": (int, float), "str": str, "bool": bool}[str(kind)]
+    expected: type | tuple[type, ...] = _PYTHON_TYPES[str(kind)]
     if isinstance(value, bool) and kind != "bool":
         raise ConfigError(f"{key}: expected {kind}, got a boolean")
     if not isinstance(value, expected):
         raise ConfigError(f"{key}: expected {kind}, got {type(value).__name__} {value!r}")
-    return float(value) if kind == "float" else value
+    if kind == "float" and isinstance(value, int | float):
+        return float(value)
+    return value
 
 
 def load_settings(path: Path | None, overrides: dict[str, Any]) -> Settings:

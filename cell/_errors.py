@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Awaitable, Callable
-from typing import ParamSpec, TypeVar
+from collections.abc import Callable, Coroutine
+from typing import Any, ParamSpec, TypeVar
 
 import capnp
 
@@ -51,7 +51,7 @@ def translate_rpc_error(err: Exception) -> CapabilityError:
     return RemoteFailure(_last_line(text))
 
 
-def rpc_call(func: Callable[P, Awaitable[R]]) -> Callable[P, Awaitable[R]]:
+def rpc_call(func: Callable[P, Coroutine[Any, Any, R]]) -> Callable[P, Coroutine[Any, Any, R]]:
     """Decorate a client facade method so pycapnp errors surface as CapabilityError."""
 
     @functools.wraps(func)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 from collections.abc import AsyncIterator
 from typing import Generic, TypeVar
 
@@ -38,13 +39,16 @@ class Feed(Generic[T]):
             self._version += 1
             self._changed.notify_all()
 
+    def _changed_since(self, version: int) -> bool:
+        return self._version != version
+
     async def follow(self) -> AsyncIterator[T]:
         """Yield the current value, then each newer one; ends only when the caller stops."""
         seen = self._version
         yield self._value
         while True:
             async with self._changed:
-                await self._changed.wait_for(lambda: self._version != seen)
+                await self._changed.wait_for(functools.partial(self._changed_since, seen))
                 seen = self._version
                 value = self._value
             yield value

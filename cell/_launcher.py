@@ -246,7 +246,9 @@ class Launcher:
     # ----------------------------------------------------------------- processes
 
     async def _start(self, spec: ServiceSpec) -> None:
-        generation = self._instances[spec.name].generation + 1 if spec.name in self._instances else 1
+        generation = (
+            self._instances[spec.name].generation + 1 if spec.name in self._instances else 1
+        )
         instance = _Instance(spec=spec, generation=generation)
         self._instances[spec.name] = instance
         socket_path = self._run_dir / f"{spec.name}.sock"
@@ -260,9 +262,7 @@ class Launcher:
             server = capnp.TwoPartyServer(stream, bootstrap=_Host(self, instance))
             await server.on_disconnect()
 
-        instance.server = await capnp.AsyncIoStream.create_unix_server(
-            on_connect, str(socket_path)
-        )
+        instance.server = await capnp.AsyncIoStream.create_unix_server(on_connect, str(socket_path))
         os.chmod(socket_path, 0o600)
         instance.process = await asyncio.create_subprocess_exec(
             self._python,
@@ -281,7 +281,9 @@ class Launcher:
         self._spawn(self._pump_log(spec.name, instance.process))
         exited = asyncio.ensure_future(instance.process.wait())
         ready = asyncio.ensure_future(instance.ready.wait())
-        done, _ = await asyncio.wait({exited, ready}, timeout=READY_TIMEOUT_S, return_when="FIRST_COMPLETED")
+        done, _ = await asyncio.wait(
+            {exited, ready}, timeout=READY_TIMEOUT_S, return_when="FIRST_COMPLETED"
+        )
         if ready not in done:
             ready.cancel()
             code = instance.process.returncode
@@ -299,11 +301,17 @@ class Launcher:
             await self._flush_audit()
         action = "service.start" if generation == 1 else "service.restart"
         await self._record(
-            action, "ok", {"service": spec.name, "pid": instance.process.pid, "generation": generation}
+            action,
+            "ok",
+            {"service": spec.name, "pid": instance.process.pid, "generation": generation},
         )
         log.info(
             "service up",
-            extra={"service_name": spec.name, "pid": instance.process.pid, "generation": generation},
+            extra={
+                "service_name": spec.name,
+                "pid": instance.process.pid,
+                "generation": generation,
+            },
         )
         self._spawn(self._watch(instance))
         self._write_run_file()
@@ -322,7 +330,9 @@ class Launcher:
             "service died; its capabilities are revoked and it will be restarted",
             extra={"service_name": name, "exit_code": code, "revoked": cut},
         )
-        await self._record("service.crash", "crashed", {"service": name, "exit_code": code, "revoked": cut})
+        await self._record(
+            "service.crash", "crashed", {"service": name, "exit_code": code, "revoked": cut}
+        )
         if time.monotonic() - instance.started_at > BACKOFF_RESET_AFTER_S:
             self._restarts[name] = 0
         delay = min(BACKOFF_FIRST_S * 2 ** self._restarts[name], BACKOFF_MAX_S)
@@ -372,6 +382,11 @@ class Launcher:
 
     async def _start_mock_plc(self) -> None:
         control = self._settings.mockplc_control or default_mockplc_control()
+        if _port_open(self._settings.plc_host, self._settings.plc_port):
+            raise LaunchError(
+                f"cannot start the mock PLC: {self._settings.plc_host}:{self._settings.plc_port} "
+                "is already in use (another cell running? use --plc-port)"
+            )
         self._mock = await asyncio.create_subprocess_exec(
             self._python,
             "-m",
@@ -418,7 +433,9 @@ class Launcher:
             try:
                 await self._launcher_audit.append(self._pending_audit[0])
             except Exception as err:
-                log.warning("ledger not reachable; %d entries wait: %s", len(self._pending_audit), err)
+                log.warning(
+                    "ledger not reachable; %d entries wait: %s", len(self._pending_audit), err
+                )
                 self._launcher_audit = None
                 return
             self._pending_audit.pop(0)

@@ -57,4 +57,11 @@ def _is_pointer(params: Any, field: str) -> bool:
     proto = params.schema.fields[field].proto
     if str(proto.which()) != "slot":
         return False
-    return str(proto.slot.type.which()) in {"text", "data", "list", "struct", "interface", "anyPointer"}
+    return str(proto.slot.type.which()) in {
+        "text",
+        "data",
+        "list",
+        "struct",
+        "interface",
+        "anyPointer",
+    }

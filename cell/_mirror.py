@@ -10,18 +10,13 @@ from cell._caps import CellStatusClient, FeedSubscription, SafetyStateClient
 from cell._clock import Clock
 from cell._errors import CapabilityError
 from cell._feed import Feed
+from cell._runtime import Grants
 from cell._types import CellStatus, SafetySnapshot
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 LIVENESS_PERIOD_S = 0.5
-
-
-class _Regranting(Protocol):
-    def raw(self, name: str) -> Any: ...
-
-    async def regrant(self, name: str) -> Any: ...
 
 
 class _Mirrorable(Protocol[T]):
@@ -31,7 +26,7 @@ class _Mirrorable(Protocol[T]):
 
 
 async def keep_mirrored(
-    grants: _Regranting,
+    grants: Grants,
     name: str,
     make_client: Callable[[Any], _Mirrorable[T]],
     feed: Feed[T],
@@ -74,11 +69,11 @@ def unknown_safety() -> SafetySnapshot:
     return SafetySnapshot.unknown(source="no safety state from gateways.plc")
 
 
-async def mirror_safety(grants: _Regranting, feed: Feed[SafetySnapshot], clock: Clock) -> None:
+async def mirror_safety(grants: Grants, feed: Feed[SafetySnapshot], clock: Clock) -> None:
     """Mirror the granted SafetyState into `feed`, failing closed."""
     await keep_mirrored(grants, "safetyState", SafetyStateClient, feed, unknown_safety, clock)
 
 
-async def mirror_status(grants: _Regranting, feed: Feed[CellStatus], clock: Clock) -> None:
+async def mirror_status(grants: Grants, feed: Feed[CellStatus], clock: Clock) -> None:
     """Mirror the granted CellStatus into `feed`."""
     await keep_mirrored(grants, "cellStatus", CellStatusClient, feed, CellStatus.unknown, clock)

@@ -112,7 +112,9 @@ BuildService = Callable[[ServiceContext], AbstractAsyncContextManager[Exports]]
 
 
 def _parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description="a cell supervisor service (started by `cell run`)")
+    parser = argparse.ArgumentParser(
+        description="a cell supervisor service (started by `cell run`)"
+    )
     parser.add_argument("--host-socket", required=True, help="the launcher's socket for us")
     parser.add_argument("--settings", required=True, help="settings file written by the launcher")
     return parser.parse_args(argv)

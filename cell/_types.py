@@ -69,7 +69,9 @@ _REASON_TEXT = {
     SafetyReason.GUARD_UNLOCKED: "Guard door not locked",
     SafetyReason.LIGHT_CURTAIN_INTERRUPTED: "Light curtain interrupted",
     SafetyReason.SAFETY_PLC_FAULT: "Safety PLC fault",
-    SafetyReason.SAFETY_RESET_REQUIRED: "Safety reset required (press the reset button at the cell)",
+    SafetyReason.SAFETY_RESET_REQUIRED: (
+        "Safety reset required (press the reset button at the cell)"
+    ),
     SafetyReason.SAFE_OUTPUTS_OFF: "Safe outputs off (drive power removed)",
     SafetyReason.MUTING_ACTIVE: "Safety muting active",
     SafetyReason.MODE_UNKNOWN: "Operating mode unknown",

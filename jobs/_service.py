@@ -26,7 +26,9 @@ class _Orders(schema.jobs.JobOrders.Server):  # type: ignore[misc]
     async def update(self, actor: Any, order: Any, _context: Any, **_: Any) -> None:
         self._refuse(_context)
 
-    async def control(self, actor: Any, jobOrderId: str, transition: Any, reason: str, _context: Any, **_: Any) -> None:
+    async def control(
+        self, actor: Any, jobOrderId: str, transition: Any, reason: str, _context: Any, **_: Any
+    ) -> None:
         result = _context.results.init("result")
         result.refusal = "unknownJobOrderId"
         result.detail = f"no job order {jobOrderId!r}"

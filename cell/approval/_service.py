@@ -43,7 +43,9 @@ class _Requests(schema.approval.ApprovalRequests.Server):  # type: ignore[misc]
 
 
 class _Identity(schema.identity.Identity.Server):  # type: ignore[misc]
-    async def login(self, username: str, password: str, terminal: str, _context: Any, **_: Any) -> None:
+    async def login(
+        self, username: str, password: str, terminal: str, _context: Any, **_: Any
+    ) -> None:
         result = _context.results.init("result")
         result.ok = False
         result.reason = "no users exist yet: user management arrives with approvals"

@@ -1,0 +1,50 @@
+"""Tamper-evident audit ledger: a keyed hash chain in SQLite, its verifier, search and export."""
+
+from cell.audit._cli import add_audit_commands, run_audit_command
+from cell.audit._export import EXPORT_FORMATS, ExportFormat, export
+from cell.audit._ledger import (
+    GENESIS_MAC,
+    KEY_BYTES,
+    AuditEntry,
+    KeyFileError,
+    Ledger,
+    LedgerError,
+    LedgerIntegrityError,
+    LedgerLockedError,
+    LedgerNotFoundError,
+    LedgerPaths,
+    LedgerRecord,
+    LedgerStatistics,
+    ServiceLedgerWriter,
+    VerifyReport,
+    default_head_path,
+    ledger_paths,
+    search,
+    verify,
+)
+
+__all__ = [
+    "EXPORT_FORMATS",
+    "GENESIS_MAC",
+    "KEY_BYTES",
+    "AuditEntry",
+    "ExportFormat",
+    "KeyFileError",
+    "Ledger",
+    "LedgerError",
+    "LedgerIntegrityError",
+    "LedgerLockedError",
+    "LedgerNotFoundError",
+    "LedgerPaths",
+    "LedgerRecord",
+    "LedgerStatistics",
+    "ServiceLedgerWriter",
+    "VerifyReport",
+    "add_audit_commands",
+    "default_head_path",
+    "export",
+    "ledger_paths",
+    "run_audit_command",
+    "search",
+    "verify",
+]

@@ -1,0 +1,67 @@
+"""The authority table: the core rule of DESIGN §1 holds in the table the launcher obeys."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cell import schema
+from cell._authority import (
+    AUTHORITY,
+    INTERPRETING_SERVICES,
+    PHYSICAL_CAPABILITIES,
+    PLC,
+    render_markdown,
+    splice_into,
+    start_order,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_no_interpreting_service_holds_physical_authority() -> None:
+    for spec in AUTHORITY:
+        if spec.name in INTERPRETING_SERVICES:
+            held = {g.capability for g in spec.holds}
+            assert not held & PHYSICAL_CAPABILITIES, (
+                f"{spec.name} holds {held & PHYSICAL_CAPABILITIES}"
+            )
+
+
+def test_only_the_approval_service_holds_cell_command() -> None:
+    holders = {s.name for s in AUTHORITY for g in s.holds if g.capability == "cellCommand"}
+    assert holders == {"cell.approval"}
+
+
+def test_only_the_plc_gateway_serves_safety_state_and_nothing_sets_it() -> None:
+    servers = {s.name for s in AUTHORITY if "safetyState" in s.serves}
+    assert servers == {PLC}
+    methods = set(schema.safety.SafetyState.schema.method_names)
+    assert methods == {"current", "subscribe"}
+
+
+def test_every_grant_names_a_service_that_serves_it() -> None:
+    served = {(s.name, c) for s in AUTHORITY for c in s.serves}
+    for spec in AUTHORITY:
+        for grant in spec.holds:
+            issuer_cap = "auditMinter" if grant.capability == "auditWriter" else grant.capability
+            assert (grant.issuer, issuer_cap) in served, f"{spec.name}: {grant}"
+
+
+def test_every_capability_name_is_a_field_of_the_host_bundle() -> None:
+    fields = set(schema.host.Capabilities.schema.fieldnames)
+    for spec in AUTHORITY:
+        assert {g.capability for g in spec.holds} <= fields
+        assert set(spec.serves) <= fields
+
+
+def test_start_order_puts_issuers_first() -> None:
+    started: set[str] = set()
+    for spec in start_order():
+        assert spec.depends_on <= started, spec.name
+        started.add(spec.name)
+
+
+def test_architecture_doc_shows_the_table_as_built() -> None:
+    document = (ROOT / "docs" / "architecture.md").read_text()
+    assert splice_into(document) == document, "run `make docs` to regenerate docs/architecture.md"
+    assert render_markdown() in document

@@ -1,0 +1,172 @@
+"""Fixtures shared by the whole suite: free ports, settings for a simulated cell, running cells.
+
+They build on one another: `sim_settings` → `running_cell` (the real `cell run --sim` as a
+subprocess) or `launcher` (the launcher in the test's own event loop, for tests that need to hold
+a capability themselves).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+from cell import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def wait_for(predicate, timeout_s: float, interval_s: float = 0.02, what: str = "condition"):  # type: ignore[no-untyped-def]
+    """Poll `predicate` until it returns something truthy; fail with `what` after the timeout."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(interval_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; last value: {last!r}")
+
+
+@pytest.fixture
+def sim_settings(tmp_path: Path) -> Settings:
+    """Settings for a simulated cell on free loopback ports, with its own state folder."""
+    control_dir = Path(f"/tmp/cell-test-{os.getpid()}-{free_port()}")
+    control_dir.mkdir(mode=0o700)
+    return Settings(
+        sim=True,
+        state_dir=str(tmp_path / "state"),
+        web_port=free_port(),
+        opcua_port=free_port(),
+        plc_port=free_port(),
+        mockplc_opcua_port=free_port(),
+        mockplc_control=str(control_dir / "control.sock"),
+    )
+
+
+@dataclass
+class RunningCell:
+    """A `cell run --sim` subprocess and how to reach it."""
+
+    process: subprocess.Popen[str]
+    settings: Settings
+    log_path: Path
+
+    @property
+    def base_url(self) -> str:
+        """The console's URL."""
+        return f"http://127.0.0.1:{self.settings.web_port}"
+
+    def run_info(self) -> dict[str, object]:
+        """The launcher's run file: pids, generations, restarts."""
+        return dict(json.loads((Path(self.settings.state_dir) / "run.json").read_text()))
+
+    def status(self) -> dict[str, object]:
+        """GET /api/status."""
+        return dict(httpx.get(self.base_url + "/api/status", timeout=2.0).json())
+
+    def mockplc(self, *args: str) -> subprocess.CompletedProcess[str]:
+        """Run `cell mockplc ARGS --control <this cell's mock>`."""
+        return subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "cell",
+                "mockplc",
+                *args,
+                "--control",
+                self.settings.mockplc_control,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=20,
+            check=False,
+        )
+
+
+def cell_run_command(settings: Settings) -> list[str]:
+    """The command line of `cell run --sim` for these settings."""
+    return [
+        sys.executable,
+        "-m",
+        "cell",
+        "run",
+        "--sim",
+        "--state-dir",
+        settings.state_dir,
+        "--web-port",
+        str(settings.web_port),
+        "--opcua-port",
+        str(settings.opcua_port),
+        "--plc-port",
+        str(settings.plc_port),
+        "--mockplc-control",
+        settings.mockplc_control,
+    ]
+
+
+@pytest.fixture
+def running_cell(sim_settings: Settings, tmp_path: Path) -> Iterator[RunningCell]:
+    """`cell run --sim` in a subprocess, up and serving; stopped with SIGTERM afterwards."""
+    log_path = tmp_path / "cell-run.log"
+    with log_path.open("w") as log:
+        process = subprocess.Popen(
+            cell_run_command(sim_settings),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=ROOT,
+        )
+    cell = RunningCell(process, sim_settings, log_path)
+    try:
+        wait_for(
+            lambda: "cell ready" in log_path.read_text() or process.poll() is not None,
+            timeout_s=60,
+            what="cell ready",
+        )
+        assert process.poll() is None, "cell run exited:\n" + log_path.read_text()[-4000:]
+        yield cell
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+@pytest.fixture
+async def launcher(sim_settings: Settings) -> AsyncIterator[object]:
+    """The launcher in this test's event loop (with the mock PLC), for holding capabilities."""
+    import capnp
+
+    from cell._launcher import Launcher
+
+    async with capnp.kj_loop(), Launcher(sim_settings) as running:
+        yield running
+
+
+@pytest.fixture
+def mock_plc(sim_settings: Settings) -> object:
+    """The mock PLC that `launcher` started, through its control socket and Modbus."""
+    from tests.mockplc_client import MockPlc
+
+    return MockPlc(sim_settings.mockplc_control, "127.0.0.1", sim_settings.plc_port)

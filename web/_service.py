@@ -19,12 +19,13 @@ from cell import (
     unknown_safety,
 )
 from web._app import create_app
+from web._server import ConsoleServer
 
 log = logging.getLogger(__name__)
 
 
-class _EmbeddedServer(uvicorn.Server):
-    """uvicorn without its own signal handling: the service runtime owns SIGTERM/SIGINT."""
+class _EmbeddedServer(ConsoleServer):
+    """The console server without its own signal handling: the runtime owns SIGTERM/SIGINT."""
 
     @contextlib.contextmanager
     def capture_signals(self) -> Generator[None, None, None]:

@@ -1,0 +1,110 @@
+"""The status page in Debian's Chromium: it shows the state, follows a change, and says so
+when its connection is lost, without a single console error (CSP violations are errors)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import AsyncIterator
+
+import pytest
+from playwright.async_api import (
+    Browser,
+    ConsoleMessage,
+    Page,
+    ViewportSize,
+    async_playwright,
+    expect,
+)
+
+from tests.web.web_support import Feeds, RunningConsole, estop_snapshot
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+SCREENSHOT = "/tmp/status.png"
+# A 10-inch panel at 1280x800, the console's design target.
+VIEWPORT = ViewportSize(width=1280, height=800)
+TIMEOUT_MS = 5000
+
+
+@pytest.fixture
+async def browser() -> AsyncIterator[Browser]:
+    """Debian's Chromium, headless; Playwright's own browser download does not work here."""
+    if not os.access(CHROMIUM, os.X_OK):
+        pytest.fail(f"{CHROMIUM} is missing: `make setup` installs it (apt-get install chromium)")
+    async with async_playwright() as playwright:
+        browser = await playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            await browser.close()
+
+
+@pytest.fixture
+async def page(browser: Browser) -> AsyncIterator[Page]:
+    """A fresh page at the panel's size."""
+    context = await browser.new_context(viewport=VIEWPORT)
+    page = await context.new_page()
+    try:
+        yield page
+    finally:
+        await context.close()
+
+
+async def test_status_page_follows_an_estop_and_a_lost_connection(
+    running_console: RunningConsole, feeds: Feeds, page: Page
+) -> None:
+    errors: list[str] = []
+
+    def on_console(message: ConsoleMessage) -> None:
+        if message.type == "error":
+            errors.append(message.text)
+
+    page.on("console", on_console)
+    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
+
+    await page.goto(running_console.base_url + "/")
+
+    await expect(page.locator("#not-safety-notice")).to_have_text(
+        "This console is not a safety function. The safety PLC, the robot's safety controller "
+        "and the hard-wired e-stop are the safety layer."
+    )
+    await expect(page.locator("#safety-state")).to_have_text("SAFE")
+    await expect(page.locator("body")).to_have_attribute("data-connection", "live")
+    await expect(page.locator("#connection-text")).to_have_text("Live")
+    await expect(page.locator("#robot-mode")).to_have_text("Running")
+    await expect(page.locator("#mode")).to_have_text("Automatic")
+    await expect(page.locator("#link-state")).to_have_text("Up")
+
+    await feeds.safety.publish(estop_snapshot())
+
+    await expect(page.locator("#safety-state")).to_have_text("NOT SAFE", timeout=TIMEOUT_MS)
+    await expect(page.locator("#safety")).to_have_attribute("data-ok", "false")
+    await expect(page.locator("#safety-reasons li")).to_have_text(
+        [
+            "Emergency stop pressed",
+            "Safety reset required (press the reset button at the cell)",
+            "Safe outputs off (drive power removed)",
+        ]
+    )
+    await expect(page.locator("#stop-cause")).to_have_text("Emergency stop")
+    await page.screenshot(path=SCREENSHOT, full_page=True)
+    assert errors == []
+
+    # The server goes away with the page still open: shutdown must not wait for the stream,
+    # and the page must stop claiming to know the state.
+    await running_console.stop()
+    await expect(page.locator("body")).to_have_attribute(
+        "data-connection", "lost", timeout=TIMEOUT_MS
+    )
+    await expect(page.locator("#connection-text")).to_contain_text("Connection lost")
+    await expect(page.locator("#safety-state")).to_have_text("UNKNOWN")
+    # Failed reconnects are logged by the browser itself; nothing else may be.
+    assert [e for e in errors if "ERR_CONNECTION_REFUSED" not in e] == []

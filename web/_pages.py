@@ -1,0 +1,52 @@
+"""`GET /`: the server-rendered status page; `static/status.js` keeps it live."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from fastapi import APIRouter, Request
+from fastapi.responses import HTMLResponse
+
+from web._console import ConsoleDep
+from web._labels import (
+    ABNORMAL_CELL_MODES,
+    ABNORMAL_ROBOT_MODES,
+    ABNORMAL_STOP_CAUSES,
+    CELL_MODE_TEXT,
+    ROBOT_MODE_TEXT,
+    STOP_CAUSE_TEXT,
+    page_labels,
+)
+from web._models import status_from
+
+router = APIRouter(include_in_schema=False)
+
+
+@router.get("/", response_class=HTMLResponse)
+async def status_page(request: Request, console: ConsoleDep) -> HTMLResponse:
+    """The cell overview: safety state with reasons, modes, program, counts and PLC link."""
+    status = status_from(console.safety.latest, console.cell.latest)
+    return console.templates.TemplateResponse(
+        request,
+        "status.html",
+        {
+            "status": status,
+            "sim": console.sim,
+            "heartbeat_s": console.heartbeat_s,
+            "labels": page_labels(),
+            "mode_text": CELL_MODE_TEXT[status.safety.mode],
+            "mode_abnormal": status.safety.mode in ABNORMAL_CELL_MODES,
+            "robot_mode_text": ROBOT_MODE_TEXT[status.cell.robot_mode],
+            "robot_mode_abnormal": status.cell.robot_mode in ABNORMAL_ROBOT_MODES,
+            "stop_cause_text": STOP_CAUSE_TEXT[status.safety.stop_cause],
+            "stop_cause_abnormal": status.safety.stop_cause in ABNORMAL_STOP_CAUSES,
+            "link_since_text": _local_time(status.link.since),
+        },
+    )
+
+
+def _local_time(moment: datetime | None) -> str:
+    # The same format status.js uses, so the first event does not visibly reformat the page.
+    if moment is None:
+        return "—"
+    return moment.astimezone().strftime("%Y-%m-%d %H:%M:%S")

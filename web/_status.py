@@ -1,0 +1,17 @@
+"""`GET /api/status`: the whole cell at a glance, for the page and for integrators' scripts."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from web._console import ConsoleDep
+from web._models import StatusOut, status_from
+
+router = APIRouter(prefix="/api", tags=["status"])
+
+
+@router.get("/status", response_model=StatusOut)
+async def read_status(console: ConsoleDep) -> StatusOut:
+    """The current safety state, cell status and PLC link."""
+    # Read the feeds directly rather than the hub so the answer is fresh even without a lifespan.
+    return status_from(console.safety.latest, console.cell.latest)

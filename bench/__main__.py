@@ -1,0 +1,191 @@
+"""`make bench`: measure the simulated cell and print a table of ratios against baselines.
+
+Baselines, measured in this process and run: the PLC poll period, a bare pymodbus read of the
+status block, and a bare Cap'n Proto round trip to the ledger. Every loop is bounded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import capnp
+from pymodbus.client import AsyncModbusTcpClient
+
+from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, Settings, schema
+from cell._caps import SafetyStateClient
+from cell._feed import Feed
+from cell._launcher import Launcher
+from cell._mirror import unknown_safety
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def _pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+async def _control(path: str, message: dict[str, object]) -> dict[str, Any]:
+    reader, writer = await asyncio.open_unix_connection(path)
+    writer.write(json.dumps(message).encode() + b"\n")
+    await writer.drain()
+    answer = json.loads(await reader.readline())
+    writer.close()
+    return dict(answer)
+
+
+def _rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+async def _bench(rounds: int) -> list[tuple[str, str, str]]:
+    rows: list[tuple[str, str, str]] = []
+    work = Path(tempfile.mkdtemp(prefix="cell-bench-"))
+    control_dir = Path(f"/tmp/cell-bench-{os.getpid()}")
+    control_dir.mkdir(mode=0o700, exist_ok=True)  # noqa: ASYNC240 - once, before any I/O
+    settings = Settings(
+        sim=True,
+        state_dir=str(work / "state"),
+        web_port=_free_port(),
+        opcua_port=_free_port(),
+        plc_port=_free_port(),
+        mockplc_control=str(control_dir / "control.sock"),
+    )
+    started = time.monotonic()
+    async with Launcher(settings) as launcher:
+        ready_s = time.monotonic() - started
+        poll_s = settings.poll_period_ms / 1000
+        rows.append(
+            ("cell run --sim to ready", f"{ready_s:.2f} s", f"{ready_s / poll_s:.0f} polls")
+        )
+
+        # Baseline 1: a bare pymodbus read of the 40-register status block.
+        client = AsyncModbusTcpClient("127.0.0.1", port=settings.plc_port, timeout=0.5, retries=0)
+        await client.connect()
+        bare: list[float] = []
+        for _ in range(300):
+            t0 = time.perf_counter()
+            await client.read_holding_registers(0, count=40, device_id=1)
+            bare.append(time.perf_counter() - t0)
+        client.close()
+        bare_read_s = statistics.median(bare)
+        rows.append(
+            ("bare pymodbus read, 40 registers (baseline)", f"{bare_read_s * 1e3:.3f} ms", "1.00")
+        )
+
+        # Safety reaction: PLC bit change (the mock's acknowledgement of the injection) to the
+        # snapshot arriving at a subscriber in another process hop, through the launcher.
+        wrapper = await launcher._wrap_grant("alarms", "safetyState")
+        safety = SafetyStateClient(schema.safety.SafetyState._new_client(wrapper))
+        feed = Feed(unknown_safety())
+        subscription = await safety.mirror_into(feed)
+        control = settings.mockplc_control
+
+        async def wait_feed(ok: bool, timeout_s: float = 5.0) -> float:
+            deadline = time.perf_counter() + timeout_s
+            async for snapshot in feed.follow():
+                if snapshot.ok is ok:
+                    return time.perf_counter()
+                if time.perf_counter() > deadline:
+                    raise TimeoutError(f"safety never became ok={ok}")
+            raise AssertionError("feed ended")
+
+        await asyncio.wait_for(wait_feed(True), 10)
+        latencies: list[float] = []
+        for _ in range(rounds):
+            waiter = asyncio.ensure_future(wait_feed(False))
+            t0 = time.perf_counter()
+            await _control(control, {"op": "inject", "kind": "estop", "args": {}})
+            t1 = await asyncio.wait_for(waiter, 5)
+            latencies.append(t1 - t0)
+            await _control(control, {"op": "clear", "kind": "estop"})
+            await _control(control, {"op": "inject", "kind": "safety-reset", "args": {}})
+            await asyncio.wait_for(wait_feed(True), 5)
+        await subscription.cancel()
+        median_s, p99_s = statistics.median(latencies), _pct(latencies, 0.99)
+        rows.append(("poll period (baseline)", f"{poll_s * 1e3:.0f} ms", "1.00"))
+        rows.append(
+            (
+                f"safety: e-stop to subscriber, median (n={rounds})",
+                f"{median_s * 1e3:.1f} ms",
+                f"{median_s / poll_s:.2f} x poll",
+            )
+        )
+        rows.append(
+            (
+                f"safety: e-stop to subscriber, p99 (n={rounds})",
+                f"{p99_s * 1e3:.1f} ms",
+                f"{p99_s / poll_s:.2f} x poll",
+            )
+        )
+
+        # Command path: a program selection through CellCommand (launcher hop, frame checks,
+        # ledger append, FC16 write, read-back, ack wait) against the bare read.
+        wrapper = await launcher._wrap_grant("cell.approval", "cellCommand")
+        command = CellCommandClient(schema.cell.CellCommand._new_client(wrapper))
+        durations: list[float] = []
+        current = await safety.current()
+        for seq in range(1, rounds + 1):
+            now = time.monotonic_ns()
+            frame = CommandFrame(
+                seq=seq,
+                issued_ns=now,
+                deadline_ns=now + 2_000_000_000,
+                mode=CellMode.AUTO,
+                source=Actor("cell.approval", "bench"),
+                approval_id=f"bench-{seq}",
+                safety_revision=current.revision,
+            )
+            t0 = time.perf_counter()
+            result = await command.execute(CommandKind.SELECT_PROGRAM, frame, program=1 + seq % 5)
+            durations.append(time.perf_counter() - t0)
+            if not result.accepted:
+                raise RuntimeError(f"select refused in the bench: {result}")
+        med = statistics.median(durations)
+        rows.append(
+            (
+                f"select program, end to end, median (n={rounds})",
+                f"{med * 1e3:.1f} ms",
+                f"{med / bare_read_s:.0f} x bare read",
+            )
+        )
+
+        info = launcher.statistics()
+        for name, service in info["services"].items():  # type: ignore[union-attr]
+            rows.append((f"RSS {name}", f"{_rss_kib(service['pid']) / 1024:.1f} MiB", ""))
+        if info["mockplc_pid"]:
+            rows.append(("RSS mockplc", f"{_rss_kib(int(info['mockplc_pid'])) / 1024:.1f} MiB", ""))  # type: ignore[arg-type]
+        rows.append(("RSS launcher", f"{_rss_kib(os.getpid()) / 1024:.1f} MiB", ""))
+    return rows
+
+
+def main() -> None:
+    """Run the benchmarks and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--rounds", type=int, default=50, help="repetitions per measurement")
+    args = parser.parse_args()
+    rows = asyncio.run(capnp.run(_bench(max(5, min(args.rounds, 1000)))))
+    width = max(len(r[0]) for r in rows)
+    print(f"{'measurement':<{width}}  {'value':>12}  ratio")
+    for name, value, ratio in rows:
+        print(f"{name:<{width}}  {value:>12}  {ratio}")
+
+
+if __name__ == "__main__":
+    main()

@@ -51,7 +51,7 @@ bench: setup
 	$(BIN)/python -m bench
 
 docs: setup
-	$(BIN)/python -m docs.generate
+	$(BIN)/cell docs authority --write docs/architecture.md
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache .cell-sim

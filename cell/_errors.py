@@ -45,8 +45,11 @@ def translate_rpc_error(err: Exception) -> CapabilityError:
     if REVOKED_MARKER in text:
         start = text.index(REVOKED_MARKER)
         return CapabilityRevoked(_last_line(text[start:]))
-    kind = getattr(err, "type", None)
-    if kind == "DISCONNECTED":
+    try:
+        kind = getattr(err, "type", None)
+    except Exception:  # pycapnp's type lookup itself can fail on unknown codes
+        kind = None
+    if kind == "DISCONNECTED" or ": disconnected:" in text:
         return ServiceUnavailable("the service's connection is gone: " + _last_line(text))
     return RemoteFailure(_last_line(text))
 

@@ -47,6 +47,6 @@ def configure_logging(service: str, stream: TextIO = sys.stderr, level: int = lo
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level)
-    # pymodbus and asyncua log every retry at INFO; the gateways log link changes once.
-    for noisy in ("pymodbus", "asyncua", "uvicorn.access"):
+    # asyncua logs every retry at INFO; the gateways log link changes once themselves.
+    for noisy in ("asyncua", "uvicorn.access"):
         logging.getLogger(noisy).setLevel(logging.WARNING)

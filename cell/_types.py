@@ -237,6 +237,7 @@ class CommandOutcome(enum.Enum):
     LINK_DOWN = "link_down"
     ACK_TIMEOUT = "ack_timeout"
     INVALID = "invalid"
+    REJECTED_AUDIT_UNAVAILABLE = "rejected_audit_unavailable"
 
 
 @dataclass(frozen=True, slots=True)

@@ -55,6 +55,7 @@ _OUTCOME_TO_WIRE = {
     CommandOutcome.LINK_DOWN: "linkDown",
     CommandOutcome.ACK_TIMEOUT: "ackTimeout",
     CommandOutcome.INVALID: "invalid",
+    CommandOutcome.REJECTED_AUDIT_UNAVAILABLE: "rejectedAuditUnavailable",
 }
 
 

@@ -108,6 +108,8 @@ enum CommandOutcome {
   # Written, but the PLC did not acknowledge in time; the gateway does not retry.
   invalid @10;
   # Malformed request (unknown program number, zero seq, ...).
+  rejectedAuditUnavailable @11;
+  # The ledger could not record the command, so it was not executed (fail closed).
 }
 
 struct CommandResult {

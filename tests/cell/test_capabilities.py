@@ -8,6 +8,7 @@ approval service can be driven end to end.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import signal
 import time
@@ -26,6 +27,7 @@ from cell import (
     RemoteFailure,
     SafetyReason,
     SafetyStateClient,
+    ServiceUnavailable,
     schema,
 )
 from cell._launcher import Launcher, _Host
@@ -82,7 +84,10 @@ async def test_a_killed_gateway_is_restarted_and_old_capabilities_are_revoked(
     ):
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:
-            await old.current()
+            # Until the launcher has noticed the death, a call may still meet the broken
+            # connection; from then on every call through the old wrapper is refused as revoked.
+            with contextlib.suppress(ServiceUnavailable):
+                await old.current()
             await asyncio.sleep(0.01)
 
     await launcher.wait_up("gateways.plc", 20)

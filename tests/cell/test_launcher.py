@@ -134,6 +134,8 @@ def test_audit_verify_cli_names_the_first_edited_entry(running_cell: RunningCell
 
     paths = ledger_paths(state)
     with sqlite3.connect(paths.db) as db:
+        # As an attacker with file access would: the append-only triggers go first.
+        db.execute("DROP TRIGGER IF EXISTS ledger_no_update")
         db.execute("UPDATE ledger SET person = 'mallory' WHERE seq = 3")
     bad = subprocess.run(
         [sys.executable, "-m", "cell", "audit", "verify", "--state-dir", state],

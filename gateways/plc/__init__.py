@@ -1,0 +1,81 @@
+"""The PLC gateway: the only holder of the PLC connection, producer of safety state.
+
+The Modbus driver lives in private modules; this package re-exports its public API. The process
+and capability wiring (`_service`, `__main__`) adapts these classes to Cap'n Proto.
+"""
+
+from gateways.plc._commands import (
+    CommandExecutor,
+    CommandStatistics,
+    Recorder,
+    next_cmd_seq,
+)
+from gateways.plc._errors import (
+    MODBUS_EXCEPTION_TEXT,
+    PlcError,
+    PlcExceptionResponse,
+    PlcImageError,
+    PlcLinkError,
+    PlcTimeoutError,
+)
+from gateways.plc._link import LinkStatistics, ModbusPlcLink, PlcLink
+from gateways.plc._poller import PlcPoller, PlcView, PollerStatistics
+from gateways.plc._registers import (
+    REGISTER_MAP,
+    ROBOT_STATUS_BITS,
+    SAFETY_STATUS_BITS,
+    STATUS_BLOCK,
+    SUPPORTED_MAP_MAJOR,
+    Access,
+    BitPoint,
+    CommandCode,
+    RegisterPoint,
+)
+from gateways.plc._safety import (
+    SAFETY_REQUIREMENTS,
+    CounterWatch,
+    HeartbeatState,
+    SafetyLimits,
+    SafetyRequirement,
+    derive_cell_status,
+    derive_safety,
+    image_problems,
+    observe_heartbeats,
+)
+
+__all__ = [
+    "MODBUS_EXCEPTION_TEXT",
+    "REGISTER_MAP",
+    "ROBOT_STATUS_BITS",
+    "SAFETY_REQUIREMENTS",
+    "SAFETY_STATUS_BITS",
+    "STATUS_BLOCK",
+    "SUPPORTED_MAP_MAJOR",
+    "Access",
+    "BitPoint",
+    "CommandCode",
+    "CommandExecutor",
+    "CommandStatistics",
+    "CounterWatch",
+    "HeartbeatState",
+    "LinkStatistics",
+    "ModbusPlcLink",
+    "PlcError",
+    "PlcExceptionResponse",
+    "PlcImageError",
+    "PlcLink",
+    "PlcLinkError",
+    "PlcPoller",
+    "PlcTimeoutError",
+    "PlcView",
+    "PollerStatistics",
+    "Recorder",
+    "RegisterPoint",
+    "SafetyLimits",
+    "SafetyRequirement",
+    "derive_cell_status",
+    "derive_safety",
+    "image_problems",
+    "next_cmd_seq",
+    "observe_heartbeats",
+]

@@ -1,0 +1,411 @@
+"""The PLC poller: reads the status block every cycle, derives safety and status, writes
+SUP_HEARTBEAT, and tells its callbacks about every change (and only about changes)."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+import types
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass
+from typing import Self, TypeVar
+
+from cell import CellStatus, Clock, SafetyReason, SafetySnapshot
+from gateways.plc._errors import PlcError, PlcExceptionResponse, PlcImageError, PlcLinkError
+from gateways.plc._link import PlcLink
+from gateways.plc._registers import SUP_HEARTBEAT, U16_MASK
+from gateways.plc._safety import (
+    DEFAULT_LIMITS,
+    HeartbeatState,
+    SafetyLimits,
+    derive_cell_status,
+    derive_safety,
+    observe_heartbeats,
+)
+
+_log = logging.getLogger(__name__)
+_T = TypeVar("_T")
+
+DEFAULT_POLL_PERIOD_S = 0.02
+# The PLC drops COMM_WATCHDOG after 500 ms without a change; 100 ms leaves four writes of slack.
+DEFAULT_SUP_HEARTBEAT_PERIOD_S = 0.1
+
+SafetyCallback = Callable[[SafetySnapshot], Awaitable[None]]
+StatusCallback = Callable[[CellStatus], Awaitable[None]]
+
+
+@dataclass(frozen=True, slots=True)
+class PlcView:
+    """The newest derived state, as the command executor checks it at execution time."""
+
+    safety: SafetySnapshot
+    status: CellStatus
+    # Revision of the last snapshot at which safety degraded (ok before, not ok now), 0 if none.
+    degraded_at_revision: int
+    # Monotonic time of the poll this view comes from (0 before the first poll).
+    polled_at_ns: int
+    # Why the last status read failed, "" when it worked.
+    read_failure: str = ""
+    # The Modbus exception code of that failure, 0 when it was not an exception response.
+    read_exception_code: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class PollerStatistics:
+    """Counters of the poller, for the console and /metrics."""
+
+    polls: int
+    failures: int
+    last_poll_duration_ms: float
+    link_up: bool
+    reconnects: int
+    safety_revision: int
+    status_revision: int
+    safety_publications: int
+    status_publications: int
+    heartbeat_writes: int
+    heartbeat_failures: int
+
+
+class _FailureLog:
+    """Logs a kind of failure once when it starts and once when it ends, never per attempt."""
+
+    def __init__(self, clock: Clock, what: str) -> None:
+        self._clock = clock
+        self._what = what
+        self._since_ns: int | None = None
+
+    def failed(self, cause: str) -> None:
+        if self._since_ns is None:
+            self._since_ns = self._clock.monotonic_ns()
+            _log.warning("%s failing: %s", self._what, cause)
+
+    def worked(self) -> None:
+        if self._since_ns is not None:
+            duration_ms = (self._clock.monotonic_ns() - self._since_ns) // 1_000_000
+            self._since_ns = None
+            _log.info("%s working again after %d ms", self._what, duration_ms)
+
+
+class PlcPoller:
+    """An async context manager that polls the PLC and keeps SUP_HEARTBEAT moving.
+
+    Callbacks hear of every change, in revision order, and of nothing else. A failed read
+    publishes LINK_DOWN at once; a read that hangs past the data age limit publishes DATA_STALE
+    before the link's own timeout strikes; a bug in derivation publishes DATA_STALE rather than
+    leave the last snapshot standing.
+    """
+
+    def __init__(
+        self,
+        link: PlcLink,
+        clock: Clock,
+        *,
+        source: str,
+        on_safety: SafetyCallback,
+        on_status: StatusCallback,
+        poll_period_s: float = DEFAULT_POLL_PERIOD_S,
+        sup_heartbeat_period_s: float = DEFAULT_SUP_HEARTBEAT_PERIOD_S,
+        limits: SafetyLimits = DEFAULT_LIMITS,
+    ) -> None:
+        if poll_period_s <= 0 or sup_heartbeat_period_s <= 0:
+            raise ValueError("poll and heartbeat periods must be positive")
+        self._link = link
+        self._clock = clock
+        self._source = source
+        self._on_safety = on_safety
+        self._on_status = on_status
+        self._poll_period_ns = round(poll_period_s * 1e9)
+        self._sup_heartbeat_period_s = sup_heartbeat_period_s
+        self._limits = limits
+        self._heartbeats = HeartbeatState()
+        self._view = PlcView(
+            safety=SafetySnapshot.unknown(source),
+            status=CellStatus.unknown(),
+            degraded_at_revision=0,
+            polled_at_ns=0,
+            read_failure="not polled yet",
+        )
+        self._last_read_at_ns: int | None = None
+        # When the status read in flight was sent; None while no read is in flight.
+        self._reading_since_ns: int | None = None
+        # Held while a new view is derived and published, so subscribers get revisions in order.
+        self._publish_lock = asyncio.Lock()
+        self._data_link_up = False
+        self._link_since_ns = 0
+        self._polls = 0
+        self._failures = 0
+        self._last_poll_duration_ns = 0
+        self._safety_publications = 0
+        self._status_publications = 0
+        self._heartbeat_value = 0
+        self._heartbeat_writes = 0
+        self._heartbeat_failures = 0
+        self._read_log = _FailureLog(clock, f"PLC status read from {source}")
+        self._heartbeat_log = _FailureLog(clock, f"SUP_HEARTBEAT write to {source}")
+        self._callback_log = _FailureLog(clock, "safety/status subscriber callback")
+        self._internal_log = _FailureLog(clock, "PLC poll (internal error)")
+        self._tasks: asyncio.TaskGroup | None = None
+        self._workers: list[asyncio.Task[None]] = []
+        self._closed = False
+
+    def view(self) -> PlcView:
+        """The newest derived state."""
+        return self._view
+
+    @property
+    def safety(self) -> SafetySnapshot:
+        """The newest safety snapshot."""
+        return self._view.safety
+
+    @property
+    def status(self) -> CellStatus:
+        """The newest cell status."""
+        return self._view.status
+
+    def statistics(self) -> PollerStatistics:
+        """Counters for the console and /metrics."""
+        return PollerStatistics(
+            polls=self._polls,
+            failures=self._failures,
+            last_poll_duration_ms=self._last_poll_duration_ns / 1e6,
+            link_up=self._data_link_up,
+            reconnects=self._link.reconnects,
+            safety_revision=self._view.safety.revision,
+            status_revision=self._view.status.revision,
+            safety_publications=self._safety_publications,
+            status_publications=self._status_publications,
+            heartbeat_writes=self._heartbeat_writes,
+            heartbeat_failures=self._heartbeat_failures,
+        )
+
+    async def __aenter__(self) -> Self:
+        if self._tasks is not None:
+            raise RuntimeError("a PlcPoller can be entered only once")
+        self._tasks = asyncio.TaskGroup()
+        await self._tasks.__aenter__()
+        self._workers = [
+            self._tasks.create_task(self._poll_forever(), name="plc-poll"),
+            self._tasks.create_task(self._heartbeat_forever(), name="plc-sup-heartbeat"),
+            self._tasks.create_task(self._watch_data_age_forever(), name="plc-data-age"),
+        ]
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: types.TracebackType | None,
+    ) -> None:
+        await self._close(exc_type, exc, tb)
+
+    async def aclose(self) -> None:
+        """Stop polling and writing the heartbeat; safe to call twice."""
+        await self._close(None, None, None)
+
+    async def _close(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: types.TracebackType | None,
+    ) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for worker in self._workers:
+            worker.cancel()
+        if self._tasks is not None:
+            await self._tasks.__aexit__(exc_type, exc, tb)
+
+    async def poll_once(self) -> None:
+        """One poll: read, derive, publish on change (the loop calls this every period)."""
+        started_ns = self._clock.monotonic_ns()
+        image: Sequence[int] | None = None
+        failure = ""
+        exception_code = 0
+        self._reading_since_ns = started_ns
+        try:
+            image = await self._link.read_status_block()
+        except PlcExceptionResponse as err:
+            failure, exception_code = str(err), err.exception_code
+            self._read_log.failed(failure)
+        except PlcLinkError as err:
+            # The link logs its own break and recovery; logging here too would say it twice.
+            failure = str(err)
+        except PlcImageError as err:
+            # The PLC answered, with garbage: judge what it sent, which reads as corrupt.
+            image = err.registers
+            self._read_log.failed(str(err))
+        except PlcError as err:
+            failure = str(err)
+            self._read_log.failed(failure)
+        else:
+            self._read_log.worked()
+            self._last_read_at_ns = started_ns
+        finally:
+            self._reading_since_ns = None
+        async with self._publish_lock:
+            await self._judge(image, started_ns, failure, exception_code)
+
+    async def _judge(
+        self, image: Sequence[int] | None, started_ns: int, failure: str, exception_code: int
+    ) -> None:
+        now_ns = self._clock.monotonic_ns()
+        self._polls += 1
+        self._last_poll_duration_ns = now_ns - started_ns
+        if image is None:
+            self._failures += 1
+            # Counters seen before an outage prove nothing about the PLC after it.
+            self._heartbeats = HeartbeatState()
+        else:
+            self._heartbeats = observe_heartbeats(self._heartbeats, image, now_ns)
+        data_link_up = image is not None
+        wall_ns = self._clock.wall_ns()
+        if data_link_up != self._data_link_up or self._link_since_ns == 0:
+            self._data_link_up = data_link_up
+            self._link_since_ns = wall_ns
+        previous = self._view
+        safety = derive_safety(
+            image,
+            previous=previous.safety,
+            heartbeats=self._heartbeats,
+            now_ns=now_ns,
+            wall_ns=wall_ns,
+            read_at_ns=self._last_read_at_ns,
+            link_up=data_link_up,
+            source=self._source,
+            limits=self._limits,
+        )
+        status = derive_cell_status(
+            image,
+            previous=previous.status,
+            now_ns=now_ns,
+            wall_ns=wall_ns,
+            read_at_ns=self._last_read_at_ns,
+            link_up=data_link_up,
+            link_since_ns=self._link_since_ns,
+        )
+        self._view = PlcView(
+            safety=safety,
+            status=status,
+            degraded_at_revision=_degraded_at(previous, safety),
+            polled_at_ns=now_ns,
+            read_failure=failure,
+            read_exception_code=exception_code,
+        )
+        if safety.revision != previous.safety.revision:
+            self._safety_publications += 1
+            await self._publish(self._on_safety, safety)
+        if status.revision != previous.status.revision:
+            self._status_publications += 1
+            await self._publish(self._on_status, status)
+
+    async def check_data_age(self) -> None:
+        """Publish DATA_STALE while a status read hangs longer than the data age limit.
+
+        A silent PLC otherwise keeps the last snapshot (perhaps ok) alive until the link
+        timeout; this caps how long an ok can outlive its evidence at the age limit plus one
+        poll period. Only a read in flight counts: after a stall of the gateway itself, the
+        next poll judges fresh data instead.
+        """
+        reading_since_ns, last_read_ns = self._reading_since_ns, self._last_read_at_ns
+        if reading_since_ns is None or last_read_ns is None:
+            return
+        age_ms = (self._clock.monotonic_ns() - last_read_ns) // 1_000_000
+        if age_ms > self._limits.data_age_limit_ms:
+            await self._publish_stale(age_ms)
+
+    async def _publish_stale(self, age_ms: int) -> None:
+        async with self._publish_lock:
+            previous = self._view
+            if SafetyReason.DATA_STALE in previous.safety.reasons or not previous.safety.link_up:
+                return
+            found = {*previous.safety.reasons, SafetyReason.DATA_STALE}
+            safety = dataclasses.replace(
+                previous.safety,
+                revision=previous.safety.revision + 1,
+                ok=False,
+                reasons=tuple(reason for reason in SafetyReason if reason in found),
+                age_ms=age_ms,
+                taken_at_ns=self._clock.wall_ns(),
+            )
+            self._view = dataclasses.replace(
+                previous, safety=safety, degraded_at_revision=_degraded_at(previous, safety)
+            )
+            self._safety_publications += 1
+            await self._publish(self._on_safety, safety)
+
+    async def _publish(self, callback: Callable[[_T], Awaitable[None]], value: _T) -> None:
+        try:
+            await callback(value)
+        except Exception as err:
+            # A broken subscriber must not stop the safety poll for everyone else.
+            self._callback_log.failed(repr(err))
+        else:
+            self._callback_log.worked()
+
+    async def _poll_forever(self) -> None:
+        next_due_ns = self._clock.monotonic_ns()
+        while True:
+            try:
+                await self.poll_once()
+            except Exception as err:
+                # A bug must not silently freeze the last (maybe ok) snapshot: say not ok.
+                self._internal_log.failed(repr(err))
+                last_read_ns = self._last_read_at_ns or self._clock.monotonic_ns()
+                await self._publish_stale((self._clock.monotonic_ns() - last_read_ns) // 1_000_000)
+            else:
+                self._internal_log.worked()
+            next_due_ns += self._poll_period_ns
+            now_ns = self._clock.monotonic_ns()
+            if next_due_ns < now_ns:
+                # Fell behind (slow PLC, stalled loop): skip the missed slots instead of bursting.
+                next_due_ns = now_ns
+            await self._clock.sleep((next_due_ns - now_ns) / 1e9)
+
+    async def _watch_data_age_forever(self) -> None:
+        while True:
+            await self._clock.sleep(self._poll_period_ns / 1e9)
+            await self.check_data_age()
+
+    async def write_heartbeat_once(self) -> None:
+        """Write the next SUP_HEARTBEAT value (the loop calls this every heartbeat period)."""
+        self._heartbeat_value = (self._heartbeat_value + 1) & U16_MASK
+        try:
+            # Not read back: COMM_WATCHDOG in the status block is the PLC's own confirmation.
+            await self._link.write_block(SUP_HEARTBEAT.address, [self._heartbeat_value])
+        except PlcLinkError:
+            self._heartbeat_failures += 1
+        except PlcError as err:
+            self._heartbeat_failures += 1
+            self._heartbeat_log.failed(str(err))
+        else:
+            self._heartbeat_writes += 1
+            self._heartbeat_log.worked()
+
+    async def _heartbeat_forever(self) -> None:
+        while True:
+            try:
+                await self.write_heartbeat_once()
+            except Exception as err:
+                # Without the heartbeat the PLC stops the cycle: keep trying, never crash.
+                self._heartbeat_failures += 1
+                self._heartbeat_log.failed(repr(err))
+            await self._clock.sleep(self._sup_heartbeat_period_s)
+
+
+def _degraded_at(previous: PlcView, safety: SafetySnapshot) -> int:
+    """The view's degradation revision after `safety` follows `previous.safety`."""
+    if safety.revision != previous.safety.revision and _degraded(previous.safety, safety):
+        return safety.revision
+    return previous.degraded_at_revision
+
+
+def _degraded(before: SafetySnapshot, after: SafetySnapshot) -> bool:
+    """Whether safety may have gone from ok to not ok between two snapshots."""
+    if before.ok and not after.ok:
+        return True
+    # Both ok, yet SAFETY_STATUS changed in between: the PLC may have been unsafe between two
+    # polls (the event counter is there so such transitions are never lost).
+    return before.ok and after.ok and before.event_counter != after.event_counter

@@ -1,0 +1,91 @@
+"""The `gateways.plc` process: the one PLC connection, adapted to capabilities.
+
+It serves the read-only SafetyState and CellStatus, the CellCommand (held only by the approval
+service) and the Stop attenuation. Every command accept and reject goes to the ledger through the
+AuditWriter minted for this service; when that writer is revoked (the ledger service restarted)
+a fresh one is asked for once, and a command that cannot be recorded is not executed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+from cell import (
+    AuditEntryDraft,
+    AuditWriterClient,
+    CapabilityRevoked,
+    CellCommandServer,
+    CellStatus,
+    CellStatusServer,
+    Exports,
+    Feed,
+    SafetySnapshot,
+    SafetyStateServer,
+    ServiceContext,
+    StopServer,
+)
+from gateways.plc._commands import CommandExecutor
+from gateways.plc._link import ModbusPlcLink
+from gateways.plc._poller import PlcPoller
+
+log = logging.getLogger(__name__)
+
+
+class _LedgerRecorder:
+    """Records through the granted AuditWriter; re-asks for it once after a revocation."""
+
+    def __init__(self, context: ServiceContext) -> None:
+        self._context = context
+        self._writer = context.audit()
+
+    async def __call__(self, draft: AuditEntryDraft) -> int:
+        """Append one entry; raises when the ledger cannot take it."""
+        try:
+            return await self._writer.append(draft)
+        except CapabilityRevoked:
+            # A revoked wrapper refused the call before it reached the ledger, so asking again
+            # cannot record the entry twice.
+            self._writer = AuditWriterClient(await self._context.grants.regrant("auditWriter"))
+            return await self._writer.append(draft)
+
+
+@contextlib.asynccontextmanager
+async def build(context: ServiceContext) -> AsyncIterator[Exports]:
+    """Connect to the PLC, poll it, and serve its state and commands."""
+    settings = context.settings
+    if settings.plc_protocol != "modbus":
+        raise ValueError(f"PLC protocol {settings.plc_protocol!r} is not supported yet")
+    # pymodbus logs every reconnect attempt and every timeout; the link logs an outage once.
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+    source = f"modbus://{settings.plc_host}:{settings.plc_port}/{settings.plc_unit}"
+    safety: Feed[SafetySnapshot] = Feed(SafetySnapshot.unknown(source))
+    status: Feed[CellStatus] = Feed(CellStatus.unknown())
+    async with (
+        ModbusPlcLink(
+            settings.plc_host,
+            settings.plc_port,
+            clock=context.clock,
+            device_id=settings.plc_unit,
+            timeout_s=settings.plc_timeout_s,
+        ) as link,
+        PlcPoller(
+            link,
+            context.clock,
+            source=source,
+            on_safety=safety.publish,
+            on_status=status.publish,
+            poll_period_s=settings.poll_period_ms / 1000,
+        ) as poller,
+    ):
+        executor = CommandExecutor(link, context.clock, poller.view, _LedgerRecorder(context))
+        log.info("polling the PLC", extra={"plc": source, "poll_ms": settings.poll_period_ms})
+        yield Exports(
+            servers={
+                "safetyState": SafetyStateServer(safety, context.tasks),
+                "cellStatus": CellStatusServer(status, context.tasks),
+                "cellCommand": CellCommandServer(executor),
+                "stop": StopServer(executor),
+            }
+        )

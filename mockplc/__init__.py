@@ -1,0 +1,95 @@
+"""Mock cell PLC: a real Modbus TCP server over a simulated robot cell, with fault injection.
+
+Implements the register map and handshake of DESIGN §4.1. Imports nothing of the supervisor.
+"""
+
+from mockplc._cell import (
+    PROGRAMS,
+    FieldInputs,
+    ImageFaults,
+    OperatingMode,
+    ProgramSpec,
+    SafetyResetOutcome,
+    ScanResult,
+    SimulatedCell,
+    SupervisorRequests,
+)
+from mockplc._control import (
+    ControlPathError,
+    ControlUnavailableError,
+    default_control_path,
+    request_control,
+)
+from mockplc._docs import (
+    render_fault_table,
+    render_program_table,
+    render_reference,
+    render_register_table,
+)
+from mockplc._faults import FAULT_SPECS, FaultError, FaultKind, FaultParam, FaultSpec
+from mockplc._plc import ControlReply, MockPlc, MockPlcConfig, MockPlcStatistics
+from mockplc._registers import (
+    MAP_VERSION_VALUE,
+    REGISTER_COUNT,
+    REGISTER_MAP,
+    UNIT_ID,
+    Command,
+    CommandResult,
+    ConveyorState,
+    GripperState,
+    PartSensor,
+    PlcState,
+    ProgSelStatus,
+    Reg,
+    RegisterPoint,
+    RobotMode,
+    RobotStatusBit,
+    SafetyBit,
+    StopCause,
+)
+
+__all__ = [
+    "FAULT_SPECS",
+    "MAP_VERSION_VALUE",
+    "PROGRAMS",
+    "REGISTER_COUNT",
+    "REGISTER_MAP",
+    "UNIT_ID",
+    "Command",
+    "CommandResult",
+    "ControlPathError",
+    "ControlReply",
+    "ControlUnavailableError",
+    "ConveyorState",
+    "FaultError",
+    "FaultKind",
+    "FaultParam",
+    "FaultSpec",
+    "FieldInputs",
+    "GripperState",
+    "ImageFaults",
+    "MockPlc",
+    "MockPlcConfig",
+    "MockPlcStatistics",
+    "OperatingMode",
+    "PartSensor",
+    "PlcState",
+    "ProgSelStatus",
+    "ProgramSpec",
+    "Reg",
+    "RegisterPoint",
+    "RobotMode",
+    "RobotStatusBit",
+    "SafetyBit",
+    "SafetyResetOutcome",
+    "ScanResult",
+    "SimulatedCell",
+    "StopCause",
+    "SupervisorRequests",
+    "default_control_path",
+    "render_fault_table",
+    "render_program_table",
+    "render_reference",
+    "render_register_table",
+    "request_control",
+]

@@ -1,0 +1,85 @@
+"""Markdown tables rendered from the data tables, so docs/mockplc.md cannot drift from the code."""
+
+from __future__ import annotations
+
+from mockplc._cell import PROGRAMS
+from mockplc._faults import FAULT_SPECS, FaultParam, ParamType
+from mockplc._registers import REGISTER_MAP
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _address(first: int, words: int) -> str:
+    return str(first) if words == 1 else f"{first}-{first + words - 1}"
+
+
+def render_register_table() -> str:
+    """The register map as a markdown table."""
+    lines = [
+        "| addr | name | access | type | meaning |",
+        "|---|---|---|---|---|",
+    ]
+    for point in REGISTER_MAP:
+        access = "read/write" if point.writable else "read"
+        lines.append(
+            f"| {_address(point.address, point.words)} | {point.name} | {access} "
+            f"| {point.value_type} | {_cell(point.doc)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def render_program_table() -> str:
+    """The simulated programs as a markdown table."""
+    lines = [
+        "| program | name | cycle time | parts per cycle | reject rate | what it does |",
+        "|---|---|---|---|---|---|",
+    ]
+    for program in PROGRAMS:
+        lines.append(
+            f"| {program.number} | {program.name} | {program.cycle_time_ms} ms "
+            f"| {program.parts_per_cycle} | {program.reject_rate:.0%} | {_cell(program.doc)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _param_doc(param: FaultParam) -> str:
+    if param.choices:
+        allowed = ", ".join(str(choice) for choice in param.choices)
+        text = f"`{param.name}`: {param.doc}, one of {allowed}"
+    elif param.value_type is ParamType.CHOICE:
+        text = f"`{param.name}`: {param.doc}"
+    else:
+        text = f"`{param.name}`: {param.doc}, {param.minimum:g}..{param.maximum:g}"
+    return text + ("" if param.default is None else f" (default {param.default})")
+
+
+def render_fault_table() -> str:
+    """Every fault kind, its arguments and what a client sees, as a markdown table."""
+    lines = [
+        "| inject | arguments | what it does | what a client sees | clear |",
+        "|---|---|---|---|---|",
+    ]
+    for spec in FAULT_SPECS:
+        params = "; ".join(_param_doc(param) for param in spec.params) or "none"
+        clear = "momentary, nothing to clear" if spec.momentary else f"`clear {spec.kind.value}`"
+        lines.append(
+            f"| `{_cell(spec.usage())}` | {_cell(params)} | {_cell(spec.doc)} "
+            f"| {_cell(spec.client_sees)} | {clear} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def render_reference() -> str:
+    """All generated tables, as `python -m mockplc docs` prints them."""
+    return "\n".join(
+        [
+            "## Register map\n",
+            render_register_table(),
+            "## Programs\n",
+            render_program_table(),
+            "## Fault kinds\n",
+            render_fault_table(),
+        ]
+    )

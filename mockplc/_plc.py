@@ -1,0 +1,367 @@
+"""The running mock PLC: scan task, Modbus server, fault proxy and control socket wired together."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Self
+
+from mockplc._cell import CellEvent, SimulatedCell
+from mockplc._control import ControlServer
+from mockplc._faults import (
+    FaultError,
+    FaultKind,
+    FaultState,
+    FaultValue,
+    fault_spec,
+    parse_fault_args,
+)
+from mockplc._proxy import FaultProxy
+from mockplc._registers import decode_points
+from mockplc._server import ModbusFace, bound_port, build_modbus_server
+
+_log = logging.getLogger("mockplc")
+# The internal pymodbus server is only ever reached through the proxy on the same host.
+_INTERNAL_HOST = "127.0.0.1"
+
+
+@dataclass(frozen=True, slots=True)
+class MockPlcConfig:
+    """Where the mock PLC listens and how it runs."""
+
+    address: str = "127.0.0.1"
+    port: int = 5020
+    scan_period_ms: int = 10
+    seed: int = 0
+    # None: no control socket; in-process users call `MockPlc.inject` directly.
+    control_path: Path | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ControlReply:
+    """Outcome of a control action; refusals (a safety reset with a cause left) are not errors."""
+
+    ok: bool
+    error: str = ""
+    detail: Mapping[str, object] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, object]:
+        """The reply as the control protocol sends it."""
+        reply: dict[str, object] = {"ok": self.ok, **self.detail}
+        if self.error:
+            reply["error"] = self.error
+        return reply
+
+
+@dataclass(frozen=True, slots=True)
+class MockPlcStatistics:
+    """Counters for diagnostics and tests."""
+
+    scans: int
+    scan_overruns: int
+    requests_served: int
+    writes_refused: int
+    exceptions_injected: int
+    connections_open: int
+    connections_total: int
+    connections_reset: int
+    bytes_swallowed: int
+    faults_active: int
+
+
+class MockPlc:
+    """A mock cell PLC: a real Modbus TCP server over a simulated cell, with fault injection."""
+
+    def __init__(
+        self,
+        config: MockPlcConfig | None = None,
+        *,
+        monotonic: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._config = config or MockPlcConfig()
+        if self._config.scan_period_ms < 1:
+            raise ValueError("scan_period_ms must be at least 1")
+        self._monotonic = monotonic
+        self._faults = FaultState()
+        self._cell = SimulatedCell(boot_s=monotonic(), seed=self._config.seed)
+        self._face = ModbusFace(lambda: self._faults.link_faults().exception_code)
+        self._proxy: FaultProxy | None = None
+        self._runner: asyncio.Task[None] | None = None
+        self._ready: asyncio.Future[None] | None = None
+        self._scans = 0
+        self._scan_overruns = 0
+
+    async def __aenter__(self) -> Self:
+        await self.start()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+
+    @property
+    def modbus_address(self) -> tuple[str, int]:
+        """The public Modbus TCP endpoint (host, bound port)."""
+        if self._proxy is None:
+            raise RuntimeError("the mock PLC is not running")
+        return self._config.address, self._proxy.port
+
+    @property
+    def control_path(self) -> Path | None:
+        """The control socket, if one was configured."""
+        return self._config.control_path
+
+    async def start(self) -> None:
+        """Start serving; returns once Modbus (and the control socket) listen."""
+        if self._runner is not None:
+            raise RuntimeError("the mock PLC was already started")
+        loop = asyncio.get_running_loop()
+        self._ready = loop.create_future()
+        self._runner = asyncio.create_task(self._run(), name="mockplc")
+        done, _ = await asyncio.wait(
+            {self._ready, self._runner}, return_when=asyncio.FIRST_COMPLETED
+        )
+        if self._runner in done:
+            runner, self._runner = self._runner, None
+            runner.result()  # start-up failed: raise its error here
+            raise RuntimeError("the mock PLC stopped during start-up")
+
+    async def aclose(self) -> None:
+        """Stop everything and release the ports and the socket; safe to call twice."""
+        runner, self._runner = self._runner, None
+        if runner is None:
+            return
+        runner.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await runner
+
+    async def wait_closed(self) -> None:
+        """Wait until the mock has stopped; raises the error it stopped on, if any."""
+        runner = self._runner
+        if runner is None:
+            return
+        await asyncio.wait({runner})
+        if not runner.cancelled() and (error := runner.exception()) is not None:
+            raise error
+
+    async def _run(self) -> None:
+        # Each resource is released in reverse order even when releasing another one fails.
+        async with contextlib.AsyncExitStack() as resources:
+            # One scan before listening, so the very first read sees a valid image.
+            self._scan_once()
+            server = build_modbus_server(self._face, _INTERNAL_HOST, 0)
+            await server.serve_forever(background=True)
+            resources.push_async_callback(server.shutdown)
+            self._proxy = FaultProxy(
+                listen_host=self._config.address,
+                listen_port=self._config.port,
+                upstream_host=_INTERNAL_HOST,
+                upstream_port=bound_port(server),
+                link_faults=self._faults.link_faults,
+            )
+            resources.push_async_callback(self._proxy.aclose)
+            await self._proxy.start()
+            if self._config.control_path is not None:
+                control = ControlServer(self._config.control_path, self.handle_control)
+                resources.push_async_callback(control.aclose)
+                await control.start()
+            async with asyncio.TaskGroup() as group:
+                group.create_task(self._scan_forever(), name="mockplc-scan")
+                assert self._ready is not None
+                self._ready.set_result(None)
+
+    async def _scan_forever(self) -> None:
+        loop = asyncio.get_running_loop()
+        period_s = self._config.scan_period_ms / 1000
+        deadline = loop.time()
+        while True:
+            deadline += period_s
+            delay_s = deadline - loop.time()
+            if delay_s < 0:
+                # Late (a busy host): skip ahead rather than scan in a burst to catch up.
+                self._scan_overruns += 1
+                deadline = loop.time()
+                delay_s = 0
+            await asyncio.sleep(delay_s)
+            self._scan_once()
+
+    def _scan_once(self) -> None:
+        now_s = self._monotonic()
+        result = self._cell.scan(
+            now_s,
+            self._face.supervisor_requests(),
+            self._faults.field_inputs(now_s),
+            self._faults.image_faults(),
+        )
+        self._face.publish(result.status, result.speed_override_pct)
+        self._scans += 1
+        self._log_events(result.events)
+
+    @staticmethod
+    def _log_events(events: tuple[CellEvent, ...]) -> None:
+        for event in events:
+            # Cycle completions are routine; everything else changes what an operator sees.
+            level = logging.DEBUG if event.name == "cycle_completed" else logging.INFO
+            _log.log(level, event.name, extra={"fields": dict(event.fields)})
+
+    # -- observation -------------------------------------------------------------------------
+
+    def registers(self) -> tuple[int, ...]:
+        """The full register image as a client would read it now."""
+        return self._face.snapshot()
+
+    def active_faults(self) -> list[dict[str, object]]:
+        """The faults in force, as the control protocol reports them."""
+        now_s = self._monotonic()
+        faults: list[dict[str, object]] = [
+            {
+                "kind": fault.kind.value,
+                "args": dict(fault.args),
+                "active_for_s": round(now_s - fault.since_s, 3),
+            }
+            for fault in self._faults.active()
+        ]
+        if self._cell.robot_fault_code:
+            faults.append(
+                {"kind": FaultKind.ROBOT_FAULT.value, "args": {"code": self._cell.robot_fault_code}}
+            )
+        return faults
+
+    def status(self) -> dict[str, object]:
+        """Faults, named registers, endpoint and counters, JSON-ready."""
+        host, port = self.modbus_address
+        return {
+            "modbus": {"address": host, "port": port, "unit": 1},
+            "faults": self.active_faults(),
+            "registers": decode_points(self._face.snapshot()),
+            "statistics": asdict(self.statistics()),
+        }
+
+    def statistics(self) -> MockPlcStatistics:
+        """Counters since start."""
+        proxy = self._proxy.statistics() if self._proxy is not None else None
+        return MockPlcStatistics(
+            scans=self._scans,
+            scan_overruns=self._scan_overruns,
+            requests_served=self._face.requests_served,
+            writes_refused=self._face.writes_refused,
+            exceptions_injected=self._face.exceptions_injected,
+            connections_open=proxy.connections_open if proxy else 0,
+            connections_total=proxy.connections_total if proxy else 0,
+            connections_reset=proxy.connections_reset if proxy else 0,
+            bytes_swallowed=proxy.bytes_swallowed if proxy else 0,
+            faults_active=len(self.active_faults()),
+        )
+
+    # -- fault injection ---------------------------------------------------------------------
+
+    async def inject(self, kind: str, **args: FaultValue) -> ControlReply:
+        """Inject a fault (or press the safety-reset button); FaultError for bad input."""
+        return await self._inject(kind, args)
+
+    async def _inject(self, kind: str, args: Mapping[str, object]) -> ControlReply:
+        spec, parsed = parse_fault_args(kind, args)
+        now_s = self._monotonic()
+        fields: dict[str, object] = {"kind": kind, **parsed}
+        if spec.kind is FaultKind.SAFETY_RESET:
+            outcome = self._cell.press_safety_reset(self._faults.field_inputs(now_s))
+            if not outcome.accepted:
+                causes = list(outcome.remaining_causes)
+                _log.info("safety reset refused", extra={"fields": {"causes": causes}})
+                return ControlReply(
+                    False,
+                    "safety reset refused, cause still present: " + "; ".join(causes),
+                    {"refused": True, "remaining_causes": causes},
+                )
+            _log.info("safety reset", extra={"fields": {"was_required": outcome.was_required}})
+            self._sense(now_s)
+            return ControlReply(True, detail={"was_required": outcome.was_required})
+        _log.info("fault injected", extra={"fields": fields})
+        if spec.kind is FaultKind.ROBOT_FAULT:
+            self._log_events(self._cell.raise_robot_fault(int(parsed["code"])))
+        else:
+            self._faults.activate(spec, parsed, now_s)
+        self._sense(now_s)
+        if spec.kind is FaultKind.DROP_LINK and self._proxy is not None:
+            await self._proxy.drop_link()
+        return ControlReply(True)
+
+    def _sense(self, now_s: float) -> None:
+        # The safety PLC sees an input change at once, so even an e-stop cleared again before
+        # the next scan has latched its trip, as the real (mechanically latching) button would;
+        # and a client reads the effect of an injection without waiting for the next scan.
+        result = self._cell.sense(
+            now_s, self._faults.field_inputs(now_s), self._faults.image_faults()
+        )
+        self._face.publish(result.status, result.speed_override_pct)
+        self._log_events(result.events)
+
+    async def clear(self, kind: str) -> ControlReply:
+        """Remove every instance of one fault kind; FaultError for an unknown kind."""
+        spec = fault_spec(kind)
+        if spec.momentary:
+            raise FaultError(f"{kind} is a momentary button press; there is nothing to clear")
+        if spec.kind is FaultKind.ROBOT_FAULT:
+            was_active = bool(self._cell.robot_fault_code)
+            self._cell.clear_robot_fault()
+        else:
+            was_active = self._faults.clear(spec.kind)
+        await self._after_clear()
+        _log.info("fault cleared", extra={"fields": {"kind": kind, "was_active": was_active}})
+        return ControlReply(True, detail={"was_active": was_active})
+
+    async def clear_all(self) -> ControlReply:
+        """Remove every fault; never presses the safety-reset button."""
+        kinds = [kind.value for kind in self._faults.clear_all()]
+        if self._cell.robot_fault_code:
+            self._cell.clear_robot_fault()
+            kinds.append(FaultKind.ROBOT_FAULT.value)
+        await self._after_clear()
+        _log.info("all faults cleared", extra={"fields": {"kinds": kinds}})
+        return ControlReply(True, detail={"cleared": kinds})
+
+    async def _after_clear(self) -> None:
+        self._sense(self._monotonic())
+        if self._proxy is not None and not self._faults.link_faults().link_down:
+            await self._proxy.restore_link()
+
+    # -- control protocol --------------------------------------------------------------------
+
+    async def handle_control(self, request: Mapping[str, object]) -> dict[str, object]:
+        """Answer one control-protocol request (see docs/mockplc.md)."""
+        op = request.get("op")
+        try:
+            match op:
+                case "inject":
+                    kind, args = request.get("kind"), request.get("args", {})
+                    if not isinstance(kind, str):
+                        return {"ok": False, "error": "inject needs a string 'kind'"}
+                    if not isinstance(args, dict):
+                        return {"ok": False, "error": "'args' must be a JSON object"}
+                    return (await self._inject(kind, args)).to_json()
+                case "clear":
+                    if request.get("all") is True:
+                        return (await self.clear_all()).to_json()
+                    kind = request.get("kind")
+                    if not isinstance(kind, str):
+                        return {"ok": False, "error": "clear needs a string 'kind' or all=true"}
+                    return (await self.clear(kind)).to_json()
+                case "status":
+                    return {"ok": True, **self.status()}
+                case _:
+                    return {
+                        "ok": False,
+                        "error": f"unknown op {op!r} (known: inject, clear, status)",
+                    }
+        except FaultError as err:
+            return {"ok": False, "error": str(err)}

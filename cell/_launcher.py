@@ -71,6 +71,8 @@ class _Instance:
     server: asyncio.AbstractServer | None = None
     exports: dict[str, Any] = field(default_factory=dict)
     ready: asyncio.Event = field(default_factory=asyncio.Event)
+    revoked_names: list[str] = field(default_factory=list)
+    revoked_changed: asyncio.Condition = field(default_factory=asyncio.Condition)
     connected: bool = False
     started_at: float = 0.0
 
@@ -110,6 +112,15 @@ class _Host(schema.host.ServiceHost.Server):  # type: ignore[misc]
     async def ready(self, **_: Any) -> None:
         """The service is up."""
         self._instance.ready.set()
+
+    async def revocations(self, seen: int, _context: Any, **_: Any) -> None:
+        """Wait until more of this service's grants are revoked than it has seen."""
+        instance = self._instance
+        async with instance.revoked_changed:
+            await instance.revoked_changed.wait_for(lambda: len(instance.revoked_names) > seen)
+            names = list(instance.revoked_names)
+        _context.results.count = len(names)
+        _context.results.names = names
 
 
 class Launcher:
@@ -183,7 +194,9 @@ class Launcher:
                 continue
             if spec.name == AUDIT:
                 await self._record("launcher.stop", "ok", {"services": len(self._instances)})
-            await self._terminate(instance)
+            code = await self._terminate(instance)
+            if spec.name != AUDIT:
+                await self._record("service.stop", "ok", {"service": spec.name, "exit_code": code})
         if self._mock is not None:
             await self._terminate_process(self._mock)
         for handle in self._log_files.values():
@@ -234,14 +247,21 @@ class Launcher:
         self._wrappers.append(_Wrapper(revoker, grant.issuer, holder, capability))
         return wrapper
 
-    def _revoke_for(self, name: str, reason: str) -> int:
-        cut = 0
+    async def _revoke_for(self, name: str, reason: str) -> int:
+        cut: list[_Wrapper] = []
         for wrapper in self._wrappers:
             if name in (wrapper.issuer, wrapper.holder) and not wrapper.revoker.revoked:
                 wrapper.revoker.revoke(reason)
-                cut += 1
+                cut.append(wrapper)
         self._wrappers = [w for w in self._wrappers if not w.revoker.revoked]
-        return cut
+        # Tell the surviving holders now, so they fail closed at once, not at their next call.
+        for wrapper in cut:
+            holder = self._instances.get(wrapper.holder)
+            if holder is not None and wrapper.holder != name:
+                async with holder.revoked_changed:
+                    holder.revoked_names.append(wrapper.capability)
+                    holder.revoked_changed.notify_all()
+        return len(cut)
 
     # ----------------------------------------------------------------- processes
 
@@ -323,7 +343,7 @@ class Launcher:
             return
         name = instance.spec.name
         self._up[name].clear()
-        cut = self._revoke_for(name, f"{name} exited with code {code}")
+        cut = await self._revoke_for(name, f"{name} exited with code {code}")
         if instance.server is not None:
             instance.server.close()
         log.error(
@@ -346,15 +366,17 @@ class Launcher:
                 log.error("restart failed: %s", err, extra={"service_name": name})
                 delay = min(delay * 2, BACKOFF_MAX_S)
 
-    async def _terminate(self, instance: _Instance) -> None:
+    async def _terminate(self, instance: _Instance) -> int | None:
         self._up[instance.spec.name].clear()
-        self._revoke_for(instance.spec.name, f"{instance.spec.name} stopped")
+        await self._revoke_for(instance.spec.name, f"{instance.spec.name} stopped")
+        code = None
         if instance.process is not None:
-            await self._terminate_process(instance.process)
+            code = await self._terminate_process(instance.process)
         if instance.server is not None:
             instance.server.close()
+        return code
 
-    async def _terminate_process(self, process: asyncio.subprocess.Process) -> None:
+    async def _terminate_process(self, process: asyncio.subprocess.Process) -> int:
         if process.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 process.terminate()
@@ -364,6 +386,7 @@ class Launcher:
                 with contextlib.suppress(ProcessLookupError):
                     process.kill()
                 await process.wait()
+        return process.returncode if process.returncode is not None else -1
 
     async def _pump_log(self, name: str, process: asyncio.subprocess.Process) -> None:
         assert process.stderr is not None

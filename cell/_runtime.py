@@ -48,6 +48,7 @@ class Grants:
         self._granted = granted
         self._host = host
         self._fresh: dict[str, Any] = {}
+        self._revoked: dict[str, asyncio.Event] = {name: asyncio.Event() for name in granted}
 
     @property
     def names(self) -> frozenset[str]:
@@ -62,6 +63,24 @@ class Grants:
             return self._fresh[name]
         return getattr(self._caps, name)
 
+    def revoked(self, name: str) -> asyncio.Event:
+        """Set when the launcher revokes the current grant of `name`; cleared by `regrant`."""
+        return self._revoked[name]
+
+    async def follow_revocations(self) -> None:
+        """Long-poll the launcher and set `revoked(name)` the moment a grant is cut."""
+        seen = 0
+        while True:
+            try:
+                response = await self._host.revocations(seen)
+            except capnp.KjException:
+                return  # the launcher is gone; the service is shutting down anyway
+            names = list(response.names)
+            for name in names[seen:]:
+                if name in self._revoked:
+                    self._revoked[name].set()
+            seen = int(response.count)
+
     @rpc_call
     async def regrant(self, name: str) -> Any:
         """A fresh wrapper for `name` after the old one was revoked; waits for its issuer."""
@@ -70,6 +89,7 @@ class Grants:
         response = await self._host.regrant(name)
         fresh = getattr(response.caps, name)
         self._fresh[name] = fresh
+        self._revoked[name].clear()
         return fresh
 
 
@@ -149,6 +169,7 @@ async def _serve(name: str, build: BuildService, settings: Settings, socket_path
     async with asyncio.TaskGroup() as group:
         tasks = ServiceTasks(group)
         context = ServiceContext(name, settings, SystemClock(), grants, tasks)
+        tasks.create_task(grants.follow_revocations())
         async with build(context) as exports:
             bundle = schema.host.Capabilities.new_message()
             for cap_name, server in exports.servers.items():

@@ -7,6 +7,7 @@ a capability themselves).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -20,10 +21,48 @@ from pathlib import Path
 
 import httpx
 import pytest
+from playwright.async_api import Browser, Page, ViewportSize, async_playwright
 
 from cell import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+# A 10-inch panel at 1280x800, the console's design target.
+VIEWPORT = ViewportSize(width=1280, height=800)
+
+
+@pytest.fixture
+async def browser() -> AsyncIterator[Browser]:
+    """Debian's Chromium, headless; Playwright's own browser download does not work here."""
+    if not os.access(CHROMIUM, os.X_OK):
+        pytest.fail(f"{CHROMIUM} is missing: `make setup` installs it (apt-get install chromium)")
+    async with async_playwright() as playwright:
+        browser = await playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            await browser.close()
+
+
+@pytest.fixture
+async def page(browser: Browser) -> AsyncIterator[Page]:
+    """A fresh page at the panel's size."""
+    context = await browser.new_context(viewport=VIEWPORT)
+    page = await context.new_page()
+    try:
+        yield page
+    finally:
+        await context.close()
 
 
 def free_port() -> int:
@@ -45,20 +84,25 @@ def wait_for(predicate, timeout_s: float, interval_s: float = 0.02, what: str = 
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; last value: {last!r}")
 
 
-@pytest.fixture
-def sim_settings(tmp_path: Path) -> Settings:
+def make_sim_settings(state_dir: Path) -> Settings:
     """Settings for a simulated cell on free loopback ports, with its own state folder."""
     control_dir = Path(f"/tmp/cell-test-{os.getpid()}-{free_port()}")
     control_dir.mkdir(mode=0o700)
     return Settings(
         sim=True,
-        state_dir=str(tmp_path / "state"),
+        state_dir=str(state_dir),
         web_port=free_port(),
         opcua_port=free_port(),
         plc_port=free_port(),
         mockplc_opcua_port=free_port(),
         mockplc_control=str(control_dir / "control.sock"),
     )
+
+
+@pytest.fixture
+def sim_settings(tmp_path: Path) -> Settings:
+    """Settings for one test's simulated cell."""
+    return make_sim_settings(tmp_path / "state")
 
 
 @dataclass
@@ -122,19 +166,18 @@ def cell_run_command(settings: Settings) -> list[str]:
     ]
 
 
-@pytest.fixture
-def running_cell(sim_settings: Settings, tmp_path: Path) -> Iterator[RunningCell]:
-    """`cell run --sim` in a subprocess, up and serving; stopped with SIGTERM afterwards."""
-    log_path = tmp_path / "cell-run.log"
+@contextlib.contextmanager
+def start_cell(settings: Settings, log_path: Path) -> Iterator[RunningCell]:
+    """Start `cell run --sim`, wait until it is ready, and SIGTERM it on the way out."""
     with log_path.open("w") as log:
         process = subprocess.Popen(
-            cell_run_command(sim_settings),
+            cell_run_command(settings),
             stdout=log,
             stderr=subprocess.STDOUT,
             text=True,
             cwd=ROOT,
         )
-    cell = RunningCell(process, sim_settings, log_path)
+    cell = RunningCell(process, settings, log_path)
     try:
         wait_for(
             lambda: "cell ready" in log_path.read_text() or process.poll() is not None,
@@ -151,6 +194,21 @@ def running_cell(sim_settings: Settings, tmp_path: Path) -> Iterator[RunningCell
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+
+
+@pytest.fixture
+def running_cell(sim_settings: Settings, tmp_path: Path) -> Iterator[RunningCell]:
+    """`cell run --sim` in a subprocess for one test (which may stop or kill it)."""
+    with start_cell(sim_settings, tmp_path / "cell-run.log") as cell:
+        yield cell
+
+
+@pytest.fixture(scope="module")
+def shared_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningCell]:
+    """One `cell run --sim` for a whole test module; tests must leave it safe and running."""
+    folder = tmp_path_factory.mktemp("cell")
+    with start_cell(make_sim_settings(folder / "state"), folder / "cell-run.log") as cell:
+        yield cell
 
 
 @pytest.fixture

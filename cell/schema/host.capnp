@@ -42,4 +42,7 @@ interface ServiceHost {
   export @2 (caps :Capabilities) -> ();
   ready @3 () -> ();
   # The service is up; the launcher starts the services that depend on it.
+  revocations @4 (seen :UInt64) -> (count :UInt64, names :List(Text));
+  # Returns once more than `seen` of this service's grants have been revoked, with the names of
+  # all revoked so far, so a holder learns of a dead issuer at once instead of at its next call.
 }

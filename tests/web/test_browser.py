@@ -3,59 +3,12 @@ when its connection is lost, without a single console error (CSP violations are 
 
 from __future__ import annotations
 
-import os
-from collections.abc import AsyncIterator
-
-import pytest
-from playwright.async_api import (
-    Browser,
-    ConsoleMessage,
-    Page,
-    ViewportSize,
-    async_playwright,
-    expect,
-)
+from playwright.async_api import ConsoleMessage, Page, expect
 
 from tests.web.web_support import Feeds, RunningConsole, estop_snapshot
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 SCREENSHOT = "/tmp/status.png"
-# A 10-inch panel at 1280x800, the console's design target.
-VIEWPORT = ViewportSize(width=1280, height=800)
 TIMEOUT_MS = 5000
-
-
-@pytest.fixture
-async def browser() -> AsyncIterator[Browser]:
-    """Debian's Chromium, headless; Playwright's own browser download does not work here."""
-    if not os.access(CHROMIUM, os.X_OK):
-        pytest.fail(f"{CHROMIUM} is missing: `make setup` installs it (apt-get install chromium)")
-    async with async_playwright() as playwright:
-        browser = await playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            yield browser
-        finally:
-            await browser.close()
-
-
-@pytest.fixture
-async def page(browser: Browser) -> AsyncIterator[Page]:
-    """A fresh page at the panel's size."""
-    context = await browser.new_context(viewport=VIEWPORT)
-    page = await context.new_page()
-    try:
-        yield page
-    finally:
-        await context.close()
 
 
 async def test_status_page_follows_an_estop_and_a_lost_connection(

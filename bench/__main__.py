@@ -10,6 +10,7 @@ import argparse
 import asyncio
 import json
 import os
+import random
 import socket
 import statistics
 import tempfile
@@ -108,7 +109,10 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
 
         await asyncio.wait_for(wait_feed(True), 10)
         latencies: list[float] = []
+        phase = random.Random(7)
         for _ in range(rounds):
+            # Inject at a random point of the poll cycle, not right after a poll.
+            await asyncio.sleep(phase.uniform(0, poll_s))
             waiter = asyncio.ensure_future(wait_feed(False))
             t0 = time.perf_counter()
             await _control(control, {"op": "inject", "kind": "estop", "args": {}})

@@ -92,12 +92,15 @@ def test_only_the_plc_gateway_has_a_socket_to_the_plc(running_cell: RunningCell)
     assert not any(port == plc_port for _, port in _tcp_peers(launcher_pid))
 
 
-def test_sigterm_stops_everything_within_five_seconds(running_cell: RunningCell) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_stops_everything_within_five_seconds(
+    running_cell: RunningCell, signum: signal.Signals
+) -> None:
     info = running_cell.run_info()
     pids = [s["pid"] for s in info["services"].values()] + [info["mockplc_pid"]]
     assert all(_alive(pid) for pid in pids)
     started = time.monotonic()
-    running_cell.process.send_signal(signal.SIGTERM)
+    running_cell.process.send_signal(signum)
     running_cell.process.wait(timeout=10)
     assert time.monotonic() - started < 5.0
     assert running_cell.process.returncode == 0
@@ -107,7 +110,8 @@ def test_sigterm_stops_everything_within_five_seconds(running_cell: RunningCell)
     assert verify(paths.db, paths.key).ok
     actions = [r.action for r in search(paths.db, limit=1000)]
     assert actions.count("service.start") == 7
-    assert "launcher.stop" in actions
+    assert actions.count("service.stop") == 6  # every service but the ledger, which closes last
+    assert actions[-1] == "launcher.stop"
 
 
 def test_sigkill_of_the_launcher_leaves_no_process(running_cell: RunningCell) -> None:

@@ -35,6 +35,8 @@ class Settings:
     mockplc_opcua_port: int = 4841
     mockplc_control: str = ""
     mockplc_seed: int = 1
+    programs: tuple[int, ...] = (1, 2, 3, 4, 5)
+    approval_expiry_s: int = 600
 
     @property
     def state_path(self) -> Path:
@@ -53,7 +55,9 @@ class Settings:
     @classmethod
     def from_json(cls, text: str) -> Settings:
         """Read what `to_json` wrote."""
-        return cls(**json.loads(text))
+        values = json.loads(text)
+        values["programs"] = tuple(values.get("programs", ()))
+        return cls(**values)
 
 
 _KEYS = {f.name: f.type for f in dataclasses.fields(Settings)}
@@ -73,6 +77,7 @@ _TOML_SECTIONS = {
 
 
 _PYTHON_TYPES: dict[str, type | tuple[type, ...]] = {
+    "tuple[int, ...]": (list, tuple),
     "int": int,
     "float": (int, float),
     "str": str,
@@ -89,6 +94,10 @@ def _coerce(key: str, value: Any) -> Any:
         raise ConfigError(f"{key}: expected {kind}, got {type(value).__name__} {value!r}")
     if kind == "float" and isinstance(value, int | float):
         return float(value)
+    if kind == "tuple[int, ...]" and isinstance(value, list | tuple):
+        if not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 65536 for v in value):
+            raise ConfigError(f"{key}: expected a list of program numbers 1..65535")
+        return tuple(value)
     return value
 
 

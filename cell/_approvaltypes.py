@@ -117,3 +117,13 @@ class LeaseInfo:
     cycles_allowed: int
     expires_at_ns: int
     holder: str
+
+
+@dataclass(frozen=True, slots=True)
+class LeaseState:
+    """Whether a cycle lease still grants anything, and why not."""
+
+    alive: bool
+    reason: str
+    cycles_allowed: int
+    expires_at_ns: int

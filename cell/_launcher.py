@@ -133,11 +133,15 @@ class Launcher:
         table: tuple[ServiceSpec, ...] = AUTHORITY,
         python: str = sys.executable,
         start_mock_plc: bool | None = None,
+        backoff_first_s: float = BACKOFF_FIRST_S,
+        backoff_max_s: float = BACKOFF_MAX_S,
     ) -> None:
         self._settings = settings
         self._table = table
         self._python = python
         self._start_mock = settings.sim if start_mock_plc is None else start_mock_plc
+        self._backoff_first_s = backoff_first_s
+        self._backoff_max_s = backoff_max_s
         self._instances: dict[str, _Instance] = {}
         self._up: dict[str, asyncio.Event] = {spec.name: asyncio.Event() for spec in table}
         self._wrappers: list[_Wrapper] = []
@@ -355,7 +359,7 @@ class Launcher:
         )
         if time.monotonic() - instance.started_at > BACKOFF_RESET_AFTER_S:
             self._restarts[name] = 0
-        delay = min(BACKOFF_FIRST_S * 2 ** self._restarts[name], BACKOFF_MAX_S)
+        delay = min(self._backoff_first_s * 2 ** self._restarts[name], self._backoff_max_s)
         self._restarts[name] += 1
         while not self._stopping:
             await asyncio.sleep(delay)
@@ -364,7 +368,7 @@ class Launcher:
                 return
             except LaunchError as err:
                 log.error("restart failed: %s", err, extra={"service_name": name})
-                delay = min(delay * 2, BACKOFF_MAX_S)
+                delay = min(delay * 2, self._backoff_max_s)
 
     async def _terminate(self, instance: _Instance) -> int | None:
         self._up[instance.spec.name].clear()

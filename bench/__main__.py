@@ -22,6 +22,8 @@ import capnp
 from pymodbus.client import AsyncModbusTcpClient
 
 from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, Settings, schema
+from cell._approvalcaps import ApprovalDeskClient, ApprovalRequestsClient
+from cell._approvaltypes import ApprovalAction, ApprovalRequest, Signature
 from cell._caps import SafetyStateClient
 from cell._feed import Feed
 from cell._launcher import Launcher
@@ -167,6 +169,73 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
                 f"select program, end to end, median (n={rounds})",
                 f"{med * 1e3:.1f} ms",
                 f"{med / bare_read_s:.0f} x bare read",
+            )
+        )
+
+        # Approval to program running: from the second person's signature (password check
+        # included) to the lease's run() answered, which the gateway answers once ROBOT_MODE is
+        # running on the PLC.
+        requests = ApprovalRequestsClient(
+            schema.approval.ApprovalRequests._new_client(
+                await launcher._wrap_grant("jobs", "approvalRequests")
+            )
+        )
+        desk = ApprovalDeskClient(
+            schema.approval.ApprovalDesk._new_client(
+                await launcher._wrap_grant("web", "approvalDesk")
+            )
+        )
+        approval_rounds = max(5, rounds // 2)
+        approve_to_running: list[float] = []
+        signing: list[float] = []
+        for n in range(approval_rounds):
+            asked = await requests.ask(
+                ApprovalRequest(
+                    action=ApprovalAction.RUN_PROGRAM,
+                    job_order_id=f"bench-{n}",
+                    program=1,
+                    runs=1,
+                    requester=Actor("jobs", "op1", "bench"),
+                    via="cli",
+                )
+            )
+            if not asked.accepted or asked.ticket is None:
+                raise RuntimeError(f"ask refused in the bench: {asked.reason}")
+            t0 = time.perf_counter()
+            decision = await desk.sign(asked.approval_id, Signature("op2", "op2-sim", "approve"))
+            t_signed = time.perf_counter()
+            if not decision.accepted:
+                raise RuntimeError(f"sign refused in the bench: {decision.reason}")
+            grant = await asked.ticket.lease()
+            if grant.lease is None:
+                raise RuntimeError(f"no lease in the bench: {grant.reason}")
+            result = await grant.lease.run()
+            t1 = time.perf_counter()
+            if not result.accepted:
+                raise RuntimeError(f"run refused in the bench: {result}")
+            approve_to_running.append(t1 - t0)
+            signing.append(t_signed - t0)
+            await grant.lease.finish()
+        med, p99 = statistics.median(approve_to_running), _pct(approve_to_running, 0.99)
+        rows.append(
+            (
+                f"approve to program running, median (n={approval_rounds})",
+                f"{med * 1e3:.0f} ms",
+                f"{med / poll_s:.1f} x poll",
+            )
+        )
+        rows.append(
+            (
+                f"approve to program running, p99 (n={approval_rounds})",
+                f"{p99 * 1e3:.0f} ms",
+                f"{p99 / poll_s:.1f} x poll",
+            )
+        )
+        rows.append(
+            (
+                "  of which the signature (argon2id password check)",
+                f"{statistics.median(signing) * 1e3:.0f} ms",
+                "",
             )
         )
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from cell._types import Actor, SafetySnapshot
+from cell._types import Actor, RobotMode, SafetySnapshot
 
 
 class Role(enum.Enum):
@@ -56,6 +56,13 @@ class ApprovalState(enum.Enum):
     CANCELLED = "cancelled"
     EXECUTED = "executed"
     FAILED = "failed"
+    # Written durably before the first command is sent; a restart turns it into `failed`.
+    EXECUTING = "executing"
+
+    @property
+    def decided(self) -> bool:
+        """True once a request is no longer waiting for a signature."""
+        return self is not ApprovalState.PENDING
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,6 +92,8 @@ class ApprovalRecord:
     meaning: str = ""
     comment: str = ""
     reason: str = ""  # why it failed, expired or was refused at execution
+    robot_mode_then: RobotMode = RobotMode.DISCONNECTED
+    decided_terminal: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +126,9 @@ class LeaseInfo:
     cycles_allowed: int
     expires_at_ns: int
     holder: str
+    approver: str = ""
+    cycles_done: int = 0
+    started: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,3 +139,26 @@ class LeaseState:
     reason: str
     cycles_allowed: int
     expires_at_ns: int
+    cycles_done: int = 0
+    started: bool = False
+    lease_id: str = ""
+    approval_id: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class PendingApprovals:
+    """The approval queue with the safety state the approval service sees now."""
+
+    records: tuple[ApprovalRecord, ...]
+    safety_now: SafetySnapshot
+
+
+@dataclass(frozen=True, slots=True)
+class UserInfo:
+    """A user as an administrator sees it; never the password hash."""
+
+    username: str
+    roles: frozenset[Role]
+    disabled: bool
+    created_at_ns: int
+    updated_at_ns: int

@@ -53,6 +53,10 @@ def _parser() -> argparse.ArgumentParser:
     from cell.audit import add_audit_commands
 
     add_audit_commands(commands)
+
+    from cell.approval import add_user_commands
+
+    add_user_commands(commands)
     return parser
 
 
@@ -78,6 +82,12 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "state_dir", None) is None:
             args.state_dir = Path(Settings().state_dir)
         return run_audit_command(args)
+    if args.command == "user":
+        from cell.approval import run_user_command
+
+        if getattr(args, "state_dir", None) is None:
+            args.state_dir = Path(Settings().state_dir)
+        return run_user_command(args)
     parser.error(f"unknown command {args.command}")
     return 2
 

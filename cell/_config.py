@@ -24,6 +24,7 @@ class Settings:
     state_dir: str = ".cell-sim"
     web_host: str = "127.0.0.1"
     web_port: int = 8080
+    web_tls_in_front: bool = False
     opcua_host: str = "127.0.0.1"
     opcua_port: int = 4840
     plc_protocol: str = "modbus"
@@ -62,7 +63,7 @@ class Settings:
 
 _KEYS = {f.name: f.type for f in dataclasses.fields(Settings)}
 _TOML_SECTIONS = {
-    "web": {"host": "web_host", "port": "web_port"},
+    "web": {"host": "web_host", "port": "web_port", "tls_in_front": "web_tls_in_front"},
     "opcua": {"host": "opcua_host", "port": "opcua_port"},
     "plc": {
         "protocol": "plc_protocol",

@@ -70,13 +70,14 @@ class Refusal(enum.Enum):
 
     @property
     def return_status(self) -> int:
-        """ISA-95 ReturnStatus: bit 0 ok, 1 unknown id, 2 invalid state, 3 unable, 4 invalid."""
+        """ISA-95 ReturnStatus (OPC 10031-4 Annex B.2): bit 0 no error, 1 unknown job order id,
+        3 invalid job order status, 4 unable to accept, 32 invalid request."""
         return {
             Refusal.NONE: 1 << 0,
             Refusal.UNKNOWN_JOB_ORDER_ID: 1 << 1,
-            Refusal.INVALID_STATE: 1 << 2,
-            Refusal.UNABLE_TO_ACCEPT: 1 << 3,
-            Refusal.INVALID_REQUEST: 1 << 4,
+            Refusal.INVALID_STATE: 1 << 3,
+            Refusal.UNABLE_TO_ACCEPT: 1 << 4,
+            Refusal.INVALID_REQUEST: 1 << 32,
         }[self]
 
 
@@ -129,6 +130,8 @@ class JobStatus:
     ended_at_ns: int = 0
     approval_id: str = ""
     history: tuple[StateChange, ...] = field(default_factory=tuple)
+    # Cancel and Clear take a job off the JobOrderList; its record stays for results and audit.
+    removed: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,3 +146,21 @@ class TransitionResult:
     def ok(self) -> bool:
         """True when the transition was carried out."""
         return self.refusal is Refusal.NONE
+
+
+@dataclass(frozen=True, slots=True)
+class JobOrderLimits:
+    """What the jobs service accepts in a job order; the web form and the MES bridge show them."""
+
+    id_max_chars: int = 64
+    runs_planned_max: int = 100_000
+    priority_min: int = -32_768  # ISA-95 Priority is an Int16
+    priority_max: int = 32_767
+    name_max_chars: int = 200
+    parameters_max: int = 32
+    parameter_text_max_chars: int = 256
+    # MaxDownloadableJobOrders: the job orders the cell keeps in its list at once.
+    job_orders_max: int = 1000
+
+
+JOB_ORDER_LIMITS = JobOrderLimits()

@@ -26,8 +26,9 @@ from cell import _schema as schema
 from cell._caps import AuditWriterClient
 from cell._clock import Clock, SystemClock
 from cell._config import Settings
-from cell._errors import CapabilityError, rpc_call
+from cell._errors import CapabilityError, CapabilityRevoked, rpc_call
 from cell._logging import configure_logging
+from cell._types import AuditEntryDraft
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -106,6 +107,28 @@ class ServiceContext:
     def audit(self) -> AuditWriterClient:
         """The ledger writer minted for this service."""
         return AuditWriterClient(self.grants.raw("auditWriter"))
+
+    def recorder(self) -> LedgerRecorder:
+        """A ledger appender that survives a restart of the ledger service."""
+        return LedgerRecorder(self)
+
+
+class LedgerRecorder:
+    """Records through the granted AuditWriter; asks for a fresh one once after a revocation."""
+
+    def __init__(self, context: ServiceContext) -> None:
+        self._context = context
+        self._writer = context.audit()
+
+    async def __call__(self, draft: AuditEntryDraft) -> int:
+        """Append one entry and return its sequence number; raises when the ledger cannot."""
+        try:
+            return await self._writer.append(draft)
+        except CapabilityRevoked:
+            # A revoked wrapper refused the call before it reached the ledger, so asking again
+            # cannot record the entry twice.
+            self._writer = AuditWriterClient(await self._context.grants.regrant("auditWriter"))
+            return await self._writer.append(draft)
 
 
 class ServiceTasks:

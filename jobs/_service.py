@@ -1,58 +1,147 @@
-"""The jobs service process, for now: holds its grants, refuses new job orders clearly."""
+"""The `jobs` service process: the job store, the sequencer, and JobOrders/JobResults served.
+
+It holds ApprovalRequests, CellStatus, SafetyState, Stop and its AuditWriter, nothing that can
+move the robot by itself: starting or resuming a job only asks a person to approve it.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator
-from typing import Any
+from pathlib import Path
 
-from cell import Exports, ServiceContext, schema
+from cell import (
+    Actor,
+    AuditEntryDraft,
+    AuditWriterClient,
+    CapabilityError,
+    CapabilityRevoked,
+    CellStatus,
+    CommandResult,
+    Exports,
+    Feed,
+    SafetySnapshot,
+    ServiceContext,
+    StopClient,
+    mirror_safety,
+    mirror_status,
+    unknown_safety,
+)
+from cell._approvalcaps import ApprovalRequestsClient, ApprovalTicketClient, AskResult
+from cell._approvaltypes import ApprovalRequest
+from cell._jobcaps import JobOrdersServer, JobResultsServer
+from jobs._book import JobBook
+from jobs._control import JobOrderControl
+from jobs._sequencer import Sequencer
+from jobs._store import JobStore
 
 log = logging.getLogger(__name__)
 
-NOT_YET = "job orders are not accepted by this version"
+STOP_REGRANT_TIMEOUT_S = 2.0
 
 
-class _Orders(schema.jobs.JobOrders.Server):  # type: ignore[misc]
-    def _refuse(self, context: Any) -> None:
-        result = context.results.init("result")
-        result.refusal = "unableToAccept"
-        result.detail = NOT_YET
-
-    async def submit(self, actor: Any, order: Any, start: bool, _context: Any, **_: Any) -> None:
-        self._refuse(_context)
-
-    async def update(self, actor: Any, order: Any, _context: Any, **_: Any) -> None:
-        self._refuse(_context)
-
-    async def control(
-        self, actor: Any, jobOrderId: str, transition: Any, reason: str, _context: Any, **_: Any
-    ) -> None:
-        result = _context.results.init("result")
-        result.refusal = "unknownJobOrderId"
-        result.detail = f"no job order {jobOrderId!r}"
-
-    async def list(self, _context: Any, **_: Any) -> None:
-        _context.results.init("jobs", 0)
-
-    async def get(self, jobOrderId: str, _context: Any, **_: Any) -> None:
-        _context.results.found = False
-
-    async def subscribe(self, sink: Any, _context: Any, **_: Any) -> None:
-        raise PermissionError("job subscriptions are not available in this version")
+def store_path(state_dir: str | Path) -> Path:
+    """Where the job store lives under the cell's state folder."""
+    return Path(state_dir) / "jobs" / "jobs.sqlite3"
 
 
-class _Results(schema.jobs.JobResults.Server):  # type: ignore[misc]
-    async def results(self, jobOrderId: str, _context: Any, **_: Any) -> None:
-        _context.results.found = False
+class _Approvals:
+    """ApprovalRequests through the granted capability; asks again once after a revocation."""
 
-    async def ended(self, sinceNs: int, _context: Any, **_: Any) -> None:
-        _context.results.init("jobs", 0)
+    def __init__(self, context: ServiceContext) -> None:
+        self._context = context
+        self._client = ApprovalRequestsClient(context.grants.raw("approvalRequests"))
+
+    async def _regrant(self) -> None:
+        cap = await self._context.grants.regrant("approvalRequests")
+        self._client = ApprovalRequestsClient(cap)
+
+    async def ask(self, request: ApprovalRequest) -> AskResult:
+        """Ask; a revoked wrapper refused the call before it arrived, so asking again is safe."""
+        try:
+            return await self._client.ask(request)
+        except CapabilityRevoked:
+            await self._regrant()
+            return await self._client.ask(request)
+
+    async def ticket(self, approval_id: str) -> ApprovalTicketClient | None:
+        """Follow an earlier request again."""
+        try:
+            return await self._client.ticket(approval_id)
+        except CapabilityRevoked:
+            await self._regrant()
+            return await self._client.ticket(approval_id)
+
+
+class _Stop:
+    """The granted Stop; asks for a fresh grant once after a revocation (stop is idempotent)."""
+
+    def __init__(self, context: ServiceContext) -> None:
+        self._context = context
+        self._client = StopClient(context.grants.raw("stop"))
+
+    async def stop(self, actor: Actor, reason: str) -> CommandResult:
+        """Stop the cycle."""
+        try:
+            return await self._client.stop(actor, reason)
+        except CapabilityRevoked:
+            # Wait only briefly for the gateway to come back: a stop delivered much later
+            # could stop a cycle that was started, and approved, after this one ended.
+            try:
+                cap = await asyncio.wait_for(
+                    self._context.grants.regrant("stop"), STOP_REGRANT_TIMEOUT_S
+                )
+            except TimeoutError as err:
+                raise CapabilityError("the PLC gateway is not back; the stop was dropped") from err
+            self._client = StopClient(cap)
+            return await self._client.stop(actor, reason)
+
+
+class _Ledger:
+    """Records through the granted AuditWriter; re-asks for it once after a revocation."""
+
+    def __init__(self, context: ServiceContext) -> None:
+        self._context = context
+        self._writer = context.audit()
+
+    async def __call__(self, draft: AuditEntryDraft) -> int:
+        """Append one entry; raises when the ledger cannot take it."""
+        try:
+            return await self._writer.append(draft)
+        except CapabilityRevoked:
+            self._writer = AuditWriterClient(await self._context.grants.regrant("auditWriter"))
+            return await self._writer.append(draft)
 
 
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
-    """Serve JobOrders and JobResults (empty for now)."""
-    log.info("jobs service up; job orders are refused until the job store is built")
-    yield Exports(servers={"jobOrders": _Orders(), "jobResults": _Results()})
+    """Open the job store, start the sequencer, and serve JobOrders and JobResults."""
+    safety: Feed[SafetySnapshot] = Feed(unknown_safety())
+    status: Feed[CellStatus] = Feed(CellStatus.unknown())
+    context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
+    context.tasks.create_task(mirror_status(context.grants, status, context.clock))
+    with JobStore(store_path(context.settings.state_dir)) as store:
+        book = JobBook(store, context.clock, safety=safety)
+        async with Sequencer(
+            book,
+            _Approvals(context),
+            _Stop(context),
+            safety,
+            status,
+            context.clock,
+            _Ledger(context),
+        ) as sequencer:
+            control = JobOrderControl(book, sequencer, context.settings.programs, context.clock)
+            stats = store.statistics()
+            log.info(
+                "job store open",
+                extra={"db": stats.path, "live": stats.live_jobs, "removed": stats.removed_jobs},
+            )
+            yield Exports(
+                servers={
+                    "jobOrders": JobOrdersServer(control, context.tasks),
+                    "jobResults": JobResultsServer(control),
+                }
+            )

@@ -112,6 +112,7 @@ class RunningCell:
     process: subprocess.Popen[str]
     settings: Settings
     log_path: Path
+    _viewer: httpx.Client | None = None
 
     @property
     def base_url(self) -> str:
@@ -122,9 +123,19 @@ class RunningCell:
         """The launcher's run file: pids, generations, restarts."""
         return dict(json.loads((Path(self.settings.state_dir) / "run.json").read_text()))
 
+    def client(self, username: str = "viewer", password: str = "viewer-sim") -> httpx.Client:
+        """An HTTP client logged in to the console (sim users exist only in --sim)."""
+        client = httpx.Client(base_url=self.base_url, timeout=5.0)
+        response = client.post("/api/session", json={"username": username, "password": password})
+        assert response.status_code == 200, response.text
+        client.headers["X-CSRF-Token"] = response.json()["csrf_token"]
+        return client
+
     def status(self) -> dict[str, object]:
-        """GET /api/status."""
-        return dict(httpx.get(self.base_url + "/api/status", timeout=2.0).json())
+        """GET /api/status as the sim viewer."""
+        if self._viewer is None:
+            self._viewer = self.client()
+        return dict(self._viewer.get("/api/status").json())
 
     def mockplc(self, *args: str) -> subprocess.CompletedProcess[str]:
         """Run `cell mockplc ARGS --control <this cell's mock>`."""

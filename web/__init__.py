@@ -1,5 +1,8 @@
-"""The operator web console: live cell state over HTTP, never a safety function."""
+"""The operator web console: live cell state and the operator API over HTTP, never a safety
+function."""
 
 from web._app import create_app
+from web._ports import ApprovalDeskPort, IdentityPort, JobOrdersPort
+from web._ratelimit import LoginLimit
 
-__all__ = ["create_app"]
+__all__ = ["ApprovalDeskPort", "IdentityPort", "JobOrdersPort", "LoginLimit", "create_app"]

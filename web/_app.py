@@ -6,19 +6,54 @@ import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI
+from fastapi.routing import APIRoute, iter_route_contexts
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
+from cell._clock import Clock, SystemClock
 from cell._feed import Feed
+from cell._jobtypes import JobStatus
 from cell._types import CellStatus, SafetySnapshot
-from web import _events, _pages, _status
-from web._console import Console, console_of
+from web import _approvals, _events, _jobs, _leases, _pages, _session, _status
+from web._auth import AuthoriseDep
+from web._bodylimit import BodyLimit
+from web._console import Console, Recorder, console_of
+from web._errors import install_error_handlers
 from web._headers import SecurityHeaders
 from web._hub import StatusHub
+from web._jobwatch import CurrentJobWatch
+from web._ports import ApprovalDeskPort, IdentityPort, JobOrdersPort
+from web._ratelimit import LoginLimit, LoginLimiter
+from web._roles import rule_for
 
 _HERE = Path(__file__).parent
+
+# Far above any job order or signature; a larger body is refused (413) before it is parsed.
+MAX_BODY_BYTES = 64 * 1024
+MIN_SECRET_BYTES = 32
+
+
+class _ConsoleApp(FastAPI):
+    """FastAPI, with each operation's security and roles in OpenAPI taken from the role table."""
+
+    def openapi(self) -> dict[str, Any]:
+        """The schema, each operation's security from its rule (not cookie-or-header for all)."""
+        schema = super().openapi()
+        for path, operations in schema.get("paths", {}).items():
+            for method, operation in operations.items():
+                rule = rule_for(method.upper(), path)
+                if rule is None or rule.public:
+                    operation["security"] = []
+                    continue
+                required: dict[str, list[str]] = {"session": []}
+                if rule.mutating:
+                    required["csrf"] = []
+                operation["security"] = [required]
+                operation["x-roles"] = sorted(role.value for role in rule.roles)
+        return schema
 
 
 def create_app(
@@ -26,27 +61,49 @@ def create_app(
     safety: Feed[SafetySnapshot],
     cell: Feed[CellStatus],
     sim: bool,
+    identity: IdentityPort,
+    approvals: ApprovalDeskPort,
+    jobs: JobOrdersPort,
+    secret: bytes,
     heartbeat_s: float = 15.0,
+    clock: Clock | None = None,
+    secure_cookies: bool = False,
+    login_limit: LoginLimit | None = None,
+    job_poll_s: float = 1.0,
+    record: Recorder | None = None,
 ) -> FastAPI:
-    """Build the console app on read-only feeds of safety state and cell status."""
+    """Build the console app on read-only feeds and the services it relays people's requests to.
+
+    `secret` keys the CSRF tokens (per install, at least 32 random bytes); `secure_cookies` marks
+    the session cookie Secure, for when TLS terminates in front of the console.
+    """
     if heartbeat_s <= 0:
         raise ValueError(f"heartbeat_s must be positive, got {heartbeat_s}")
+    if len(secret) < MIN_SECRET_BYTES:
+        raise ValueError(f"the console secret must be at least {MIN_SECRET_BYTES} bytes")
+    clock = SystemClock() if clock is None else clock
+    current_job: Feed[JobStatus | None] = Feed(None)
+    job_watch = CurrentJobWatch(jobs, current_job, clock, period_s=job_poll_s)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         hub = console_of(app).hub
         async with asyncio.TaskGroup() as tasks:
             tasks.create_task(hub.run())
+            watching = tasks.create_task(job_watch.run())
             try:
                 yield
             finally:
+                watching.cancel()
                 hub.close()
 
-    app = FastAPI(
+    app = _ConsoleApp(
         title="Cell supervisor console",
         summary="Operator console of the robot-cell supervisor. Not a safety function.",
         version="0.1.0",
         lifespan=lifespan,
+        # Deny by default: every route runs the session and role check of its rule.
+        dependencies=[AuthoriseDep],
         # The Swagger and ReDoc pages load scripts from a CDN, which the CSP forbids;
         # the schema itself stays at /openapi.json.
         docs_url=None,
@@ -55,14 +112,40 @@ def create_app(
     app.state.console = Console(
         safety=safety,
         cell=cell,
-        hub=StatusHub(safety, cell),
+        current_job=current_job,
+        hub=StatusHub(safety, cell, current_job),
         templates=Jinja2Templates(directory=_HERE / "templates"),
         sim=sim,
         heartbeat_s=heartbeat_s,
+        identity=identity,
+        approvals=approvals,
+        jobs=jobs,
+        clock=clock,
+        login_limiter=LoginLimiter(login_limit or LoginLimit(), clock),
+        secure_cookies=secure_cookies,
+        secret=secret,
+        record=record,
     )
+    install_error_handlers(app, secure_cookies=secure_cookies, clock=clock)
+    # Added first, so it runs inside SecurityHeaders and its 413 gets the headers too.
+    app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
     app.add_middleware(SecurityHeaders)
-    app.include_router(_status.router)
-    app.include_router(_events.router)
-    app.include_router(_pages.router)
+    for module in (_session, _status, _events, _jobs, _approvals, _leases, _pages):
+        app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=_HERE / "static"), name="static")
+    _check_every_route_has_a_rule(app)
     return app
+
+
+def _check_every_route_has_a_rule(app: FastAPI) -> None:
+    # A route without a row would be refused at run time anyway; failing here makes it a bug
+    # the first test finds instead of a 403 an integrator finds.
+    missing = [
+        f"{method} {context.path_format}"
+        for context in iter_route_contexts(app.routes)
+        if isinstance(context.original_route, APIRoute)
+        for method in sorted(context.methods or ())
+        if rule_for(method, context.path_format or "") is None
+    ]
+    if missing:
+        raise RuntimeError(f"routes without an authorisation rule: {', '.join(missing)}")

@@ -1,28 +1,47 @@
-"""What the routes see: the console's feeds and settings, handed in by `create_app`."""
+"""What the routes see: the console's feeds, ports and settings, handed in by `create_app`."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
 from typing import Annotated
 
 from fastapi import Depends, FastAPI, Request
 from fastapi.templating import Jinja2Templates
 
+from cell._clock import Clock
 from cell._feed import Feed
-from cell._types import CellStatus, SafetySnapshot
+from cell._jobtypes import JobStatus
+from cell._types import AuditEntryDraft, CellStatus, SafetySnapshot
 from web._hub import StatusHub
+from web._ports import ApprovalDeskPort, IdentityPort, JobOrdersPort
+from web._ratelimit import LoginLimiter
+
+Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
+"""Appends one entry to the audit ledger and returns its sequence number."""
 
 
 @dataclass(frozen=True, slots=True)
 class Console:
-    """The console's state for one app: read-only feeds, the status hub and how it runs."""
+    """The console's state for one app: feeds, the services it relays to and how it runs."""
 
     safety: Feed[SafetySnapshot]
     cell: Feed[CellStatus]
+    current_job: Feed[JobStatus | None]
     hub: StatusHub
     templates: Jinja2Templates
     sim: bool
     heartbeat_s: float
+    identity: IdentityPort
+    approvals: ApprovalDeskPort
+    jobs: JobOrdersPort
+    clock: Clock
+    login_limiter: LoginLimiter
+    secure_cookies: bool
+    # The CSRF key; kept out of repr so it never reaches a log line.
+    secret: bytes = field(repr=False)
+    # Where refusals of verified people go (the ledger); None in tests that do not care.
+    record: Recorder | None = None
 
 
 def console_of(app: FastAPI) -> Console:

@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter
 from fastapi.responses import StreamingResponse
 
-from web._console import ConsoleDep
+from cell._errors import CapabilityError
+from web._auth import CallerDep
+from web._console import Console, ConsoleDep
+from web._errors import COMMON_RESPONSES, ApiError
 from web._hub import StatusHub
 
-router = APIRouter(prefix="/api", tags=["events"])
+log = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/api", tags=["events"], responses=COMMON_RESPONSES)
 
 # Browsers wait this long before reconnecting after the stream ends (the SSE `retry` field).
 RECONNECT_MS = 2000
@@ -19,31 +25,54 @@ RECONNECT_MS = 2000
 # script never sees comments and needs something to tell a silent stream from a dead one.
 HEARTBEAT = ": heartbeat\nevent: heartbeat\ndata: {}\n\n"
 
+# Sent before the stream ends because the session did: the page goes to the login page
+# instead of reconnecting into a 401 it cannot see.
+SESSION_ENDED = "event: session-ended\ndata: {}\n\n"
+
 
 @router.get(
     "/events",
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}, "description": "An event stream."}},
 )
-async def stream_events(console: ConsoleDep) -> StreamingResponse:
-    """A `status` event with the `/api/status` JSON on connect and on every change."""
+async def stream_events(caller: CallerDep, console: ConsoleDep) -> StreamingResponse:
+    """A `status` event with the `/api/status` JSON on connect and on every change.
+
+    The session is checked again about every heartbeat; the stream ends (after a
+    `session-ended` event) once it is no longer valid.
+    """
     if not console.hub.serving:
         # Without the lifespan nothing follows the feeds, and a stream would silently go stale.
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "event stream not available")
+        raise ApiError(503, "event stream not available")
     return StreamingResponse(
-        _status_events(console.hub, console.heartbeat_s),
+        _status_events(console, caller.session.token),
         media_type="text/event-stream",
         headers={"X-Accel-Buffering": "no"},
     )
 
 
-async def _status_events(hub: StatusHub, heartbeat_s: float) -> AsyncIterator[str]:
+async def _status_events(console: Console, token: str) -> AsyncIterator[str]:
+    hub: StatusHub = console.hub
+    check_every_ns = int(console.heartbeat_s * 1e9)
+    checked_ns = console.clock.monotonic_ns()
     with hub.stream():
         yield f"retry: {RECONNECT_MS}\n\n"
         seen = -1
         while not hub.closed:
+            if console.clock.monotonic_ns() - checked_ns >= check_every_ns:
+                try:
+                    valid = await console.identity.check(token) is not None
+                except CapabilityError as err:
+                    # Fail closed, but it is not a logout: the page reconnects into a 503 and
+                    # shows the connection lost until the identity service is back.
+                    log.warning("event stream ended: identity service unavailable (%s)", err)
+                    return
+                if not valid:
+                    yield SESSION_ENDED
+                    return
+                checked_ns = console.clock.monotonic_ns()
             if hub.version != seen:
                 seen = hub.version
                 yield f"event: status\ndata: {hub.status_json}\n\n"
-            elif not await hub.wait_newer(seen, heartbeat_s):
+            elif not await hub.wait_newer(seen, console.heartbeat_s):
                 yield HEARTBEAT

@@ -9,8 +9,9 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from cell._feed import Feed
+from cell._jobtypes import JobStatus
 from cell._types import CellStatus, SafetySnapshot
-from web._models import status_from
+from web._models import StatusOut, status_from
 
 T = TypeVar("T")
 
@@ -25,16 +26,22 @@ class HubStatistics:
 
 
 class StatusHub:
-    """Follows the safety and cell feeds and keeps the latest combined status, coalesced.
+    """Follows the safety, cell and job feeds and keeps the latest combined status, coalesced.
 
     Streams never queue values: they wait for the version to move and then read the newest
     status, so a slow browser sees fewer events, never stale ones.
     """
 
-    def __init__(self, safety: Feed[SafetySnapshot], cell: Feed[CellStatus]) -> None:
+    def __init__(
+        self,
+        safety: Feed[SafetySnapshot],
+        cell: Feed[CellStatus],
+        job: Feed[JobStatus | None] | None = None,
+    ) -> None:
         self._safety = safety
         self._cell = cell
-        self._status = status_from(safety.latest, cell.latest)
+        self._job: Feed[JobStatus | None] = Feed(None) if job is None else job
+        self._status = self._combined()
         self._status_json = self._status.model_dump_json()
         self._version = 0
         self._changed = asyncio.Event()
@@ -77,7 +84,7 @@ class StatusHub:
             self._streams_open -= 1
 
     async def run(self) -> None:
-        """Follow both feeds until `close` is called."""
+        """Follow the feeds until `close` is called."""
         self._closed = False
         self._stop.clear()
         self._running = True
@@ -86,6 +93,7 @@ class StatusHub:
                 followers = [
                     tasks.create_task(self._follow(self._safety)),
                     tasks.create_task(self._follow(self._cell)),
+                    tasks.create_task(self._follow(self._job)),
                 ]
                 await self._stop.wait()
                 for follower in followers:
@@ -113,8 +121,11 @@ class StatusHub:
         async for _ in feed.follow():
             self._refresh()
 
+    def _combined(self) -> StatusOut:
+        return status_from(self._safety.latest, self._cell.latest, self._job.latest)
+
     def _refresh(self) -> None:
-        status = status_from(self._safety.latest, self._cell.latest)
+        status = self._combined()
         if status == self._status:
             return
         self._status = status

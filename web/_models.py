@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from typing import Literal, TypeAlias, cast
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from cell._jobtypes import JobState, JobStatus, JobSubstate
 from cell._types import CellMode, CellStatus, RobotMode, SafetyReason, SafetySnapshot, StopCause
+
+# The substates by their ISA-95 names; the API says null, not "", when there is none.
+SubstateName: TypeAlias = Literal["Waiting", "Ready", "Held", "Suspended"]
 
 
 class _Response(BaseModel):
@@ -42,17 +47,36 @@ class LinkOut(_Response):
     since: datetime | None = Field(description="When the link last went up or down (UTC).")
 
 
+class CurrentJobOut(_Response):
+    """The job the cell is running, or the one it would run next."""
+
+    id: str
+    state: JobState
+    substate: SubstateName | None = Field(description="Waiting/Ready or Held/Suspended, if any.")
+    runs_completed: int
+    runs_planned: int
+    program: int
+
+
 class StatusOut(_Response):
     """The whole cell at a glance: `GET /api/status` and the `status` server-sent event."""
 
     safety: SafetyOut
     cell: CellOut
     link: LinkOut
-    job: None = Field(default=None, description="The current job; none until jobs are wired.")
+    job: CurrentJobOut | None = Field(
+        default=None,
+        description=(
+            "The running job, else the interrupted one, else the next allowed to start; null when "
+            "there is none or the jobs service cannot be reached. Refreshed about once a second."
+        ),
+    )
 
 
-def status_from(safety: SafetySnapshot, cell: CellStatus) -> StatusOut:
-    """Combine the latest safety snapshot and cell status into the API's status shape."""
+def status_from(
+    safety: SafetySnapshot, cell: CellStatus, job: JobStatus | None = None
+) -> StatusOut:
+    """Combine the latest safety snapshot, cell status and current job into the status shape."""
     return StatusOut(
         safety=SafetyOut(
             ok=safety.ok,
@@ -73,16 +97,45 @@ def status_from(safety: SafetySnapshot, cell: CellStatus) -> StatusOut:
         link=LinkOut(
             # Both feeds come from the PLC gateway; if either says the link is down, it is down.
             up=safety.link_up and cell.link_up,
-            since=_wall_time(cell.link_since_ns),
+            since=wall_time(cell.link_since_ns),
         ),
+        job=None if job is None else current_job_out(job),
     )
 
 
-def _wall_time(wall_ns: int) -> datetime | None:
-    # 0 is the "never read" value of CellStatus.unknown(), not 1970.
+def current_job_out(job: JobStatus) -> CurrentJobOut:
+    """The status page's short form of a job."""
+    return CurrentJobOut(
+        id=job.order.job_order_id,
+        state=job.state,
+        substate=substate_out(job.substate),
+        runs_completed=job.runs_completed,
+        runs_planned=job.order.runs_planned,
+        program=job.order.program,
+    )
+
+
+def substate_out(substate: JobSubstate) -> SubstateName | None:
+    """A substate for the API: null rather than an empty name when there is none."""
+    return None if substate is JobSubstate.NONE else cast(SubstateName, substate.value)
+
+
+def wall_time(wall_ns: int) -> datetime | None:
+    """Wall-clock ns as an aware UTC time; None for 0, which means "never", not 1970."""
     if wall_ns <= 0:
         return None
     return datetime.fromtimestamp(wall_ns / 1e9, tz=UTC)
 
 
-__all__ = ["CellOut", "LinkOut", "SafetyOut", "StatusOut", "status_from"]
+__all__ = [
+    "CellOut",
+    "CurrentJobOut",
+    "LinkOut",
+    "SafetyOut",
+    "StatusOut",
+    "SubstateName",
+    "current_job_out",
+    "status_from",
+    "substate_out",
+    "wall_time",
+]

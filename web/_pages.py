@@ -1,4 +1,4 @@
-"""`GET /`: the server-rendered status page; `static/status.js` keeps it live."""
+"""`GET /`: the server-rendered status page (`static/status.js` keeps it live), and `GET /login`."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from datetime import datetime
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 
+from web._auth import CallerDep, csrf_token
 from web._console import ConsoleDep
 from web._labels import (
     ABNORMAL_CELL_MODES,
@@ -23,14 +24,17 @@ router = APIRouter(include_in_schema=False)
 
 
 @router.get("/", response_class=HTMLResponse)
-async def status_page(request: Request, console: ConsoleDep) -> HTMLResponse:
+async def status_page(request: Request, caller: CallerDep, console: ConsoleDep) -> HTMLResponse:
     """The cell overview: safety state with reasons, modes, program, counts and PLC link."""
-    status = status_from(console.safety.latest, console.cell.latest)
+    status = status_from(console.safety.latest, console.cell.latest, console.current_job.latest)
     return console.templates.TemplateResponse(
         request,
         "status.html",
         {
             "status": status,
+            "user": caller.session.username,
+            "roles": ", ".join(sorted(role.value for role in caller.session.roles)),
+            "csrf_token": csrf_token(console.secret, caller.session.token),
             "sim": console.sim,
             "heartbeat_s": console.heartbeat_s,
             "labels": page_labels(),
@@ -43,6 +47,12 @@ async def status_page(request: Request, console: ConsoleDep) -> HTMLResponse:
             "link_since_text": _local_time(status.link.since),
         },
     )
+
+
+@router.get("/login", response_class=HTMLResponse)
+async def login_page(request: Request, console: ConsoleDep) -> HTMLResponse:
+    """The login form; `static/login.js` posts it to `/api/session` as JSON."""
+    return console.templates.TemplateResponse(request, "login.html", {"sim": console.sim})
 
 
 def _local_time(moment: datetime | None) -> str:

@@ -1,14 +1,18 @@
-"""The web service process: mirrors the granted read-only state and serves the console."""
+"""The web service process: mirrors the granted read-only state, relays people's requests to the
+services that decide them, and serves the console."""
 
 from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import AsyncIterator, Generator
+from collections.abc import AsyncIterator, Callable, Generator
+from typing import Any, Generic, TypeVar
 
 import uvicorn
 
 from cell import (
+    Actor,
+    CapabilityError,
     CellStatus,
     Exports,
     Feed,
@@ -18,10 +22,18 @@ from cell import (
     mirror_status,
     unknown_safety,
 )
+from cell._approvalcaps import ApprovalDeskClient, IdentityClient
+from cell._approvaltypes import ApprovalRecord, Decision, LeaseInfo, LoginResult, Session, Signature
+from cell._jobcaps import JobOrdersClient
+from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from web._app import create_app
+from web._secret import load_or_create_secret, secret_path
 from web._server import ConsoleServer
 
 log = logging.getLogger(__name__)
+
+C = TypeVar("C")
+REGRANT_RETRY_S = 0.5
 
 
 class _EmbeddedServer(ConsoleServer):
@@ -33,15 +45,135 @@ class _EmbeddedServer(ConsoleServer):
         yield
 
 
+class _FreshGrant(Generic[C]):
+    """The client of one granted capability, replaced after each revocation.
+
+    When the issuing service dies the launcher cuts our wrapper; calls through it fail (the
+    console answers 503) until the issuer is back and a fresh wrapper is in place.
+    """
+
+    def __init__(self, context: ServiceContext, name: str, make: Callable[[Any], C]) -> None:
+        self._context = context
+        self._name = name
+        self._make = make
+        self.client: C = make(context.grants.raw(name))
+
+    async def keep_fresh(self) -> None:
+        """Wait for each revocation and swap in a fresh client; runs for the service's life."""
+        grants = self._context.grants
+        while True:
+            await grants.revoked(self._name).wait()
+            log.warning("%s revoked; waiting for its service to come back", self._name)
+            try:
+                self.client = self._make(await grants.regrant(self._name))
+            except CapabilityError as err:
+                log.warning("regrant of %s failed (%s); trying again", self._name, err)
+                await self._context.clock.sleep(REGRANT_RETRY_S)
+                continue
+            log.info("%s is back", self._name)
+
+
+class _Identity:
+    """IdentityPort over the current identity grant."""
+
+    def __init__(self, grant: _FreshGrant[IdentityClient]) -> None:
+        self._grant = grant
+
+    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
+        """Relay a login."""
+        return await self._grant.client.login(username, password, terminal)
+
+    async def check(self, token: str) -> Session | None:
+        """Relay a session check."""
+        return await self._grant.client.check(token)
+
+    async def logout(self, token: str) -> None:
+        """Relay a logout."""
+        await self._grant.client.logout(token)
+
+
+class _ApprovalDesk:
+    """ApprovalDeskPort over the current approvalDesk grant."""
+
+    def __init__(self, grant: _FreshGrant[ApprovalDeskClient]) -> None:
+        self._grant = grant
+
+    async def pending(self) -> list[ApprovalRecord]:
+        """Relay."""
+        return await self._grant.client.pending()
+
+    async def get(self, approval_id: str) -> ApprovalRecord | None:
+        """Relay."""
+        return await self._grant.client.get(approval_id)
+
+    async def sign(self, approval_id: str, signature: Signature) -> Decision:
+        """Relay."""
+        return await self._grant.client.sign(approval_id, signature)
+
+    async def leases(self) -> list[LeaseInfo]:
+        """Relay."""
+        return await self._grant.client.leases()
+
+    async def revoke_lease(self, lease_id: str, signature: Signature) -> tuple[bool, str]:
+        """Relay."""
+        return await self._grant.client.revoke_lease(lease_id, signature)
+
+
+class _JobOrders:
+    """JobOrdersPort over the current jobOrders grant."""
+
+    def __init__(self, grant: _FreshGrant[JobOrdersClient]) -> None:
+        self._grant = grant
+
+    async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
+        """Relay."""
+        return await self._grant.client.submit(actor, order, start)
+
+    async def update(self, actor: Actor, order: JobOrder) -> TransitionResult:
+        """Relay."""
+        return await self._grant.client.update(actor, order)
+
+    async def control(
+        self, actor: Actor, job_order_id: str, transition: Transition, reason: str = ""
+    ) -> TransitionResult:
+        """Relay."""
+        return await self._grant.client.control(actor, job_order_id, transition, reason)
+
+    async def list(self) -> list[JobStatus]:
+        """Relay."""
+        return await self._grant.client.list()
+
+    async def get(self, job_order_id: str) -> JobStatus | None:
+        """Relay."""
+        return await self._grant.client.get(job_order_id)
+
+
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Start the HTTP console on the configured address; stop it on the way out."""
     settings = context.settings
+    secret = load_or_create_secret(secret_path(settings.state_path))
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
     context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
-    app = create_app(safety=safety, cell=status, sim=settings.sim)
+    identity = _FreshGrant(context, "identity", IdentityClient)
+    desk = _FreshGrant(context, "approvalDesk", ApprovalDeskClient)
+    orders = _FreshGrant(context, "jobOrders", JobOrdersClient)
+    for grant in (identity, desk, orders):
+        context.tasks.create_task(grant.keep_fresh())
+    app = create_app(
+        safety=safety,
+        cell=status,
+        sim=settings.sim,
+        identity=_Identity(identity),
+        approvals=_ApprovalDesk(desk),
+        jobs=_JobOrders(orders),
+        secret=secret,
+        clock=context.clock,
+        secure_cookies=settings.web_tls_in_front,
+        record=context.recorder(),
+    )
     config = uvicorn.Config(
         app,
         host=settings.web_host,

@@ -1,66 +1,146 @@
-"""The approval service process, for now: it holds CellCommand and grants nothing.
+"""The `cell.approval` process: identity, requests, signatures and leases behind capabilities.
 
-Requests are refused with a clear reason until approvals are built (issue 3), so nothing can
-move: the worst any caller can do is ask and be told no.
+It holds CellCommand, SafetyState, CellStatus and its AuditWriter from the launcher and serves
+ApprovalRequests (to jobs), ApprovalDesk and Identity (to web). The logic lives in plain classes
+(`IdentityService`, `ApprovalService`); this module only wires them to the grants and the
+databases under `<state_dir>/approval/`.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator
-from typing import Any
 
-from cell import _schema as schema
-from cell._runtime import Exports, ServiceContext
+from cell._approvalcaps import ApprovalDeskServer, ApprovalRequestsServer, IdentityServer
+from cell._caps import CellCommandClient
+from cell._clock import Clock
+from cell._errors import CapabilityError, CapabilityRevoked
+from cell._feed import Feed
+from cell._mirror import mirror_safety, mirror_status, unknown_safety
+from cell._runtime import Exports, Grants, ServiceContext
+from cell._types import (
+    CellStatus,
+    CommandFrame,
+    CommandKind,
+    CommandResult,
+    SafetySnapshot,
+)
+from cell.approval._identity import (
+    IdentityService,
+    IdentityStore,
+    default_hasher,
+    identity_db_path,
+)
+from cell.approval._requests import ApprovalService
+from cell.approval._store import ApprovalStore, approvals_db_path
 
 log = logging.getLogger(__name__)
 
-NOT_YET = "operator approval is not available in this version; nothing was approved"
+HOUSEKEEPING_PERIOD_S = 2.0
+FIRST_STATE_TIMEOUT_S = 2.0
 
 
-class _Desk(schema.approval.ApprovalDesk.Server):  # type: ignore[misc]
-    async def pending(self, _context: Any, **_: Any) -> None:
-        _context.results.init("requests", 0)
+class _GrantedCommandPort:
+    """CellCommand through the grant, re-granted once when the gateway was restarted."""
 
-    async def sign(self, approvalId: str, signature: Any, _context: Any, **_: Any) -> None:
-        decision = _context.results.init("decision")
-        decision.accepted = False
-        decision.reason = NOT_YET
+    def __init__(self, grants: Grants, clock: Clock) -> None:
+        self._grants = grants
+        self._clock = clock
+        self._client = CellCommandClient(grants.raw("cellCommand"))
 
-    async def leases(self, _context: Any, **_: Any) -> None:
-        _context.results.init("leases", 0)
+    async def execute(
+        self, kind: CommandKind, frame: CommandFrame, program: int | None = None
+    ) -> CommandResult:
+        """Send one command; raises CapabilityError when the gateway cannot be reached."""
+        try:
+            return await self._client.execute(kind, frame, program)
+        except CapabilityRevoked:
+            # Refused by the launcher's wrapper before it reached the gateway, so sending the same
+            # frame once more through a fresh grant cannot run the command twice. A frame whose
+            # deadline passes while the gateway comes back is rejected by the gateway as late.
+            remaining_s = max(0.1, (frame.deadline_ns - self._clock.monotonic_ns()) / 1e9)
+            try:
+                cap = await asyncio.wait_for(self._grants.regrant("cellCommand"), remaining_s)
+            except TimeoutError as err:
+                raise CapabilityError("the PLC gateway is not back yet") from err
+            self._client = CellCommandClient(cap)
+            return await self._client.execute(kind, frame, program)
 
-    async def revokeLease(self, leaseId: str, signature: Any, _context: Any, **_: Any) -> None:
-        _context.results.done = False
-        _context.results.reason = "no lease with that id"
+
+async def _first_state(feed: Feed[SafetySnapshot], status: Feed[CellStatus], clock: Clock) -> None:
+    # Recovery records the cell's state in the ledger; give the mirrors a moment to fill in.
+    waited = 0.0
+    while (feed.version == 0 or status.version == 0) and waited < FIRST_STATE_TIMEOUT_S:
+        await clock.sleep(0.02)
+        waited += 0.02
 
 
-class _Requests(schema.approval.ApprovalRequests.Server):  # type: ignore[misc]
-    async def ask(self, request: Any, _context: Any, **_: Any) -> None:
-        _context.results.accepted = False
-        _context.results.reason = NOT_YET
-
-
-class _Identity(schema.identity.Identity.Server):  # type: ignore[misc]
-    async def login(
-        self, username: str, password: str, terminal: str, _context: Any, **_: Any
-    ) -> None:
-        result = _context.results.init("result")
-        result.ok = False
-        result.reason = "no users exist yet: user management arrives with approvals"
-
-    async def check(self, token: str, _context: Any, **_: Any) -> None:
-        _context.results.valid = False
-
-    async def logout(self, token: str, **_: Any) -> None:
-        return None
+async def _housekeeping(identity: IdentityService, clock: Clock) -> None:
+    """Copy user changes made by `cell user` into the ledger; drop expired sessions."""
+    failing = False
+    while True:
+        try:
+            copied = await identity.ledger_user_changes()
+            if copied:
+                log.info("recorded %d user change(s) in the ledger", copied)
+            identity.end_expired_sessions()
+            if failing:
+                log.info("identity housekeeping works again")
+                failing = False
+        except Exception as err:  # the ledger or the database is busy: try again next round
+            if not failing:
+                log.warning(
+                    "identity housekeeping failed, retrying every %.0f s: %s",
+                    HOUSEKEEPING_PERIOD_S,
+                    err,
+                )
+                failing = True
+        await clock.sleep(HOUSEKEEPING_PERIOD_S)
 
 
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
-    """Serve the approval desk, requests and identity (all refusing for now)."""
-    log.info("approval service up; every request is refused until approvals are built")
-    yield Exports(
-        servers={"approvalDesk": _Desk(), "approvalRequests": _Requests(), "identity": _Identity()}
+    """Open the identity and approval stores, recover, and serve the three capabilities."""
+    settings = context.settings
+    clock = context.clock
+    safety: Feed[SafetySnapshot] = Feed(unknown_safety())
+    status: Feed[CellStatus] = Feed(CellStatus.unknown())
+    context.tasks.create_task(mirror_safety(context.grants, safety, clock))
+    context.tasks.create_task(mirror_status(context.grants, status, clock))
+    record = context.recorder()
+    identity_store = IdentityStore(
+        identity_db_path(settings.state_path), default_hasher(), clock.wall_ns, actor="service"
     )
+    approval_store = ApprovalStore(approvals_db_path(settings.state_path))
+    try:
+        identity = IdentityService(identity_store, clock, record)
+        identity.prepare_users(sim=settings.sim)
+        context.tasks.create_task(_housekeeping(identity, clock))
+        await _first_state(safety, status, clock)
+        async with ApprovalService(
+            store=approval_store,
+            identity=identity,
+            clock=clock,
+            port=_GrantedCommandPort(context.grants, clock),
+            safety=safety,
+            status=status,
+            record=record,
+            programs=settings.programs,
+            expiry_s=settings.approval_expiry_s,
+        ) as approvals:
+            log.info(
+                "approval service up",
+                extra={"programs": list(settings.programs), "expiry_s": settings.approval_expiry_s},
+            )
+            yield Exports(
+                servers={
+                    "approvalDesk": ApprovalDeskServer(approvals),
+                    "approvalRequests": ApprovalRequestsServer(approvals),
+                    "identity": IdentityServer(identity),
+                }
+            )
+    finally:
+        approval_store.close()
+        identity_store.close()

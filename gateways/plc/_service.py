@@ -13,9 +13,6 @@ import logging
 from collections.abc import AsyncIterator
 
 from cell import (
-    AuditEntryDraft,
-    AuditWriterClient,
-    CapabilityRevoked,
     CellCommandServer,
     CellStatus,
     CellStatusServer,
@@ -31,24 +28,6 @@ from gateways.plc._link import ModbusPlcLink
 from gateways.plc._poller import PlcPoller
 
 log = logging.getLogger(__name__)
-
-
-class _LedgerRecorder:
-    """Records through the granted AuditWriter; re-asks for it once after a revocation."""
-
-    def __init__(self, context: ServiceContext) -> None:
-        self._context = context
-        self._writer = context.audit()
-
-    async def __call__(self, draft: AuditEntryDraft) -> int:
-        """Append one entry; raises when the ledger cannot take it."""
-        try:
-            return await self._writer.append(draft)
-        except CapabilityRevoked:
-            # A revoked wrapper refused the call before it reached the ledger, so asking again
-            # cannot record the entry twice.
-            self._writer = AuditWriterClient(await self._context.grants.regrant("auditWriter"))
-            return await self._writer.append(draft)
 
 
 @contextlib.asynccontextmanager
@@ -79,7 +58,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             poll_period_s=settings.poll_period_ms / 1000,
         ) as poller,
     ):
-        executor = CommandExecutor(link, context.clock, poller.view, _LedgerRecorder(context))
+        executor = CommandExecutor(link, context.clock, poller.view, context.recorder())
         log.info("polling the PLC", extra={"plc": source, "poll_ms": settings.poll_period_ms})
         yield Exports(
             servers={

@@ -1,8 +1,10 @@
-"""Fixtures for the web console: feeds a test publishes into, the app on them, a real server."""
+"""Fixtures for the web console, built on one another: feeds and fake services → the app on
+them → an in-process client (anonymous or logged in) or a real server."""
 
 from __future__ import annotations
 
 import asyncio
+import secrets
 from collections.abc import AsyncIterator
 
 import httpx
@@ -10,8 +12,21 @@ import pytest
 import uvicorn
 from fastapi import FastAPI
 
+from cell._clock import FakeClock
 from cell._feed import Feed
-from tests.web.web_support import Feeds, RunningConsole, running_cell_status, safe_snapshot
+from tests.web.web_support import (
+    SIM_USERS,
+    FakeApprovalDesk,
+    FakeIdentity,
+    FakeJobOrders,
+    Feeds,
+    LoggedIn,
+    RunningConsole,
+    Services,
+    log_in,
+    running_cell_status,
+    safe_snapshot,
+)
 from web import create_app
 from web._server import ConsoleServer
 
@@ -29,17 +44,58 @@ def heartbeat_s() -> float:
 
 
 @pytest.fixture
-def app(feeds: Feeds, heartbeat_s: float) -> FastAPI:
-    """The console app on the test's feeds, in simulation mode."""
-    return create_app(safety=feeds.safety, cell=feeds.cell, sim=True, heartbeat_s=heartbeat_s)
+def services() -> Services:
+    """Fakes of the identity, approval and jobs services, on one fake clock."""
+    clock = FakeClock()
+    identity = FakeIdentity(clock, SIM_USERS)
+    return Services(
+        clock=clock,
+        identity=identity,
+        desk=FakeApprovalDesk(identity, clock),
+        jobs=FakeJobOrders(clock),
+    )
+
+
+@pytest.fixture
+def app(feeds: Feeds, services: Services, heartbeat_s: float) -> FastAPI:
+    """The console app on the test's feeds and fakes, in simulation mode."""
+    return create_app(
+        safety=feeds.safety,
+        cell=feeds.cell,
+        sim=True,
+        identity=services.identity,
+        approvals=services.desk,
+        jobs=services.jobs,
+        secret=secrets.token_bytes(32),
+        clock=services.clock,
+        heartbeat_s=heartbeat_s,
+    )
 
 
 @pytest.fixture
 async def client(app: FastAPI) -> AsyncIterator[httpx.AsyncClient]:
-    """An in-process client; it runs no lifespan, so it cannot hold an event stream open."""
+    """An in-process client with no session; it runs no lifespan, so no event stream."""
     transport = httpx.ASGITransport(app=app)
     async with httpx.AsyncClient(transport=transport, base_url="http://console") as client:
         yield client
+
+
+@pytest.fixture
+async def viewer(client: httpx.AsyncClient) -> LoggedIn:
+    """The client, logged in as a viewer."""
+    return await log_in(client, "viewer")
+
+
+@pytest.fixture
+async def operator(client: httpx.AsyncClient) -> LoggedIn:
+    """The client, logged in as an operator (op1)."""
+    return await log_in(client, "op1")
+
+
+@pytest.fixture
+async def supervisor(client: httpx.AsyncClient) -> LoggedIn:
+    """The client, logged in as a supervisor."""
+    return await log_in(client, "sup1")
 
 
 @pytest.fixture

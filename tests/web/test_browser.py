@@ -1,5 +1,6 @@
-"""The status page in Debian's Chromium: it shows the state, follows a change, and says so
-when its connection is lost, without a single console error (CSP violations are errors)."""
+"""The console in Debian's Chromium: log in through the login page, see the state, follow a
+change, say so when the connection is lost, and log out; without a single console error (CSP
+violations are errors)."""
 
 from __future__ import annotations
 
@@ -8,12 +9,11 @@ from playwright.async_api import ConsoleMessage, Page, expect
 from tests.web.web_support import Feeds, RunningConsole, estop_snapshot
 
 SCREENSHOT = "/tmp/status.png"
+LOGIN_SCREENSHOT = "/tmp/login.png"
 TIMEOUT_MS = 5000
 
 
-async def test_status_page_follows_an_estop_and_a_lost_connection(
-    running_console: RunningConsole, feeds: Feeds, page: Page
-) -> None:
+def _collect_errors(page: Page) -> list[str]:
     errors: list[str] = []
 
     def on_console(message: ConsoleMessage) -> None:
@@ -22,13 +22,41 @@ async def test_status_page_follows_an_estop_and_a_lost_connection(
 
     page.on("console", on_console)
     page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
+    return errors
 
-    await page.goto(running_console.base_url + "/")
+
+async def _log_in(page: Page, base_url: str, username: str, password: str) -> None:
+    await page.goto(base_url + "/")
+    # No session: the overview sends the browser to the login page.
+    await expect(page).to_have_url(base_url + "/login")
+    await page.locator("#username").fill(username)
+    await page.locator("#password").fill(password)
+    await page.locator("#login-submit").click()
+
+
+async def test_status_page_follows_an_estop_and_a_lost_connection(
+    running_console: RunningConsole, feeds: Feeds, page: Page
+) -> None:
+    errors = _collect_errors(page)
+    base_url = running_console.base_url
+
+    await _log_in(page, base_url, "viewer", "not-the-password")
+    await expect(page.locator("#login-error")).to_have_text("wrong user name or password")
+    await expect(page).to_have_url(base_url + "/login")
+    await page.screenshot(path=LOGIN_SCREENSHOT, full_page=True)
+    # The refused login is logged by the browser itself (a 401 resource); nothing else may be.
+    assert [e for e in errors if "401" not in e] == []
+    errors.clear()
+
+    await page.locator("#password").fill("viewer-sim")
+    await page.locator("#login-submit").click()
+    await expect(page).to_have_url(base_url + "/")
 
     await expect(page.locator("#not-safety-notice")).to_have_text(
         "This console is not a safety function. The safety PLC, the robot's safety controller "
         "and the hard-wired e-stop are the safety layer."
     )
+    await expect(page.locator("#user")).to_have_text("viewer")
     await expect(page.locator("#safety-state")).to_have_text("SAFE")
     await expect(page.locator("body")).to_have_attribute("data-connection", "live")
     await expect(page.locator("#connection-text")).to_have_text("Live")
@@ -61,3 +89,17 @@ async def test_status_page_follows_an_estop_and_a_lost_connection(
     await expect(page.locator("#safety-state")).to_have_text("UNKNOWN")
     # Failed reconnects are logged by the browser itself; nothing else may be.
     assert [e for e in errors if "ERR_CONNECTION_REFUSED" not in e] == []
+
+
+async def test_log_out_ends_the_session(running_console: RunningConsole, page: Page) -> None:
+    errors = _collect_errors(page)
+    base_url = running_console.base_url
+    await _log_in(page, base_url, "op1", "op1-sim")
+    await expect(page.locator("body")).to_have_attribute("data-connection", "live")
+
+    await page.locator("#logout").click()
+
+    await expect(page).to_have_url(base_url + "/login")
+    await page.goto(base_url + "/")
+    await expect(page).to_have_url(base_url + "/login")
+    assert errors == []

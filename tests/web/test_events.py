@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,7 +14,14 @@ import pytest
 from fastapi import FastAPI
 from starlette.types import Message, Scope
 
-from tests.web.web_support import Feeds, RunningConsole, estop_snapshot, running_cell_status
+from tests.web.web_support import (
+    Feeds,
+    RunningConsole,
+    Services,
+    estop_snapshot,
+    log_in,
+    running_cell_status,
+)
 from web._console import console_of
 
 # Generous for a loaded CI machine; a healthy run takes milliseconds.
@@ -67,11 +75,18 @@ async def next_status(events: AsyncIterator[ServerSentEvent]) -> dict[str, Any]:
     raise AssertionError("the stream ended before a status event")
 
 
+@asynccontextmanager
+async def _logged_in(client: httpx.AsyncClient) -> AsyncIterator[None]:
+    await log_in(client, "viewer")
+    yield
+
+
 async def test_stream_starts_with_the_current_status_then_follows_changes(
     running_console: RunningConsole, feeds: Feeds
 ) -> None:
     async with (
         httpx.AsyncClient(base_url=running_console.base_url) as client,
+        _logged_in(client),
         client.stream("GET", "/api/events") as response,
     ):
         assert response.status_code == 200
@@ -111,6 +126,7 @@ async def test_a_burst_of_changes_is_coalesced_to_the_newest(
 ) -> None:
     async with (
         httpx.AsyncClient(base_url=running_console.base_url) as client,
+        _logged_in(client),
         client.stream("GET", "/api/events") as response,
     ):
         events = read_events(response)
@@ -134,6 +150,7 @@ async def test_an_idle_stream_sends_heartbeats(
 ) -> None:
     async with (
         httpx.AsyncClient(base_url=running_console.base_url) as client,
+        _logged_in(client),
         client.stream("GET", "/api/events") as response,
     ):
         events = read_events(response)
@@ -152,6 +169,7 @@ async def test_a_client_that_leaves_leaves_nothing_behind(
 ) -> None:
     async with (
         httpx.AsyncClient(base_url=running_console.base_url) as client,
+        _logged_in(client),
         client.stream("GET", "/api/events") as response,
     ):
         await next_status(read_events(response))
@@ -172,6 +190,7 @@ async def test_shutdown_does_not_wait_for_open_streams(
 ) -> None:
     async with (
         httpx.AsyncClient(base_url=running_console.base_url) as client,
+        _logged_in(client),
         client.stream("GET", "/api/events") as response,
     ):
         events = read_events(response)
@@ -188,7 +207,7 @@ async def test_shutdown_does_not_wait_for_open_streams(
     assert not running_console.server.server_state.connections
 
 
-async def test_streams_end_on_lifespan_shutdown(app: FastAPI) -> None:
+async def test_streams_end_on_lifespan_shutdown(app: FastAPI, services: Services) -> None:
     # For servers that send the lifespan shutdown before draining connections; driven as raw
     # ASGI because httpx's ASGITransport buffers whole responses.
     started = asyncio.Event()
@@ -203,6 +222,10 @@ async def test_streams_end_on_lifespan_shutdown(app: FastAPI) -> None:
         messages.append(message)
         started.set()
 
+    # The identity service's own session, as if the browser had logged in before.
+    login = await services.identity.login("viewer", "viewer-sim", "test")
+    assert login.session is not None
+    cookie = f"cell_session={login.session.token}".encode()
     scope: Scope = {
         "type": "http",
         "asgi": {"version": "3.0", "spec_version": "2.3"},
@@ -213,7 +236,7 @@ async def test_streams_end_on_lifespan_shutdown(app: FastAPI) -> None:
         "raw_path": b"/api/events",
         "query_string": b"",
         "root_path": "",
-        "headers": [(b"host", b"console")],
+        "headers": [(b"host", b"console"), (b"cookie", cookie)],
         "client": ("127.0.0.1", 50000),
         "server": ("127.0.0.1", 8080),
     }
@@ -227,3 +250,39 @@ async def test_streams_end_on_lifespan_shutdown(app: FastAPI) -> None:
     assert messages[0]["status"] == 200
     assert messages[-1] == {"type": "http.response.body", "body": b"", "more_body": False}
     assert b"event: status" in b"".join(m.get("body", b"") for m in messages)
+
+
+async def test_a_stream_needs_a_session(running_console: RunningConsole) -> None:
+    async with httpx.AsyncClient(base_url=running_console.base_url) as client:
+        response = await client.get("/api/events")
+
+    assert response.status_code == 401
+    assert response.json() == {"error": "log in first"}
+
+
+@pytest.mark.parametrize("heartbeat_s", [0.05])
+async def test_a_stream_ends_when_its_session_does(
+    running_console: RunningConsole, services: Services, heartbeat_s: float
+) -> None:
+    async with (
+        httpx.AsyncClient(base_url=running_console.base_url) as client,
+        _logged_in(client),
+        client.stream("GET", "/api/events") as response,
+    ):
+        events = read_events(response)
+        await next_status(events)
+        checks = len(services.identity.called("check"))
+
+        # Still valid: a check a heartbeat later keeps the stream open.
+        await services.clock.advance(heartbeat_s * 2)
+        async with asyncio.timeout(WAIT_S):
+            while len(services.identity.called("check")) == checks:
+                assert (await anext(events)).event in {"heartbeat", "status"}
+
+        services.identity.expire_all()
+        await services.clock.advance(heartbeat_s * 2)
+        async with asyncio.timeout(WAIT_S):
+            rest = [event.event async for event in events]
+
+    assert rest[-1] == "session-ended"
+    assert "status" not in rest

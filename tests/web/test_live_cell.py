@@ -17,6 +17,16 @@ async def _mockplc(cell: RunningCell, *args: str) -> None:
     assert result.returncode == 0, result.stderr
 
 
+async def _log_in_as_viewer(cell: RunningCell, page: Page) -> None:
+    # The sim identity store's viewer account; the identity service checks the password.
+    await page.goto(cell.base_url + "/")
+    await expect(page).to_have_url(cell.base_url + "/login")
+    await page.locator("#username").fill("viewer")
+    await page.locator("#password").fill("viewer-sim")
+    await page.locator("#login-submit").click()
+    await expect(page).to_have_url(cell.base_url + "/")
+
+
 async def test_the_page_turns_not_safe_on_an_estop_and_back_after_the_reset(
     running_cell: RunningCell, page: Page
 ) -> None:
@@ -27,7 +37,7 @@ async def test_the_page_turns_not_safe_on_an_estop_and_back_after_the_reset(
             errors.append(message.text)
 
     page.on("console", on_console)
-    await page.goto(running_cell.base_url + "/")
+    await _log_in_as_viewer(running_cell, page)
     await expect(page.locator("#not-safety-notice")).to_contain_text("not a safety function")
     await expect(page.locator("#safety-state")).to_have_text("SAFE", timeout=10_000)
     await expect(page.locator("#link")).to_have_attribute("data-up", "true")
@@ -51,7 +61,7 @@ async def test_the_page_says_unknown_when_the_gateway_dies(
     import os
     import signal
 
-    await page.goto(running_cell.base_url + "/")
+    await _log_in_as_viewer(running_cell, page)
     await expect(page.locator("#safety-state")).to_have_text("SAFE", timeout=10_000)
     gateway = running_cell.run_info()["services"]["gateways.plc"]["pid"]  # type: ignore[index]
     os.kill(gateway, signal.SIGKILL)

@@ -1,22 +1,24 @@
-"""`GET /api/status`, the page's first render, the security headers and the read-only surface."""
+"""`GET /api/status`, the page's first render, the security headers and the read-only routes."""
 
 from __future__ import annotations
 
 import dataclasses
 import re
+import secrets
 
 import httpx
 import pytest
 from fastapi import FastAPI
-from fastapi.routing import RouteContext, iter_route_contexts
-from starlette.routing import Mount
-from starlette.staticfiles import StaticFiles
+from fastapi.routing import APIRoute, iter_route_contexts
 
 from cell._types import CellMode, CellStatus, RobotMode, SafetyReason, SafetySnapshot, StopCause
 from tests.web.web_support import (
     LINK_SINCE_ISO,
     Feeds,
+    LoggedIn,
+    Services,
     estop_snapshot,
+    log_in,
     running_cell_status,
     safe_snapshot,
 )
@@ -28,11 +30,11 @@ NOT_SAFETY_NOTICE = (
 )
 
 
-async def test_status_of_a_safe_running_cell(client: httpx.AsyncClient, feeds: Feeds) -> None:
+async def test_status_of_a_safe_running_cell(viewer: LoggedIn, feeds: Feeds) -> None:
     await feeds.safety.publish(safe_snapshot(revision=7))
     await feeds.cell.publish(running_cell_status(cycle_count=41))
 
-    response = await client.get("/api/status")
+    response = await viewer.get("/api/status")
 
     assert response.status_code == 200
     assert response.headers["content-type"] == "application/json"
@@ -58,9 +60,7 @@ async def test_status_of_a_safe_running_cell(client: httpx.AsyncClient, feeds: F
     }
 
 
-async def test_status_of_an_estop_names_every_reason(
-    client: httpx.AsyncClient, feeds: Feeds
-) -> None:
+async def test_status_of_an_estop_names_every_reason(viewer: LoggedIn, feeds: Feeds) -> None:
     await feeds.safety.publish(dataclasses.replace(estop_snapshot(revision=8), mode=CellMode.T1))
     await feeds.cell.publish(
         dataclasses.replace(
@@ -68,7 +68,7 @@ async def test_status_of_an_estop_names_every_reason(
         )
     )
 
-    body = (await client.get("/api/status")).json()
+    body = (await viewer.get("/api/status")).json()
 
     assert body["safety"] == {
         "ok": False,
@@ -88,12 +88,12 @@ async def test_status_of_an_estop_names_every_reason(
 
 
 async def test_link_down_shows_down_when_either_feed_says_so(
-    client: httpx.AsyncClient, feeds: Feeds
+    viewer: LoggedIn, feeds: Feeds
 ) -> None:
     lost = SafetySnapshot.unknown("modbus://127.0.0.1:5020")
     await feeds.safety.publish(lost)
 
-    body = (await client.get("/api/status")).json()
+    body = (await viewer.get("/api/status")).json()
 
     # The cell feed still says up (it lags), but the safety feed knows the link is gone.
     assert body["link"] == {"up": False, "since": LINK_SINCE_ISO}
@@ -103,23 +103,23 @@ async def test_link_down_shows_down_when_either_feed_says_so(
     assert body["safety"]["mode"] == "unknown"
 
 
-async def test_nothing_read_yet_gives_no_link_time(client: httpx.AsyncClient, feeds: Feeds) -> None:
+async def test_nothing_read_yet_gives_no_link_time(viewer: LoggedIn, feeds: Feeds) -> None:
     await feeds.safety.publish(SafetySnapshot.unknown("modbus://127.0.0.1:5020"))
     await feeds.cell.publish(CellStatus.unknown())
 
-    body = (await client.get("/api/status")).json()
+    body = (await viewer.get("/api/status")).json()
 
     assert body["link"] == {"up": False, "since": None}
     assert body["cell"]["robot_mode"] == "disconnected"
 
 
 async def test_every_enum_value_has_a_name_the_api_can_return(
-    client: httpx.AsyncClient, feeds: Feeds
+    viewer: LoggedIn, feeds: Feeds
 ) -> None:
     for reason, cause in zip(list(SafetyReason), [*StopCause] * 3, strict=False):
         snapshot = dataclasses.replace(estop_snapshot(), reasons=(reason,), stop_cause=cause)
         await feeds.safety.publish(snapshot)
-        body = (await client.get("/api/status")).json()
+        body = (await viewer.get("/api/status")).json()
         assert body["safety"]["reasons"] == [reason.value]
         assert body["safety"]["reason_texts"] == [reason.text]
         assert body["safety"]["stop_cause"] == cause.value
@@ -142,8 +142,15 @@ async def test_openapi_describes_status_and_docs_pages_are_off(client: httpx.Asy
     assert (await client.get("/redoc")).status_code == 404
 
 
-@pytest.mark.parametrize("path", ["/", "/api/status", "/static/status.js", "/no-such-page"])
-async def test_security_headers_on_every_response(client: httpx.AsyncClient, path: str) -> None:
+@pytest.mark.parametrize(
+    "path", ["/", "/login", "/api/status", "/static/status.js", "/no-such-page"]
+)
+@pytest.mark.parametrize("logged_in", [False, True])
+async def test_security_headers_on_every_response(
+    client: httpx.AsyncClient, path: str, logged_in: bool
+) -> None:
+    if logged_in:
+        await log_in(client, "viewer")
     response = await client.get(path)
 
     assert response.headers["content-security-policy"] == (
@@ -155,57 +162,51 @@ async def test_security_headers_on_every_response(client: httpx.AsyncClient, pat
     assert response.headers["x-frame-options"] == "DENY"
 
 
-async def test_live_state_is_never_cached(client: httpx.AsyncClient) -> None:
-    assert (await client.get("/api/status")).headers["cache-control"] == "no-store"
-    assert (await client.get("/api/events")).headers["cache-control"] == "no-store"
-    assert (await client.get("/")).headers["cache-control"] == "no-store"
-    assert (await client.get("/static/console.css")).headers["cache-control"] == "no-cache"
+async def test_live_state_is_never_cached(viewer: LoggedIn) -> None:
+    assert (await viewer.get("/api/status")).headers["cache-control"] == "no-store"
+    assert (await viewer.get("/api/events")).headers["cache-control"] == "no-store"
+    assert (await viewer.get("/")).headers["cache-control"] == "no-store"
+    assert (await viewer.get("/api/session")).headers["cache-control"] == "no-store"
+    assert (await viewer.get("/static/console.css")).headers["cache-control"] == "no-cache"
 
 
-def _routes(app: FastAPI) -> list[RouteContext]:
+def _read_only_paths(app: FastAPI) -> list[str]:
     # FastAPI 0.16x keeps included routers as wrappers; this walks the routes inside them.
-    return list(iter_route_contexts(app.routes))
-
-
-def test_no_route_accepts_a_write(app: FastAPI) -> None:
-    routes = _routes(app)
-
-    assert {route.path for route in routes} >= {"/", "/api/status", "/api/events", "/static"}
-    for route in routes:
-        if isinstance(route.original_route, Mount):
-            assert isinstance(route.original_route.app, StaticFiles), route.path
-            continue
-        assert route.methods is not None, route.path
-        assert route.methods <= {"GET", "HEAD"}, (route.path, route.methods)
+    methods: dict[str, set[str]] = {}
+    for route in iter_route_contexts(app.routes):
+        if isinstance(route.original_route, APIRoute) and route.path_format:
+            methods.setdefault(route.path_format, set()).update(route.methods or ())
+    paths = [path for path, allowed in methods.items() if allowed <= {"GET", "HEAD"}]
+    return [path.replace("{job_id}", "J1").replace("{approval_id}", "A1") for path in paths]
 
 
 @pytest.mark.parametrize("method", ["POST", "PUT", "PATCH", "DELETE"])
-async def test_writes_are_refused_everywhere(
-    app: FastAPI, client: httpx.AsyncClient, method: str
+async def test_read_only_routes_refuse_writes(
+    app: FastAPI, operator: LoggedIn, method: str
 ) -> None:
-    paths = [route.path for route in _routes(app) if route.methods and route.path]
-    paths.append("/static/status.js")
-    assert len(paths) >= 4
+    paths = [*_read_only_paths(app), "/static/status.js"]
+    assert {"/", "/api/status", "/api/events", "/api/jobs/J1", "/login"} <= set(paths)
     for path in paths:
-        response = await client.request(method, path)
+        response = await operator.client.request(
+            method, path, headers={"X-CSRF-Token": operator.csrf}
+        )
         assert response.status_code == 405, (method, path)
 
 
-async def test_event_stream_refuses_when_the_lifespan_is_not_running(
-    client: httpx.AsyncClient,
-) -> None:
+async def test_event_stream_refuses_when_the_lifespan_is_not_running(viewer: LoggedIn) -> None:
     # ASGITransport runs no lifespan: a stream would never see a change, so it is refused.
-    response = await client.get("/api/events")
+    response = await viewer.get("/api/events")
 
     assert response.status_code == 503
+    assert response.json() == {"error": "event stream not available"}
 
 
 async def test_page_renders_the_notice_and_state_without_script(
-    client: httpx.AsyncClient, feeds: Feeds
+    viewer: LoggedIn, feeds: Feeds
 ) -> None:
     await feeds.safety.publish(estop_snapshot())
 
-    response = await client.get("/")
+    response = await viewer.get("/")
     html = response.text
 
     assert response.status_code == 200
@@ -215,11 +216,14 @@ async def test_page_renders_the_notice_and_state_without_script(
     assert 'data-reason="estop">Emergency stop pressed<' in html
     assert 'id="sim-badge"' in html
     assert 'id="program">7<' in html
+    assert 'id="user">viewer<' in html
 
 
-async def test_page_has_no_inline_script_or_style(client: httpx.AsyncClient) -> None:
-    html = (await client.get("/")).text
+@pytest.mark.parametrize("path", ["/", "/login"])
+async def test_pages_have_no_inline_script_or_style(viewer: LoggedIn, path: str) -> None:
+    html = (await viewer.get(path)).text
 
+    assert "<form" in html or 'id="safety"' in html
     for tag in re.findall(r"<script\b[^>]*>", html):
         # Only external scripts, and the one JSON data block the browser never executes.
         assert 'src="' in tag or 'type="application/json"' in tag, tag
@@ -229,6 +233,25 @@ async def test_page_has_no_inline_script_or_style(client: httpx.AsyncClient) -> 
     assert "https://" not in html
 
 
-def test_heartbeat_must_be_positive(feeds: Feeds) -> None:
+def _create_app(feeds: Feeds, services: Services, **overrides: object) -> FastAPI:
+    arguments: dict[str, object] = {
+        "safety": feeds.safety,
+        "cell": feeds.cell,
+        "sim": False,
+        "identity": services.identity,
+        "approvals": services.desk,
+        "jobs": services.jobs,
+        "secret": secrets.token_bytes(32),
+        **overrides,
+    }
+    return create_app(**arguments)  # type: ignore[arg-type]
+
+
+def test_heartbeat_must_be_positive(feeds: Feeds, services: Services) -> None:
     with pytest.raises(ValueError, match="heartbeat_s"):
-        create_app(safety=feeds.safety, cell=feeds.cell, sim=False, heartbeat_s=0)
+        _create_app(feeds, services, heartbeat_s=0)
+
+
+def test_a_short_secret_is_refused(feeds: Feeds, services: Services) -> None:
+    with pytest.raises(ValueError, match="secret"):
+        _create_app(feeds, services, secret=b"0123456789")

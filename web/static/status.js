@@ -11,6 +11,8 @@
   const silenceLimitMs = (2 * heartbeatS + 1) * 1000;
   const retryMinMs = 1000;
   const retryMaxMs = 10000;
+  const loginPage = "/login";
+  const csrfToken = document.querySelector('meta[name="csrf-token"]').content;
 
   let source = null;
   let silenceTimer = null;
@@ -126,6 +128,38 @@
     retryMs = Math.min(retryMs * 2, retryMaxMs);
   }
 
+  function toLogin() {
+    window.location.assign(loginPage);
+  }
+
+  // An EventSource cannot see why the server refused it; ask, and go to the login page when the
+  // session is what ended.
+  async function reconnectOrLogin() {
+    try {
+      const response = await fetch("/api/session", { credentials: "same-origin" });
+      if (response.status === 401) {
+        toLogin();
+        return;
+      }
+    } catch {
+      // Unreachable: keep retrying the stream below.
+    }
+    reconnectLater();
+  }
+
+  async function logOut() {
+    try {
+      await fetch("/api/session", {
+        method: "DELETE",
+        credentials: "same-origin",
+        headers: { "X-CSRF-Token": csrfToken },
+      });
+    } catch {
+      // The server may be gone; the login page says so when it is.
+    }
+    toLogin();
+  }
+
   function connect() {
     source = new EventSource("/api/events");
     armSilenceTimer();
@@ -136,14 +170,22 @@
       armSilenceTimer();
     });
     source.addEventListener("heartbeat", armSilenceTimer);
+    source.addEventListener("session-ended", () => {
+      source.close();
+      toLogin();
+    });
     source.addEventListener("error", () => {
       showLost();
       // CONNECTING means the browser retries by itself; CLOSED (an HTTP error) means it gave up.
       if (source !== null && source.readyState === EventSource.CLOSED) {
-        reconnectLater();
+        source.close();
+        source = null;
+        clearTimeout(silenceTimer);
+        reconnectOrLogin();
       }
     });
   }
 
+  byId("logout").addEventListener("click", logOut);
   connect();
 })();

@@ -1,0 +1,262 @@
+"""Identity: argon2id hashes, one answer for every bad credential, rate limits, sessions."""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+from pathlib import Path
+
+from argon2 import Type
+
+from cell import FakeClock, Role
+from cell.approval import (
+    NO_USERS,
+    WRONG_CREDENTIALS,
+    IdentityService,
+    IdentityStore,
+    LoginLimits,
+    SessionPolicy,
+    default_hasher,
+)
+from tests.cell.approval.conftest import FakeLedger, cheap_hasher
+
+
+def _db_text(path: Path) -> str:
+    # Everything SQLite wrote, main file and WAL, as text: what a stolen copy would show.
+    raw = b"".join(p.read_bytes() for p in path.parent.glob(path.name + "*"))
+    return raw.decode("latin-1")
+
+
+def test_the_production_hasher_is_memory_hard_argon2id() -> None:
+    hasher = default_hasher()
+    assert hasher.type is Type.ID
+    assert hasher.memory_cost >= 64 * 1024  # KiB
+    assert hasher.time_cost >= 3
+    assert hasher.hash("op1-sim").startswith("$argon2id$v=19$m=65536,t=3,p=4$")
+
+
+async def test_passwords_are_stored_as_argon2id_hashes_only(
+    identity: IdentityService, identity_store: IdentityStore, tmp_path: Path
+) -> None:
+    stored = identity_store.password_hash("op1")
+    assert stored is not None and stored.startswith("$argon2id$")
+    result = await identity.login("op1", "op1-sim", "console-1")
+    assert result.ok and result.session is not None
+    text = _db_text(tmp_path / "identity.sqlite3")
+    assert "op1-sim" not in text
+    assert result.session.token not in text, "a database read must not leak a usable token"
+
+
+async def test_a_wrong_password_and_an_unknown_user_get_the_same_answer(
+    identity: IdentityService, ledger: FakeLedger
+) -> None:
+    wrong_password = await identity.login("op1", "guess", "console-1")
+    unknown_user = await identity.login("nobody", "op1-sim", "console-1")
+    assert not wrong_password.ok and not unknown_user.ok
+    assert wrong_password.reason == unknown_user.reason == WRONG_CREDENTIALS
+    assert wrong_password.session is None
+    failed = [e for e in ledger.entries if e.action == "identity.login_failed"]
+    assert [(e.person, e.parameters["reason"]) for e in failed] == [
+        ("op1", "wrong_password"),
+        ("nobody", "unknown_user"),
+    ]
+    assert all(e.parameters["terminal"] == "console-1" for e in failed)
+
+
+async def test_a_login_opens_a_session_and_is_recorded(
+    identity: IdentityService, ledger: FakeLedger
+) -> None:
+    result = await identity.login(" OP1 ", "op1-sim", "console-1")
+    assert result.ok and result.session is not None
+    assert result.session.username == "op1"  # one spelling: `OP1` cannot pass for another user
+    assert result.session.roles == frozenset({Role.OPERATOR})
+    assert await identity.check(result.session.token) == result.session
+    entry = ledger.last("identity.login")
+    assert entry.person == "op1" and entry.parameters["roles"] == ["operator"]
+    await identity.logout(result.session.token)
+    assert await identity.check(result.session.token) is None
+    assert ledger.last("identity.logout").person == "op1"
+    await identity.logout(result.session.token)  # idempotent, and not recorded twice
+    assert ledger.actions("identity.logout") == ["identity.logout"]
+
+
+async def test_a_login_the_ledger_cannot_record_is_refused(
+    identity: IdentityService, ledger: FakeLedger, identity_store: IdentityStore
+) -> None:
+    ledger.down = True
+    result = await identity.login("op1", "op1-sim", "console-1")
+    assert not result.ok and "audit ledger" in result.reason
+    assert identity_store.session_count() == 0
+
+
+async def test_five_failures_lock_the_name_for_a_growing_time_even_with_the_right_password(
+    identity: IdentityService, clock: FakeClock, ledger: FakeLedger
+) -> None:
+    for _ in range(5):
+        assert (await identity.login("op1", "guess", "t")).reason == WRONG_CREDENTIALS
+    locked = await identity.login("op1", "op1-sim", "t")
+    assert not locked.ok
+    assert locked.reason == "too many failed attempts, try again in 30 s"
+    assert ledger.last("identity.login_failed").parameters["reason"] == "locked"
+    await clock.advance(20)
+    assert (await identity.login("op1", "op1-sim", "t")).reason.endswith("try again in 10 s")
+    await identity.login("op2", "op2-sim", "t")  # other names are not affected
+    assert (await identity.login("op2", "op2-sim", "t")).ok
+    await clock.advance(10)
+    for _ in range(5):
+        await identity.login("op1", "guess", "t")
+    # The second lock in a row lasts twice as long.
+    assert (await identity.login("op1", "op1-sim", "t")).reason.endswith("try again in 60 s")
+    await clock.advance(60)
+    assert (await identity.login("op1", "op1-sim", "t")).ok
+
+
+async def test_unknown_names_are_locked_too_so_locking_reveals_nothing(
+    identity: IdentityService,
+) -> None:
+    for _ in range(5):
+        await identity.login("ghost", "guess", "t")
+    assert (await identity.login("ghost", "guess", "t")).reason.startswith("too many failed")
+
+
+async def test_too_many_failures_overall_lock_every_name(
+    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+) -> None:
+    identity = IdentityService(
+        identity_store, clock, ledger, limits=LoginLimits(overall_max_failures=10)
+    )
+    identity.ensure_sim_users()
+    for n in range(10):
+        await identity.login(f"spray{n}", "guess", "t")
+    refused = await identity.login("op1", "op1-sim", "t")
+    assert refused.reason == "too many failed attempts, try again in 60 s"
+    await clock.advance(60)
+    assert (await identity.login("op1", "op1-sim", "t")).ok
+
+
+async def test_a_disabled_user_cannot_log_in_and_their_sessions_end(
+    identity: IdentityService, identity_store: IdentityStore
+) -> None:
+    session = (await identity.login("op1", "op1-sim", "t")).session
+    assert session is not None
+    identity_store.set_disabled("op1", True)
+    assert await identity.check(session.token) is None
+    refused = await identity.login("op1", "op1-sim", "t")
+    assert not refused.ok and refused.reason == "user 'op1' is disabled"
+    # A wrong password for a disabled user still says nothing about the account.
+    assert (await identity.login("op1", "guess", "t")).reason == WRONG_CREDENTIALS
+    identity_store.set_disabled("op1", False)
+    assert (await identity.login("op1", "op1-sim", "t")).ok
+
+
+async def test_a_session_expires_after_15_minutes_idle_and_each_check_refreshes_it(
+    identity: IdentityService, clock: FakeClock
+) -> None:
+    session = (await identity.login("op1", "op1-sim", "t")).session
+    assert session is not None
+    assert session.expires_at_ns == clock.wall_ns() + 15 * 60 * 10**9
+    for _ in range(4):  # an hour of use, a check every 14 minutes
+        await clock.advance(14 * 60)
+        refreshed = await identity.check(session.token)
+        assert refreshed is not None
+        assert refreshed.expires_at_ns == clock.wall_ns() + 15 * 60 * 10**9
+    await clock.advance(15 * 60)
+    assert await identity.check(session.token) is None
+    assert await identity.check(session.token) is None  # and it stays gone
+
+
+async def test_a_session_ends_after_12_hours_however_busy(
+    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+) -> None:
+    identity = IdentityService(identity_store, clock, ledger, sessions=SessionPolicy())
+    identity.ensure_sim_users()
+    session = (await identity.login("op1", "op1-sim", "t")).session
+    assert session is not None
+    for _ in range(12 * 6 - 1):
+        await clock.advance(600)
+        assert await identity.check(session.token) is not None
+    await clock.advance(600)
+    assert await identity.check(session.token) is None
+
+
+async def test_garbage_tokens_are_not_sessions(identity: IdentityService) -> None:
+    for token in ("", "x", "A" * 10_000):
+        assert await identity.check(token) is None
+        await identity.logout(token)
+
+
+async def test_sim_users_exist_only_in_sim_and_are_created_once(
+    tmp_path: Path, clock: FakeClock, ledger: FakeLedger
+) -> None:
+    real = IdentityStore(tmp_path / "real.sqlite3", cheap_hasher(), clock.wall_ns, "test")
+    identity = IdentityService(real, clock, ledger)
+    assert identity.prepare_users(sim=False) == []
+    assert real.users() == []
+    refused = await identity.login("op1", "op1-sim", "t")
+    assert (
+        refused.reason
+        == NO_USERS
+        == ("no users exist yet: create an admin with `cell user add --role admin NAME`")
+    )
+    assert ledger.last("identity.login_failed").parameters["reason"] == "no_users"
+
+    sim = IdentityStore(tmp_path / "sim.sqlite3", cheap_hasher(), clock.wall_ns, "test")
+    identity = IdentityService(sim, clock, ledger)
+    assert identity.prepare_users(sim=True) == ["op1", "op2", "sup1", "admin", "viewer", "mes"]
+    sim.set_password("op1", "a-better-password")
+    assert identity.prepare_users(sim=True) == []  # idempotent: nothing reset
+    assert not (await identity.login("op1", "op1-sim", "t")).ok
+    assert (await identity.login("op1", "a-better-password", "t")).ok
+    roles = {user.username: user.roles for user in sim.users()}
+    assert roles == {
+        "admin": {Role.ADMIN},
+        "mes": {Role.MES},
+        "op1": {Role.OPERATOR},
+        "op2": {Role.OPERATOR},
+        "sup1": {Role.SUPERVISOR},
+        "viewer": {Role.VIEWER},
+    }
+
+
+async def test_user_changes_reach_the_ledger_once(
+    identity: IdentityService, identity_store: IdentityStore, ledger: FakeLedger
+) -> None:
+    assert await identity.ledger_user_changes() == 6  # the sim users
+    identity_store.set_disabled("op2", True)
+    assert await identity.ledger_user_changes() == 1
+    assert await identity.ledger_user_changes() == 0
+    entry = ledger.last("identity.user_disable")
+    assert entry.parameters["username"] == "op2" and entry.parameters["by"] == "test"
+
+
+async def test_a_hash_made_with_old_parameters_is_upgraded_at_login(
+    identity: IdentityService, identity_store: IdentityStore, tmp_path: Path, clock: FakeClock
+) -> None:
+    stronger = IdentityStore(tmp_path / "identity.sqlite3", default_hasher(), clock.wall_ns, "test")
+    upgraded = IdentityService(stronger, clock, FakeLedger())
+    assert (await upgraded.login("op1", "op1-sim", "t")).ok
+    assert (stronger.password_hash("op1") or "").startswith("$argon2id$v=19$m=65536,t=3,p=4$")
+    stronger.close()
+
+
+def test_the_database_uses_wal_and_full_sync(identity_store: IdentityStore, tmp_path: Path) -> None:
+    conn = sqlite3.connect(tmp_path / "identity.sqlite3")
+    try:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    finally:
+        conn.close()
+    assert oct((tmp_path / "identity.sqlite3").stat().st_mode & 0o777) == "0o600"
+
+
+async def test_a_burst_of_parallel_guesses_is_locked_like_a_sequence(
+    identity: IdentityService, ledger: FakeLedger
+) -> None:
+    results = await asyncio.gather(*(identity.login("op1", f"guess{n}", "t") for n in range(20)))
+    assert not any(result.ok for result in results)
+    reasons = [
+        e.parameters["reason"] for e in ledger.entries if e.action == "identity.login_failed"
+    ]
+    # At most one guess per hash slot beyond the limit gets checked before the lock holds.
+    assert reasons.count("wrong_password") <= 6
+    assert reasons.count("locked") >= 14

@@ -1,0 +1,80 @@
+"""What the console needs from other services, as Protocols: the cell's client facades fit them,
+and tests hand in in-memory fakes with the same methods.
+
+Every method may raise `cell.CapabilityError` when its service is down or restarting; the app
+turns that into one 503 answer (see `web._errors`).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from cell._approvaltypes import ApprovalRecord, Decision, LeaseInfo, LoginResult, Session, Signature
+from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
+from cell._types import Actor
+
+
+class IdentityPort(Protocol):
+    """Logs people in with their own credentials and vouches for their sessions."""
+
+    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
+        """Verify the credentials (the identity service does, never the web) and open a session."""
+        ...
+
+    async def check(self, token: str) -> Session | None:
+        """The session behind a token, or None when it is not valid; refreshes inactivity."""
+        ...
+
+    async def logout(self, token: str) -> None:
+        """End the session; idempotent."""
+        ...
+
+
+class ApprovalDeskPort(Protocol):
+    """Lists approval requests and takes people's signatures on them."""
+
+    async def pending(self) -> list[ApprovalRecord]:
+        """Every request still waiting for a signature."""
+        ...
+
+    async def get(self, approval_id: str) -> ApprovalRecord | None:
+        """One request in whatever state it is, or None when there is no such request."""
+        ...
+
+    async def sign(self, approval_id: str, signature: Signature) -> Decision:
+        """Sign a request; the service re-verifies the password itself."""
+        ...
+
+    async def leases(self) -> list[LeaseInfo]:
+        """The cycle leases in force."""
+        ...
+
+    async def revoke_lease(self, lease_id: str, signature: Signature) -> tuple[bool, str]:
+        """End a lease on a person's signature: (done, reason)."""
+        ...
+
+
+class JobOrdersPort(Protocol):
+    """Submits and steers job orders on behalf of the person named in each call."""
+
+    async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
+        """Store a job order, or store and start it."""
+        ...
+
+    async def update(self, actor: Actor, order: JobOrder) -> TransitionResult:
+        """Change a stored job order."""
+        ...
+
+    async def control(
+        self, actor: Actor, job_order_id: str, transition: Transition, reason: str = ""
+    ) -> TransitionResult:
+        """Every other ISA-95 transition (start, pause, stop, ...)."""
+        ...
+
+    async def list(self) -> list[JobStatus]:
+        """Every job order the service holds."""
+        ...
+
+    async def get(self, job_order_id: str) -> JobStatus | None:
+        """One job order, or None when there is none with that id."""
+        ...

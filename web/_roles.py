@@ -1,0 +1,88 @@
+"""Who may call which route: the console's whole authorisation policy, as one table of data.
+
+Deny by default: `create_app` refuses to build an app with a route that has no row here, and a
+request whose route has no row is refused anyway. `tests/web/routes.json` is a snapshot of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from cell._approvaltypes import Role
+
+# Each level includes the ones below it: admin may do everything, MES may do nothing here.
+READERS = frozenset({Role.VIEWER, Role.OPERATOR, Role.SUPERVISOR, Role.ADMIN})
+OPERATORS = frozenset({Role.OPERATOR, Role.SUPERVISOR, Role.ADMIN})
+SUPERVISORS = frozenset({Role.SUPERVISOR, Role.ADMIN})
+NOBODY: frozenset[Role] = frozenset()
+
+# The roles that make an account a console account; a session with none of them is refused.
+CONSOLE_ROLES = READERS
+
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+@dataclass(frozen=True, slots=True)
+class RouteRule:
+    """One route: who may call it, and what the console does when the caller may not."""
+
+    method: str
+    path: str
+    roles: frozenset[Role]
+    # Reachable without a session: only the login page and the login call itself.
+    public: bool = False
+    # A page for a browser: without a session it redirects to the login page instead of a 401.
+    page: bool = False
+    # The service the route's own calls go to, named when it is down ("the jobs service is
+    # unavailable"); the session check before it names the identity service itself.
+    backend: str = ""
+
+    @property
+    def mutating(self) -> bool:
+        """True when the call changes something, so it needs the CSRF header."""
+        return self.method not in SAFE_METHODS
+
+    def allows(self, roles: frozenset[Role]) -> bool:
+        """True when a session with these roles may call the route."""
+        return self.public or bool(self.roles & roles)
+
+
+_IDENTITY = "identity"
+_JOBS = "jobs"
+_APPROVAL = "approval"
+
+ROUTE_RULES: tuple[RouteRule, ...] = (
+    RouteRule("GET", "/", READERS, page=True),
+    RouteRule("GET", "/login", NOBODY, public=True, page=True),
+    RouteRule("POST", "/api/session", NOBODY, public=True, backend=_IDENTITY),
+    RouteRule("GET", "/api/session", READERS, backend=_IDENTITY),
+    RouteRule("DELETE", "/api/session", READERS, backend=_IDENTITY),
+    RouteRule("GET", "/api/status", READERS),
+    RouteRule("GET", "/api/events", READERS),
+    RouteRule("GET", "/api/jobs", READERS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs", OPERATORS, backend=_JOBS),
+    RouteRule("GET", "/api/jobs/{job_id}", READERS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/start", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/revoke-start", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/pause", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/resume", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/stop", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/abort", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/cancel", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/jobs/{job_id}/clear", OPERATORS, backend=_JOBS),
+    RouteRule("GET", "/api/approvals", READERS, backend=_APPROVAL),
+    RouteRule("GET", "/api/approvals/{approval_id}", READERS, backend=_APPROVAL),
+    RouteRule("POST", "/api/approvals/{approval_id}/approve", OPERATORS, backend=_APPROVAL),
+    RouteRule("POST", "/api/approvals/{approval_id}/reject", OPERATORS, backend=_APPROVAL),
+    RouteRule("GET", "/api/leases", READERS, backend=_APPROVAL),
+    RouteRule("POST", "/api/leases/{lease_id}/revoke", SUPERVISORS, backend=_APPROVAL),
+)
+
+_BY_ROUTE = {(rule.method, rule.path): rule for rule in ROUTE_RULES}
+if len(_BY_ROUTE) != len(ROUTE_RULES):
+    raise RuntimeError("ROUTE_RULES has two rows for the same method and path")
+
+
+def rule_for(method: str, path: str) -> RouteRule | None:
+    """The row for a route (its path template, e.g. `/api/jobs/{job_id}`), or None."""
+    return _BY_ROUTE.get((method, path))

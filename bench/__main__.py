@@ -154,7 +154,7 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
                 issued_ns=now,
                 deadline_ns=now + 2_000_000_000,
                 mode=CellMode.AUTO,
-                source=Actor("cell.approval", "bench"),
+                source=Actor("bench", "bench"),
                 approval_id=f"bench-{seq}",
                 safety_revision=current.revision,
             )

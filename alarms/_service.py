@@ -1,71 +1,209 @@
-"""The alarms service process, for now: each safety reason shows as an active critical alarm.
-
-The ISA-18.2 engine (states, shelving, journal, KPIs) comes with its own issue; until then the
-alarm view mirrors the safety snapshot so that nothing abnormal goes unseen.
-"""
+"""The alarms service process: the engine fed from the mirrored safety and status feeds, its
+journal, the ledger record of every operator action, and the AlarmView/AlarmActions caps."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator
-from typing import Any
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 
+from alarms._definitions import DEFINITIONS, AlarmDefinition, AlarmInputs
+from alarms._engine import AlarmEngine, EngineSettings
+from alarms._journal import QUERY_LIMIT_MAX, AlarmJournal, journal_path, open_journal
+from alarms._kpis import compute_kpis
 from cell import (
+    ActionRefusal,
+    ActionResult,
+    ActiveAlarms,
+    Actor,
+    AlarmAction,
+    AlarmActionsServer,
+    AlarmKpis,
+    AlarmViewServer,
+    AuditEntryDraft,
+    CellStatus,
+    Clock,
     Exports,
     Feed,
+    JournalEntry,
+    JournalQuery,
+    Role,
     SafetySnapshot,
     ServiceContext,
     mirror_safety,
-    schema,
+    mirror_status,
     unknown_safety,
 )
 
 log = logging.getLogger(__name__)
 
+Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
+_DAY_NS = 24 * 3600 * 1_000_000_000
+# Rows this far before a KPI window still count for the stale figure (an alarm standing since).
+STALE_LOOKBACK_NS = 7 * _DAY_NS
 
-class _View(schema.alarms.AlarmView.Server):  # type: ignore[misc]
-    def __init__(self, safety: Feed[SafetySnapshot]) -> None:
+
+class AlarmService:
+    """The engine, its journal and its ledger record, driven by the safety and status feeds."""
+
+    def __init__(
+        self,
+        definitions: Iterable[AlarmDefinition],
+        journal: AlarmJournal,
+        clock: Clock,
+        record: Recorder | None,
+        settings: EngineSettings | None = None,
+    ) -> None:
+        self._engine = AlarmEngine(definitions, clock, settings)
+        self._journal = journal
+        self._clock = clock
+        self._record = record
+        self._wake = asyncio.Event()
+        self._events: frozenset[str] = frozenset()
+        self._safety: Feed[SafetySnapshot] = Feed(unknown_safety())
+        self.alarms: Feed[ActiveAlarms] = Feed(())
+
+    @property
+    def engine(self) -> AlarmEngine:
+        """The engine, for diagnostics and tests."""
+        return self._engine
+
+    async def run(self, safety: Feed[SafetySnapshot], status: Feed[CellStatus]) -> None:
+        """Feed every reading and every due timer to the engine, for the service's life."""
         self._safety = safety
+        async with asyncio.TaskGroup() as group:
+            group.create_task(self._watch(safety))
+            group.create_task(self._watch(status))
+            while True:
+                self._wake.clear()
+                inputs = AlarmInputs(safety.latest, status.latest, self._events)
+                await self._commit(self._engine.update(inputs))
+                await self._sleep_until_due()
 
-    async def active(self, _context: Any, **_: Any) -> None:
-        snapshot = self._safety.latest
-        alarms = _context.results.init("alarms", len(snapshot.reasons))
-        for alarm, reason in zip(alarms, snapshot.reasons, strict=True):
-            alarm.key = f"safety.{reason.value}"
-            alarm.text = reason.text
-            alarm.priority = "critical"
-            alarm.state = "unackActive"
-            alarm.sinceNs = snapshot.taken_at_ns
+    async def set_events(self, events: frozenset[str]) -> None:
+        """The supervisor events in force (restarts, verify failures, drive EMCY)."""
+        self._events = events
+        self._wake.set()
 
-    async def journal(self, query: Any, _context: Any, **_: Any) -> None:
-        _context.results.init("entries", 0)
-
-    async def kpis(self, _context: Any, **_: Any) -> None:
-        _context.results.init("kpis")
-
-    async def subscribe(self, sink: Any, _context: Any, **_: Any) -> None:
-        raise PermissionError("alarm subscriptions are not available in this version")
-
-
-class _Actions(schema.alarms.AlarmActions.Server):  # type: ignore[misc]
     async def act(
         self,
         key: str,
-        action: Any,
-        actor: Any,
+        action: AlarmAction,
+        actor: Actor,
+        roles: frozenset[Role],
         comment: str,
-        durationS: int,
-        _context: Any,
-        **_: Any,
-    ) -> None:
-        _context.results.done = False
-        _context.results.reason = "alarm actions are not available in this version"
+        duration_s: int,
+    ) -> ActionResult:
+        """Take an action for a named person (the role checked here too), and record it."""
+        if not actor.person:
+            result = ActionResult.refused(ActionRefusal.ROLE, "an alarm action needs a person")
+        else:
+            result, entries = self._engine.act(
+                key, action, actor.person, roles, comment, float(duration_s)
+            )
+            await self._commit(entries)
+            self._wake.set()  # a shelve timer may have started or ended
+        return await self._recorded(key, action, actor, comment, duration_s, result)
+
+    async def journal(self, query: JournalQuery) -> list[JournalEntry]:
+        """Search the journal."""
+        return await self._journal.query(query)
+
+    async def kpis(self, from_ns: int, to_ns: int) -> AlarmKpis:
+        """The KPIs over [from_ns, to_ns]; zeros mean the last 24 h."""
+        to_ns = to_ns or self._clock.wall_ns()
+        from_ns = from_ns or to_ns - _DAY_NS
+        if to_ns <= from_ns:
+            from_ns = to_ns - 1
+        rows = await self._journal.query(
+            JournalQuery(from_ns=from_ns - STALE_LOOKBACK_NS, to_ns=to_ns, limit=QUERY_LIMIT_MAX)
+        )
+        return compute_kpis(rows, from_ns, to_ns)
+
+    async def _commit(self, entries: list[JournalEntry]) -> None:
+        if not entries:
+            return
+        # Waits when the journal's queue is full: the engine slows down, no row is lost.
+        await self._journal.append_many(entries)
+        for entry in entries:
+            if entry.event in ("activate", "clear", "reset"):
+                log.info(
+                    "alarm %s %s",
+                    entry.key,
+                    entry.event,
+                    extra={"priority": entry.priority.value, "state": entry.state.value},
+                )
+        await self.alarms.publish(tuple(self._engine.active()))
+
+    async def _recorded(
+        self,
+        key: str,
+        action: AlarmAction,
+        actor: Actor,
+        comment: str,
+        duration_s: int,
+        result: ActionResult,
+    ) -> ActionResult:
+        if self._record is None:
+            return result
+        safety = self._safety.latest
+        draft = AuditEntryDraft(
+            action=f"alarm.{action.value}",
+            result="done" if result.done else f"refused: {result.reason}",
+            person=actor.person,
+            parameters={
+                "key": key,
+                "comment": comment,
+                "duration_s": duration_s,
+                "via": actor.service,
+                "terminal": actor.terminal,
+            },
+            cell_mode=safety.mode.value,
+            safety_revision=safety.revision,
+        )
+        try:
+            await self._record(draft)
+        except Exception as err:
+            # The journal already holds the action with the person and comment; say so.
+            log.warning("alarm action %s on %s not in the ledger: %s", action.value, key, err)
+            note = "not recorded in the audit ledger (unavailable); kept in the alarm journal"
+            return ActionResult(result.done, f"{result.reason} {note}".strip(), result.refusal)
+        return result
+
+    async def _watch(self, feed: Feed[SafetySnapshot] | Feed[CellStatus]) -> None:
+        async for _ in feed.follow():
+            self._wake.set()
+
+    async def _sleep_until_due(self) -> None:
+        due = self._engine.next_due_ns()
+        waits: list[asyncio.Task[None]] = [asyncio.ensure_future(self._wait_wake())]
+        if due is not None:
+            delay_s = max(0.0, (due - self._clock.monotonic_ns()) / 1e9)
+            waits.append(asyncio.ensure_future(self._clock.sleep(delay_s)))
+        try:
+            await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for wait in waits:
+                wait.cancel()
+
+    async def _wait_wake(self) -> None:
+        await self._wake.wait()
 
 
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
-    """Mirror safety and serve the alarm view."""
+    """Mirror safety and status, run the engine and its journal, serve the alarm caps."""
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
+    status: Feed[CellStatus] = Feed(CellStatus.unknown())
     context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
-    yield Exports(servers={"alarmView": _View(safety), "alarmActions": _Actions()})
+    context.tasks.create_task(mirror_status(context.grants, status, context.clock))
+    async with open_journal(journal_path(context.settings.state_path)) as journal:
+        service = AlarmService(DEFINITIONS, journal, context.clock, context.recorder())
+        context.tasks.create_task(service.run(safety, status))
+        yield Exports(
+            servers={
+                "alarmView": AlarmViewServer(service.alarms, service, context.tasks),
+                "alarmActions": AlarmActionsServer(service),
+            }
+        )

@@ -4,6 +4,28 @@ Every other package depends on this one; this one depends on none of them.
 """
 
 from cell import _schema as schema
+from cell._alarmcaps import (
+    ActiveAlarms,
+    AlarmActionsClient,
+    AlarmActionsHandler,
+    AlarmActionsServer,
+    AlarmViewClient,
+    AlarmViewHandler,
+    AlarmViewServer,
+)
+from cell._alarmtypes import (
+    ActionRefusal,
+    ActionResult,
+    AlarmAction,
+    AlarmInfo,
+    AlarmKpis,
+    AlarmPriority,
+    AlarmState,
+    JournalEntry,
+    JournalQuery,
+    journal_csv,
+    sort_for_operator,
+)
 from cell._approvalcaps import (
     ApprovalDeskClient,
     ApprovalDeskHandler,
@@ -98,7 +120,21 @@ from cell._types import (
 
 __all__ = [
     "JOB_ORDER_LIMITS",
+    "ActionRefusal",
+    "ActionResult",
+    "ActiveAlarms",
     "Actor",
+    "AlarmAction",
+    "AlarmActionsClient",
+    "AlarmActionsHandler",
+    "AlarmActionsServer",
+    "AlarmInfo",
+    "AlarmKpis",
+    "AlarmPriority",
+    "AlarmState",
+    "AlarmViewClient",
+    "AlarmViewHandler",
+    "AlarmViewServer",
     "ApprovalAction",
     "ApprovalDeskClient",
     "ApprovalDeskHandler",
@@ -154,6 +190,8 @@ __all__ = [
     "JobState",
     "JobStatus",
     "JobSubstate",
+    "JournalEntry",
+    "JournalQuery",
     "LeaseGrant",
     "LeaseHandler",
     "LeaseInfo",
@@ -183,10 +221,12 @@ __all__ = [
     "Transition",
     "TransitionResult",
     "UserInfo",
+    "journal_csv",
     "load_settings",
     "mirror_safety",
     "mirror_status",
     "run_service",
     "schema",
+    "sort_for_operator",
     "unknown_safety",
 ]

@@ -1,9 +1,10 @@
 @0xed80f218839d11d9;
-# Alarms on the ISA-18.2 / IEC 62682 model.
+# Alarms on the ISA-18.2 / IEC 62682 model (as mirrored by OPC UA Part 9).
 
 using Common = import "/common.capnp";
 
 enum AlarmPriority {
+  # How urgently an operator must respond, by consequence and time to respond.
   low @0;
   medium @1;
   high @2;
@@ -11,6 +12,7 @@ enum AlarmPriority {
 }
 
 enum AlarmState {
+  # The ISA-18.2 core states; shelving, suppression and out of service are overlays on top.
   normal @0;
   unackActive @1;
   ackActive @2;
@@ -24,58 +26,92 @@ struct Alarm {
   priority @2 :AlarmPriority;
   state @3 :AlarmState;
   latched @4 :Bool;
+  # Latched and still waiting for a reset.
   shelved @5 :Bool;
   suppressed @6 :Bool;
+  # Suppressed by design (the cell mode makes the condition expected).
   outOfService @7 :Bool;
   firstOut @8 :Bool;
+  # The first alarm of a trip cascade: the likely root cause.
   chattering @9 :Bool;
+  # Its condition came and went three or more times in the last minute.
   silenced @10 :Bool;
   sinceNs @11 :Int64;
+  # Wall time (ns since the epoch) it became active, or entered its current state.
   action @12 :Text;
   # What the operator should do.
+  shelvedUntilNs @13 :Int64;
+  # Wall time a timed shelve ends; 0 for a one-shot shelve or when not shelved.
 }
 
 struct JournalEntry {
+  # One transition of one alarm point, as the journal keeps it.
   atNs @0 :Int64;
+  # Wall time, ns since the epoch.
   key @1 :Text;
   state @2 :AlarmState;
+  # The state after the transition.
   event @3 :Text;
+  # activate, clear, ack, silence, shelve, unshelve, shelveExpired, reset, suppress, ...
   value @4 :Text;
   person @5 :Text;
   comment @6 :Text;
+  priority @7 :AlarmPriority;
 }
 
 struct JournalQuery {
+  # A search of the journal; empty text and zero times mean "any".
   fromNs @0 :Int64;
   toNs @1 :Int64;
   key @2 :Text;
   priority @3 :Text;
   limit @4 :UInt32 = 1000;
+  state @5 :Text;
+}
+
+struct KeyCount {
+  # How often one alarm (or one priority) went active.
+  key @0 :Text;
+  count @1 :UInt32;
 }
 
 struct Kpis {
+  # Alarm-system performance over a window (EEMUA 191 / ISA-18.2 figures).
   alarmsPer10Min @0 :Float64;
   floodTimePct @1 :Float64;
+  # Share of the window with 10 or more activations in the 10 minutes before.
   chattering @2 :UInt32;
+  # Alarm points that chattered (3 or more activations in 60 s) in the window.
   stale @3 :UInt32;
+  # Alarms active for more than 24 h at the end of the window.
   ackLatencyMedianS @4 :Float64;
   ackLatencyP95S @5 :Float64;
+  activations @6 :UInt32;
+  windowS @7 :Float64;
+  floodTimeS @8 :Float64;
+  topTen @9 :List(KeyCount);
+  priorityDistribution @10 :List(KeyCount);
+  acks @11 :UInt32;
 }
 
 interface AlarmSink {
-  # Holding this cap lets its holder push alarm changes to the sink's owner; nothing else.
-  push @0 (alarm :Alarm) -> ();
+  # Holding this cap lets its holder push alarm lists to the sink's owner; nothing else.
+  push @0 (alarms :List(Alarm)) -> ();
+  # The whole current alarm list, after each change (latest value: a slow sink skips lists).
 }
 
 interface AlarmView {
   # Holding this cap grants authority to read alarms, the journal and the KPIs; no action.
   active @0 () -> (alarms :List(Alarm));
+  # Every alarm not in Normal, and every shelved or out-of-service one.
   journal @1 (query :JournalQuery) -> (entries :List(JournalEntry));
-  kpis @2 () -> (kpis :Kpis);
+  kpis @2 (fromNs :Int64, toNs :Int64) -> (kpis :Kpis);
+  # Over [fromNs, toNs]; zeros mean the last 24 h.
   subscribe @3 (sink :AlarmSink) -> (subscription :Common.Subscription);
 }
 
 enum AlarmActionKind {
+  # Each a separate, audited operator action.
   ack @0;
   silence @1;
   shelve @2;
@@ -89,5 +125,7 @@ interface AlarmActions {
   # Holding this cap grants authority to act on alarms on behalf of the named actor, whose role
   # the alarm service checks; it grants no command to the cell.
   act @0 (key :Text, action :AlarmActionKind, actor :Common.Actor, comment :Text,
-          durationS :UInt32) -> (done :Bool, reason :Text);
+          durationS :UInt32, roles :List(Text)) -> (done :Bool, reason :Text, refusal :Text);
+  # `roles` are the roles the relaying service verified for the person (the web asks the
+  # identity service); `refusal` names why not (`role`, `reasonRequired`, ...), empty when done.
 }

@@ -1,1 +1,24 @@
 """The alarms service: ISA-18.2 alarm engine, journal and KPIs."""
+
+from alarms._definitions import DEFINITIONS, AlarmDefinition, AlarmInputs, apply_overrides
+from alarms._engine import AlarmEngine, EngineSettings, may_act
+from alarms._journal import AlarmJournal, JournalStatistics, journal_path, open_journal
+from alarms._kpis import compute_kpis
+from alarms._service import AlarmService, build
+
+__all__ = [
+    "DEFINITIONS",
+    "AlarmDefinition",
+    "AlarmEngine",
+    "AlarmInputs",
+    "AlarmJournal",
+    "AlarmService",
+    "EngineSettings",
+    "JournalStatistics",
+    "apply_overrides",
+    "build",
+    "compute_kpis",
+    "journal_path",
+    "may_act",
+    "open_journal",
+]

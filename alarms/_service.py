@@ -19,6 +19,7 @@ from cell import (
     Actor,
     AlarmAction,
     AlarmActionsServer,
+    AlarmInfo,
     AlarmKpis,
     AlarmViewServer,
     AuditEntryDraft,
@@ -105,6 +106,10 @@ class AlarmService:
             await self._commit(entries)
             self._wake.set()  # a shelve timer may have started or ended
         return await self._recorded(key, action, actor, comment, duration_s, result)
+
+    async def active(self) -> list[AlarmInfo]:
+        """The alarm list as last published: highest priority first, then oldest."""
+        return list(self.alarms.latest)
 
     async def journal(self, query: JournalQuery) -> list[JournalEntry]:
         """Search the journal."""

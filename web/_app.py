@@ -17,7 +17,7 @@ from cell._clock import Clock, SystemClock
 from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import CellStatus, SafetySnapshot
-from web import _approvals, _events, _jobs, _leases, _pages, _session, _status
+from web import _alarms, _approvals, _events, _jobs, _leases, _pages, _session, _status
 from web._auth import AuthoriseDep
 from web._bodylimit import BodyLimit
 from web._console import Console, Recorder, console_of
@@ -25,7 +25,7 @@ from web._errors import install_error_handlers
 from web._headers import SecurityHeaders
 from web._hub import StatusHub
 from web._jobwatch import CurrentJobWatch
-from web._ports import ApprovalDeskPort, IdentityPort, JobOrdersPort
+from web._ports import AlarmsPort, ApprovalDeskPort, IdentityPort, JobOrdersPort
 from web._ratelimit import LoginLimit, LoginLimiter
 from web._roles import rule_for
 
@@ -71,6 +71,7 @@ def create_app(
     login_limit: LoginLimit | None = None,
     job_poll_s: float = 1.0,
     record: Recorder | None = None,
+    alarms: AlarmsPort | None = None,
 ) -> FastAPI:
     """Build the console app on read-only feeds and the services it relays people's requests to.
 
@@ -125,12 +126,13 @@ def create_app(
         secure_cookies=secure_cookies,
         secret=secret,
         record=record,
+        alarms=alarms,
     )
     install_error_handlers(app, secure_cookies=secure_cookies, clock=clock)
     # Added first, so it runs inside SecurityHeaders and its 413 gets the headers too.
     app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
     app.add_middleware(SecurityHeaders)
-    for module in (_session, _status, _events, _jobs, _approvals, _leases, _pages):
+    for module in (_session, _status, _events, _jobs, _approvals, _leases, _alarms, _pages):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=_HERE / "static"), name="static")
     _check_every_route_has_a_rule(app)

@@ -14,7 +14,7 @@ from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import AuditEntryDraft, CellStatus, SafetySnapshot
 from web._hub import StatusHub
-from web._ports import ApprovalDeskPort, IdentityPort, JobOrdersPort
+from web._ports import AlarmsPort, ApprovalDeskPort, IdentityPort, JobOrdersPort
 from web._ratelimit import LoginLimiter
 
 Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
@@ -42,6 +42,8 @@ class Console:
     secret: bytes = field(repr=False)
     # Where refusals of verified people go (the ledger); None in tests that do not care.
     record: Recorder | None = None
+    # The alarm service; None where a console is built without one (its routes answer 503).
+    alarms: AlarmsPort | None = None
 
 
 def console_of(app: FastAPI) -> Console:

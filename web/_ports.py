@@ -9,7 +9,23 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from cell._approvaltypes import ApprovalRecord, Decision, LeaseInfo, LoginResult, Session, Signature
+from cell._alarmtypes import (
+    ActionResult,
+    AlarmAction,
+    AlarmInfo,
+    AlarmKpis,
+    JournalEntry,
+    JournalQuery,
+)
+from cell._approvaltypes import (
+    ApprovalRecord,
+    Decision,
+    LeaseInfo,
+    LoginResult,
+    Role,
+    Session,
+    Signature,
+)
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from cell._types import Actor
 
@@ -77,4 +93,32 @@ class JobOrdersPort(Protocol):
 
     async def get(self, job_order_id: str) -> JobStatus | None:
         """One job order, or None when there is none with that id."""
+        ...
+
+
+class AlarmsPort(Protocol):
+    """Reads alarms, the journal and the KPIs, and relays a person's alarm actions."""
+
+    async def active(self) -> list[AlarmInfo]:
+        """The alarm list: highest priority first, then oldest."""
+        ...
+
+    async def journal(self, query: JournalQuery) -> list[JournalEntry]:
+        """Search the alarm journal, oldest first."""
+        ...
+
+    async def kpis(self, from_ns: int, to_ns: int) -> AlarmKpis:
+        """The KPIs over a window; zeros mean the last 24 h."""
+        ...
+
+    async def act(
+        self,
+        key: str,
+        action: AlarmAction,
+        actor: Actor,
+        roles: frozenset[Role],
+        comment: str,
+        duration_s: int,
+    ) -> ActionResult:
+        """Ask the alarm service for an action; it checks the role again and may refuse."""
         ...

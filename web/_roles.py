@@ -14,6 +14,7 @@ from cell._approvaltypes import Role
 READERS = frozenset({Role.VIEWER, Role.OPERATOR, Role.SUPERVISOR, Role.ADMIN})
 OPERATORS = frozenset({Role.OPERATOR, Role.SUPERVISOR, Role.ADMIN})
 SUPERVISORS = frozenset({Role.SUPERVISOR, Role.ADMIN})
+ADMINS = frozenset({Role.ADMIN})
 NOBODY: frozenset[Role] = frozenset()
 
 # The roles that make an account a console account; a session with none of them is refused.
@@ -50,6 +51,7 @@ class RouteRule:
 _IDENTITY = "identity"
 _JOBS = "jobs"
 _APPROVAL = "approval"
+_ALARMS = "alarms"
 
 ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("GET", "/", READERS, page=True),
@@ -76,6 +78,18 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("POST", "/api/approvals/{approval_id}/reject", OPERATORS, backend=_APPROVAL),
     RouteRule("GET", "/api/leases", READERS, backend=_APPROVAL),
     RouteRule("POST", "/api/leases/{lease_id}/revoke", SUPERVISORS, backend=_APPROVAL),
+    # The alarm service checks the role again (ISA-18.2: shelving is for authorised roles).
+    RouteRule("GET", "/api/alarms", READERS, backend=_ALARMS),
+    RouteRule("GET", "/api/alarms/journal", READERS, backend=_ALARMS),
+    RouteRule("GET", "/api/alarms/journal.csv", READERS, backend=_ALARMS),
+    RouteRule("GET", "/api/alarms/kpis", READERS, backend=_ALARMS),
+    RouteRule("POST", "/api/alarms/{key}/ack", OPERATORS, backend=_ALARMS),
+    RouteRule("POST", "/api/alarms/{key}/silence", OPERATORS, backend=_ALARMS),
+    RouteRule("POST", "/api/alarms/{key}/reset", OPERATORS, backend=_ALARMS),
+    RouteRule("POST", "/api/alarms/{key}/shelve", SUPERVISORS, backend=_ALARMS),
+    RouteRule("POST", "/api/alarms/{key}/unshelve", SUPERVISORS, backend=_ALARMS),
+    RouteRule("POST", "/api/alarms/{key}/out-of-service", ADMINS, backend=_ALARMS),
+    RouteRule("POST", "/api/alarms/{key}/return-to-service", ADMINS, backend=_ALARMS),
 )
 
 _BY_ROUTE = {(rule.method, rule.path): rule for rule in ROUTE_RULES}

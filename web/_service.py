@@ -22,8 +22,25 @@ from cell import (
     mirror_status,
     unknown_safety,
 )
+from cell._alarmcaps import AlarmActionsClient, AlarmViewClient
+from cell._alarmtypes import (
+    ActionResult,
+    AlarmAction,
+    AlarmInfo,
+    AlarmKpis,
+    JournalEntry,
+    JournalQuery,
+)
 from cell._approvalcaps import ApprovalDeskClient, IdentityClient
-from cell._approvaltypes import ApprovalRecord, Decision, LeaseInfo, LoginResult, Session, Signature
+from cell._approvaltypes import (
+    ApprovalRecord,
+    Decision,
+    LeaseInfo,
+    LoginResult,
+    Role,
+    Session,
+    Signature,
+)
 from cell._jobcaps import JobOrdersClient
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from web._app import create_app
@@ -148,6 +165,40 @@ class _JobOrders:
         return await self._grant.client.get(job_order_id)
 
 
+class _Alarms:
+    """AlarmsPort over the current alarmView and alarmActions grants."""
+
+    def __init__(
+        self, view: _FreshGrant[AlarmViewClient], actions: _FreshGrant[AlarmActionsClient]
+    ) -> None:
+        self._view = view
+        self._actions = actions
+
+    async def active(self) -> list[AlarmInfo]:
+        """Relay."""
+        return await self._view.client.active()
+
+    async def journal(self, query: JournalQuery) -> list[JournalEntry]:
+        """Relay."""
+        return await self._view.client.journal(query)
+
+    async def kpis(self, from_ns: int, to_ns: int) -> AlarmKpis:
+        """Relay."""
+        return await self._view.client.kpis(from_ns, to_ns)
+
+    async def act(
+        self,
+        key: str,
+        action: AlarmAction,
+        actor: Actor,
+        roles: frozenset[Role],
+        comment: str,
+        duration_s: int,
+    ) -> ActionResult:
+        """Relay."""
+        return await self._actions.client.act(key, action, actor, roles, comment, duration_s)
+
+
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Start the HTTP console on the configured address; stop it on the way out."""
@@ -160,7 +211,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     identity = _FreshGrant(context, "identity", IdentityClient)
     desk = _FreshGrant(context, "approvalDesk", ApprovalDeskClient)
     orders = _FreshGrant(context, "jobOrders", JobOrdersClient)
-    for grant in (identity, desk, orders):
+    alarm_view = _FreshGrant(context, "alarmView", AlarmViewClient)
+    alarm_actions = _FreshGrant(context, "alarmActions", AlarmActionsClient)
+    for grant in (identity, desk, orders, alarm_view, alarm_actions):
         context.tasks.create_task(grant.keep_fresh())
     app = create_app(
         safety=safety,
@@ -169,6 +222,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         identity=_Identity(identity),
         approvals=_ApprovalDesk(desk),
         jobs=_JobOrders(orders),
+        alarms=_Alarms(alarm_view, alarm_actions),
         secret=secret,
         clock=context.clock,
         secure_cookies=settings.web_tls_in_front,

@@ -66,6 +66,7 @@ def app(feeds: Feeds, services: Services, heartbeat_s: float) -> FastAPI:
         identity=services.identity,
         approvals=services.desk,
         jobs=services.jobs,
+        alarms=services.alarms,
         secret=secrets.token_bytes(32),
         clock=services.clock,
         heartbeat_s=heartbeat_s,

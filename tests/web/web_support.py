@@ -6,12 +6,20 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
 
 from cell import ServiceUnavailable
+from cell._alarmtypes import (
+    ActionResult,
+    AlarmAction,
+    AlarmInfo,
+    AlarmKpis,
+    JournalEntry,
+    JournalQuery,
+)
 from cell._approvaltypes import (
     ApprovalAction,
     ApprovalRecord,
@@ -463,6 +471,43 @@ def job_status(
     )
 
 
+class FakeAlarms(_Fake):
+    """An alarm service that lists what a test puts in and takes every action."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.alarms: list[AlarmInfo] = []
+        self.entries: list[JournalEntry] = []
+
+    async def active(self) -> list[AlarmInfo]:
+        """The alarms put in."""
+        self._called("active")
+        return list(self.alarms)
+
+    async def journal(self, query: JournalQuery) -> list[JournalEntry]:
+        """The entries put in."""
+        self._called("journal", query)
+        return list(self.entries)
+
+    async def kpis(self, from_ns: int, to_ns: int) -> AlarmKpis:
+        """All zero."""
+        self._called("kpis", from_ns, to_ns)
+        return AlarmKpis(600.0, 0, 0.0, 0.0, 0.0, 0, 0, 0, 0.0, 0.0, (), ())
+
+    async def act(
+        self,
+        key: str,
+        action: AlarmAction,
+        actor: Actor,
+        roles: frozenset[Role],
+        comment: str,
+        duration_s: int,
+    ) -> ActionResult:
+        """Done, always."""
+        self._called("act", key, action, actor, roles, comment, duration_s)
+        return ActionResult(done=True)
+
+
 @dataclass
 class Services:
     """The fakes behind one console app."""
@@ -471,6 +516,7 @@ class Services:
     identity: FakeIdentity
     desk: FakeApprovalDesk
     jobs: FakeJobOrders
+    alarms: FakeAlarms = field(default_factory=FakeAlarms)
 
 
 @dataclass

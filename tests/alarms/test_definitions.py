@@ -1,0 +1,42 @@
+"""The shipped alarm table: every safety reason has a row, and sites can override behaviour."""
+
+from __future__ import annotations
+
+import pytest
+
+from alarms._definitions import DEFINITIONS, apply_overrides
+from cell import AlarmPriority, CellMode, SafetyReason
+
+
+def test_every_safety_reason_has_an_alarm_with_words_and_an_action() -> None:
+    keys = {d.key for d in DEFINITIONS}
+    assert {f"safety.{r.value}" for r in SafetyReason} <= keys
+    assert len(keys) == len(DEFINITIONS)
+    assert all(d.text and d.action for d in DEFINITIONS)
+
+
+def test_trips_are_latched_at_the_right_priority() -> None:
+    by_key = {d.key: d for d in DEFINITIONS}
+    for key in ("safety.estop", "safety.safety_plc_fault"):
+        assert by_key[key].priority is AlarmPriority.CRITICAL and by_key[key].latched
+    for key in ("safety.guard_door_open", "safety.light_curtain_interrupted"):
+        assert by_key[key].priority is AlarmPriority.HIGH and by_key[key].latched
+    assert by_key["safety.link_down"].priority is AlarmPriority.HIGH
+    assert by_key["safety.safety_reset_required"].priority is AlarmPriority.MEDIUM
+    assert {"robot.fault", "cell.program_select_refused", "cell.comm_watchdog_lost"} <= set(by_key)
+
+
+def test_overrides_change_behaviour_and_refuse_unknown_names() -> None:
+    changed = apply_overrides(
+        DEFINITIONS,
+        {"safety.muting_active": {"priority": "medium", "suppressed_in_modes": ["t1"]}},
+    )
+    muting = next(d for d in changed if d.key == "safety.muting_active")
+    assert muting.priority is AlarmPriority.MEDIUM
+    assert muting.suppressed_in_modes == frozenset({CellMode.T1})
+    with pytest.raises(ValueError, match="do not exist"):
+        apply_overrides(DEFINITIONS, {"no.such": {"priority": "low"}})
+    with pytest.raises(ValueError, match="cannot be overridden"):
+        apply_overrides(DEFINITIONS, {"safety.estop": {"condition": "x"}})
+    with pytest.raises(ValueError, match="bad on_delay_s"):
+        apply_overrides(DEFINITIONS, {"safety.estop": {"on_delay_s": -1}})

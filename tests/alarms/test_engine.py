@@ -1,0 +1,260 @@
+"""The ISA-18.2 engine on a fake clock: states, latching, delays, overlays, chatter, first-out."""
+
+from __future__ import annotations
+
+from alarms._engine import AlarmEngine
+from cell import (
+    ActionRefusal,
+    AlarmAction,
+    AlarmState,
+    CellMode,
+    FakeClock,
+    Role,
+    SafetyReason,
+)
+from tests.alarms.alarm_support import engine_on, inputs
+
+R = SafetyReason
+VIEWER = frozenset({Role.VIEWER})
+OPERATOR = frozenset({Role.OPERATOR})
+SUPERVISOR = frozenset({Role.SUPERVISOR})
+ADMIN = frozenset({Role.ADMIN})
+ESTOP = "safety.estop"
+DOOR = "safety.guard_door_open"
+IMAGE = "safety.image_corrupt"
+LINK = "safety.link_down"
+
+
+def state(engine: AlarmEngine, key: str) -> AlarmState:
+    """The state of one alarm point."""
+    info = engine.info(key)
+    assert info is not None
+    return info.state
+
+
+def events(entries: list[object], key: str) -> list[str]:
+    """The journal events of one alarm point, in order."""
+    return [e.event for e in entries if getattr(e, "key", "") == key]  # type: ignore[attr-defined]
+
+
+def test_active_acknowledged_then_cleared_goes_back_to_normal() -> None:
+    engine = engine_on(FakeClock())
+    assert events(engine.update(inputs(R.IMAGE_CORRUPT)), IMAGE) == ["activate", "first_out"]
+    assert state(engine, IMAGE) is AlarmState.UNACK_ACTIVE
+    result, entries = engine.act(IMAGE, AlarmAction.ACK, "op1", OPERATOR, "seen")
+    assert result.done
+    assert entries[0].person == "op1" and entries[0].comment == "seen"
+    assert state(engine, IMAGE) is AlarmState.ACK_ACTIVE
+    engine.update(inputs())
+    assert state(engine, IMAGE) is AlarmState.NORMAL
+    assert engine.active() == []
+
+
+def test_cleared_before_ack_waits_for_the_ack_and_can_come_back() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    engine.update(inputs())
+    assert state(engine, IMAGE) is AlarmState.RETURNED_UNACK
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    assert state(engine, IMAGE) is AlarmState.UNACK_ACTIVE
+    engine.update(inputs())
+    result, _ = engine.act(IMAGE, AlarmAction.ACK, "op1", OPERATOR)
+    assert result.done
+    assert state(engine, IMAGE) is AlarmState.NORMAL
+    again, _ = engine.act(IMAGE, AlarmAction.ACK, "op1", OPERATOR)
+    assert again.refusal is ActionRefusal.NOTHING_TO_ACK
+
+
+def test_latched_estop_stays_until_reset_and_reset_needs_the_cause_gone() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.ESTOP))
+    engine.act(ESTOP, AlarmAction.ACK, "op1", OPERATOR)
+    refused, _ = engine.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR, "try")
+    assert refused.refusal is ActionRefusal.CONDITION_PRESENT
+    engine.update(inputs())
+    info = engine.info(ESTOP)
+    assert info is not None and info.latched and info.state is AlarmState.ACK_ACTIVE
+    viewer, _ = engine.act(ESTOP, AlarmAction.RESET, "viewer", VIEWER)
+    assert viewer.refusal is ActionRefusal.ROLE
+    done, entries = engine.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR, "inspected")
+    assert done.done and entries[0].event == "reset" and entries[0].person == "op1"
+    assert state(engine, ESTOP) is AlarmState.NORMAL
+    nothing, _ = engine.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR)
+    assert nothing.refusal is ActionRefusal.NOTHING_TO_RESET
+    not_latched, _ = engine.act(IMAGE, AlarmAction.RESET, "op1", OPERATOR)
+    assert not_latched.refusal is ActionRefusal.NOT_LATCHED
+
+
+def test_unacked_latched_alarm_after_reset_still_wants_its_ack() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.ESTOP))
+    engine.update(inputs())
+    assert state(engine, ESTOP) is AlarmState.UNACK_ACTIVE
+    engine.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR)
+    assert state(engine, ESTOP) is AlarmState.RETURNED_UNACK
+
+
+async def test_on_delay_ignores_a_blip_and_off_delay_rides_through_bounces() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.LINK_DOWN))
+    await clock.advance(0.5)
+    engine.update(inputs())
+    await clock.advance(2)
+    assert engine.tick() == [] and state(engine, LINK) is AlarmState.NORMAL
+    engine.update(inputs(R.LINK_DOWN))
+    await clock.advance(0.9)
+    assert engine.tick() == []
+    due = engine.next_due_ns()
+    assert due is not None and due == clock.monotonic_ns() + 100_000_000
+    await clock.advance(0.1)
+    assert events(engine.tick(), LINK)[0] == "activate"
+    # The door's off-delay (1 s) keeps one activation through a 100 ms bounce.
+    engine.update(inputs(R.GUARD_DOOR_OPEN))
+    engine.act(DOOR, AlarmAction.ACK, "op1", OPERATOR)
+    engine.update(inputs())
+    await clock.advance(0.1)
+    engine.update(inputs(R.GUARD_DOOR_OPEN))
+    assert state(engine, DOOR) is AlarmState.ACK_ACTIVE
+
+
+async def test_timed_shelve_hides_the_alarm_and_expires_on_its_own() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    operator, _ = engine.act(IMAGE, AlarmAction.SHELVE, "op1", OPERATOR, "known", 60)
+    assert operator.refusal is ActionRefusal.ROLE
+    no_reason, _ = engine.act(IMAGE, AlarmAction.SHELVE, "sup1", SUPERVISOR, "  ", 60)
+    assert no_reason.refusal is ActionRefusal.REASON_REQUIRED
+    too_long, _ = engine.act(IMAGE, AlarmAction.SHELVE, "sup1", SUPERVISOR, "x", 8 * 3600 + 1)
+    assert too_long.refusal is ActionRefusal.DURATION_TOO_LONG
+    done, _ = engine.act(IMAGE, AlarmAction.SHELVE, "sup1", SUPERVISOR, "PLC swap", 60)
+    assert done.done
+    info = engine.info(IMAGE)
+    assert info is not None and info.shelved and info.state is AlarmState.NORMAL
+    assert info.shelved_until_ns == clock.wall_ns() + 60 * 1_000_000_000
+    await clock.advance(59)
+    assert engine.tick() == []
+    await clock.advance(1)
+    assert events(engine.tick(), IMAGE) == ["shelve_expired", "activate", "first_out"]
+    assert state(engine, IMAGE) is AlarmState.UNACK_ACTIVE
+
+
+def test_one_shot_shelve_ends_when_the_alarm_returns_to_normal() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    engine.act(IMAGE, AlarmAction.SHELVE, "sup1", SUPERVISOR, "known fault", 0)
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    assert engine.info(IMAGE).shelved  # type: ignore[union-attr]
+    assert events(engine.update(inputs()), IMAGE) == ["shelve_ended"]
+    assert engine.active() == []
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    assert state(engine, IMAGE) is AlarmState.UNACK_ACTIVE
+
+
+def test_unshelve_reannunciates_a_standing_condition() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    not_shelved, _ = engine.act(IMAGE, AlarmAction.UNSHELVE, "sup1", SUPERVISOR)
+    assert not_shelved.refusal is ActionRefusal.NOT_SHELVED
+    engine.act(IMAGE, AlarmAction.SHELVE, "sup1", SUPERVISOR, "x", 600)
+    result, entries = engine.act(IMAGE, AlarmAction.UNSHELVE, "sup1", SUPERVISOR)
+    assert result.done and [e.event for e in entries][:2] == ["unshelve", "activate"]
+
+
+def test_door_open_is_suppressed_in_manual_mode_and_returns_in_auto() -> None:
+    engine = engine_on(FakeClock())
+    entries = engine.update(inputs(R.GUARD_DOOR_OPEN, mode=CellMode.T1))
+    assert "activate" not in events(entries, DOOR) and "suppress" in events(entries, DOOR)
+    info = engine.info(DOOR)
+    assert info is not None and info.suppressed and info.state is AlarmState.NORMAL
+    assert [a.key for a in engine.active()] == [DOOR]  # listed as suppressed, not annunciated
+    engine.update(inputs(R.GUARD_DOOR_OPEN, mode=CellMode.AUTO))
+    assert state(engine, DOOR) is AlarmState.UNACK_ACTIVE
+
+
+def test_out_of_service_is_for_admins_with_a_reason() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    sup, _ = engine.act(IMAGE, AlarmAction.OUT_OF_SERVICE, "sup1", SUPERVISOR, "broken")
+    assert sup.refusal is ActionRefusal.ROLE
+    no_reason, _ = engine.act(IMAGE, AlarmAction.OUT_OF_SERVICE, "admin", ADMIN)
+    assert no_reason.refusal is ActionRefusal.REASON_REQUIRED
+    done, _ = engine.act(IMAGE, AlarmAction.OUT_OF_SERVICE, "admin", ADMIN, "sensor swap")
+    assert done.done and engine.info(IMAGE).out_of_service  # type: ignore[union-attr]
+    back, _ = engine.act(IMAGE, AlarmAction.RETURN_TO_SERVICE, "admin", ADMIN)
+    assert back.done and state(engine, IMAGE) is AlarmState.UNACK_ACTIVE
+
+
+def test_viewer_may_not_ack_and_silence_is_its_own_action() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    viewer, entries = engine.act(IMAGE, AlarmAction.ACK, "viewer", VIEWER)
+    assert viewer.refusal is ActionRefusal.ROLE and entries == []
+    silenced, _ = engine.act(IMAGE, AlarmAction.SILENCE, "op1", OPERATOR)
+    info = engine.info(IMAGE)
+    assert silenced.done and info is not None
+    assert info.silenced and info.state is AlarmState.UNACK_ACTIVE
+    twice, _ = engine.act(IMAGE, AlarmAction.SILENCE, "op1", OPERATOR)
+    assert twice.refusal is ActionRefusal.NOT_ANNUNCIATING
+    unknown, _ = engine.act("no.such", AlarmAction.ACK, "op1", OPERATOR)
+    assert unknown.refusal is ActionRefusal.UNKNOWN_ALARM
+
+
+async def test_three_activations_in_a_minute_flag_chattering_until_quiet() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    seen: list[str] = []
+    for _ in range(3):
+        seen += events(engine.update(inputs(R.IMAGE_CORRUPT)), IMAGE)
+        await clock.advance(1)
+        seen += events(engine.update(inputs()), IMAGE)
+        await clock.advance(1)
+    assert seen.count("chattering") == 1
+    assert engine.info(IMAGE).chattering  # type: ignore[union-attr]
+    await clock.advance(60)
+    assert events(engine.tick(), IMAGE) == ["chattering_ended"]
+
+
+async def test_estop_is_first_out_ahead_of_what_it_causes() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.SAFETY_RESET_REQUIRED, R.SAFE_OUTPUTS_OFF, R.ESTOP))
+    await clock.advance(0.5)
+    engine.update(inputs(R.SAFETY_RESET_REQUIRED, R.SAFE_OUTPUTS_OFF, R.ESTOP, R.MUTING_ACTIVE))
+    flags = {a.key: a.first_out for a in engine.active()}
+    assert flags == {
+        ESTOP: True,
+        "safety.safety_reset_required": False,
+        "safety.safe_outputs_off": False,
+        "safety.muting_active": False,
+    }
+    assert next(a.key for a in engine.active()) == ESTOP
+    # Long after the cascade, a new trip has its own first-out.
+    await clock.advance(10)
+    engine.update(
+        inputs(
+            R.SAFETY_RESET_REQUIRED,
+            R.SAFE_OUTPUTS_OFF,
+            R.ESTOP,
+            R.MUTING_ACTIVE,
+            R.IMAGE_CORRUPT,
+        )
+    )
+    assert engine.info(IMAGE).first_out  # type: ignore[union-attr]
+
+
+def test_robot_fault_shows_its_code() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(faulted=True, robot_fault_code=42))
+    info = engine.info("robot.fault")
+    assert info is not None and info.text == "Robot fault (code 42)"
+    engine.update(inputs(prog_sel_status=3))
+    assert engine.info("cell.program_select_refused").text.endswith("(robot not ready)")  # type: ignore[union-attr]
+
+
+def test_the_list_is_sorted_by_priority_then_time() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.MUTING_ACTIVE))
+    engine.update(inputs(R.MUTING_ACTIVE, R.ESTOP, R.IMAGE_CORRUPT))
+    assert [a.priority.value for a in engine.active()] == ["critical", "high", "low"]

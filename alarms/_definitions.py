@@ -11,8 +11,9 @@ Site overrides: a TOML table per alarm key, e.g.
     suppressed_in_modes = ["t1", "t2"]
 
 is applied with `apply_overrides` (only the behaviour fields can change; the source and the
-condition are code, so a config file cannot turn an alarm into a different signal). Loading the
-table from the config file is left to the settings loader, which does not read it yet.
+condition are code, so a config file cannot turn an alarm into a different signal). The settings
+loader hands the tables to the alarms service, which applies them at start and refuses to start
+on an unknown key or field.
 """
 
 from __future__ import annotations

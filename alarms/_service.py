@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 
-from alarms._definitions import DEFINITIONS, AlarmDefinition, AlarmInputs
+from alarms._definitions import DEFINITIONS, AlarmDefinition, AlarmInputs, apply_overrides
 from alarms._engine import AlarmEngine, EngineSettings
 from alarms._journal import QUERY_LIMIT_MAX, AlarmJournal, journal_path, open_journal
 from alarms._kpis import compute_kpis
@@ -204,7 +205,13 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
     async with open_journal(journal_path(context.settings.state_path)) as journal:
-        service = AlarmService(DEFINITIONS, journal, context.clock, context.recorder())
+        definitions = DEFINITIONS
+        if context.settings.alarm_overrides_json:
+            # A bad override stops the service at start with the reason, never silently.
+            overrides = json.loads(context.settings.alarm_overrides_json)
+            definitions = apply_overrides(DEFINITIONS, overrides)
+            log.info("alarm definitions overridden", extra={"alarms": sorted(overrides)})
+        service = AlarmService(definitions, journal, context.clock, context.recorder())
         context.tasks.create_task(service.run(safety, status))
         yield Exports(
             servers={

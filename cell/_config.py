@@ -38,6 +38,8 @@ class Settings:
     mockplc_seed: int = 1
     programs: tuple[int, ...] = (1, 2, 3, 4, 5)
     approval_expiry_s: int = 600
+    # The `[alarms.overrides."<key>"]` tables of the config file, as JSON, for the alarms service.
+    alarm_overrides_json: str = ""
 
     @property
     def state_path(self) -> Path:
@@ -113,7 +115,14 @@ def load_settings(path: Path | None, overrides: dict[str, Any]) -> Settings:
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"config file {path} is not valid TOML: {err}") from err
         for top, value in data.items():
-            if top in _TOML_SECTIONS and isinstance(value, dict):
+            if top == "alarms" and isinstance(value, dict):
+                unknown = sorted(set(value) - {"overrides"})
+                if unknown or not isinstance(value.get("overrides", {}), dict):
+                    raise ConfigError(
+                        f'[alarms]: only [alarms.overrides."<key>"] tables, not {unknown}'
+                    )
+                values["alarm_overrides_json"] = json.dumps(value.get("overrides", {}))
+            elif top in _TOML_SECTIONS and isinstance(value, dict):
                 for sub, sub_value in value.items():
                     if sub not in _TOML_SECTIONS[top]:
                         raise ConfigError(f"unknown config key [{top}] {sub}")

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import pytest
 
 from alarms._definitions import DEFINITIONS, apply_overrides
-from cell import AlarmPriority, CellMode, SafetyReason
+from cell import AlarmPriority, CellMode, SafetyReason, load_settings
 
 
 def test_every_safety_reason_has_an_alarm_with_words_and_an_action() -> None:
@@ -40,3 +43,20 @@ def test_overrides_change_behaviour_and_refuse_unknown_names() -> None:
         apply_overrides(DEFINITIONS, {"safety.estop": {"condition": "x"}})
     with pytest.raises(ValueError, match="bad on_delay_s"):
         apply_overrides(DEFINITIONS, {"safety.estop": {"on_delay_s": -1}})
+
+
+def test_config_file_overrides_reach_the_definitions(tmp_path: Path) -> None:
+    config = tmp_path / "cell.toml"
+    config.write_text('[alarms.overrides."safety.guard_door_open"]\npriority = "medium"\n')
+    settings = load_settings(config, {})
+    overrides = json.loads(settings.alarm_overrides_json)
+    changed = {d.key: d for d in apply_overrides(DEFINITIONS, overrides)}
+    assert changed["safety.guard_door_open"].priority is AlarmPriority.MEDIUM
+
+
+def test_a_config_override_of_an_unknown_alarm_is_refused(tmp_path: Path) -> None:
+    config = tmp_path / "cell.toml"
+    config.write_text('[alarms.overrides."no.such.alarm"]\npriority = "low"\n')
+    overrides = json.loads(load_settings(config, {}).alarm_overrides_json)
+    with pytest.raises(ValueError, match=r"no\.such\.alarm"):
+        apply_overrides(DEFINITIONS, overrides)

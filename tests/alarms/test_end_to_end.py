@@ -84,11 +84,12 @@ def test_a_chattering_door_gives_a_handful_of_activations(shared_cell: RunningCe
     _safe_again(shared_cell)
     op = shared_cell.client("op1", "op1-sim")
     before = len([e for e in _journal(op, DOOR) if e["event"] == "activate"])
+    started = time.monotonic()
     assert shared_cell.mockplc("inject", "chatter", "door", "20").returncode == 0
     wait_for(
         lambda: _alarms(op).get(DOOR, {}).get("chattering"), 5, what="the door flagged chattering"
     )
-    time.sleep(2)
+    time.sleep(max(0.0, 30.0 - (time.monotonic() - started)))  # 20 Hz for 30 s, as specified
     _safe_again(shared_cell)
     activations = [e for e in _journal(op, DOOR) if e["event"] == "activate"][before:]
     assert 1 <= len(activations) <= 3, activations

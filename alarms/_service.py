@@ -33,6 +33,7 @@ from cell import (
     Role,
     SafetySnapshot,
     ServiceContext,
+    SupervisorEventsServer,
     mirror_safety,
     mirror_status,
     unknown_safety,
@@ -217,5 +218,6 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             servers={
                 "alarmView": AlarmViewServer(service.alarms, service, context.tasks),
                 "alarmActions": AlarmActionsServer(service),
+                "supervisorEvents": SupervisorEventsServer(service),
             }
         )

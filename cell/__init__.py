@@ -12,6 +12,8 @@ from cell._alarmcaps import (
     AlarmViewClient,
     AlarmViewHandler,
     AlarmViewServer,
+    SupervisorEventsClient,
+    SupervisorEventsServer,
 )
 from cell._alarmtypes import (
     ActionRefusal,
@@ -216,6 +218,8 @@ __all__ = [
     "StopCause",
     "StopClient",
     "StopServer",
+    "SupervisorEventsClient",
+    "SupervisorEventsServer",
     "SystemClock",
     "TicketHandler",
     "Transition",

@@ -289,6 +289,37 @@ class AlarmActionsServer(schema.alarms.AlarmActions.Server):  # type: ignore[mis
 # ----------------------------------------------------------------------------- client side
 
 
+class SupervisorEventsHandler(Protocol):
+    """What a SupervisorEvents server delegates to (the alarm service)."""
+
+    async def set_events(self, events: frozenset[str]) -> None:
+        """The supervisor events in force now."""
+        ...
+
+
+class SupervisorEventsServer(schema.alarms.SupervisorEvents.Server):  # type: ignore[misc]
+    """Serves the launcher's feed of supervisor events."""
+
+    def __init__(self, handler: SupervisorEventsHandler) -> None:
+        self._handler = handler
+
+    async def set(self, events: Any, **_: Any) -> None:
+        """Replace the events in force."""
+        await self._handler.set_events(frozenset(str(e) for e in events))
+
+
+class SupervisorEventsClient:
+    """The launcher's side: tells the alarm service which supervisor events are in force."""
+
+    def __init__(self, cap: Any) -> None:
+        self._cap = cap
+
+    @rpc_call
+    async def set(self, events: frozenset[str]) -> None:
+        """Send the whole set in force now."""
+        await self._cap.set(sorted(events))
+
+
 class _AlarmSink(schema.alarms.AlarmSink.Server):  # type: ignore[misc]
     def __init__(self, feed: Feed[ActiveAlarms]) -> None:
         self._feed = feed

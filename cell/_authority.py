@@ -48,6 +48,8 @@ ALARMS = "alarms"
 MES = "gateways.mes"
 WEB = "web"
 
+# `supervisorEvents` (served by alarms) is held by the launcher alone, like `auditMinter`: it is
+# how service restarts and ledger-verify failures become alarms.
 # `auditWriter` is minted by the launcher per service through `cell.audit`'s AuditMinter, so each
 # writer carries its holder's name; that is why its issuer reads `cell.audit` but each holder gets
 # its own.
@@ -103,7 +105,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("cellStatus", PLC),
             _g("auditWriter", AUDIT),
         ),
-        serves=("alarmView", "alarmActions"),
+        serves=("alarmView", "alarmActions", "supervisorEvents"),
         network="none",
         purpose="ISA-18.2 alarm engine and journal",
     ),

@@ -28,6 +28,7 @@ from typing import Any
 import capnp
 
 from cell import _schema as schema
+from cell._alarmcaps import SupervisorEventsClient
 from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
 from cell._config import Settings, default_mockplc_control
@@ -42,6 +43,13 @@ BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 30.0
 # A service that stayed up this long is considered healthy again; its backoff starts over.
 BACKOFF_RESET_AFTER_S = 60.0
+# How long the "service restarted" alarm condition stays in force after the service is back.
+RESTART_EVENT_HOLD_S = 10.0
+# How often the launcher has the ledger verified (also once at start).
+LEDGER_VERIFY_PERIOD_S = 600.0
+ALARMS = "alarms"
+EVENT_SERVICE_RESTARTED = "supervisor.service_restarted"
+EVENT_LEDGER_VERIFY_FAILED = "supervisor.ledger_verify_failed"
 
 
 class LaunchError(Exception):
@@ -153,7 +161,11 @@ class Launcher:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._launcher_audit: AuditWriterClient | None = None
         self._pending_audit: list[AuditEntryDraft] = []
+        self._audit_lock = asyncio.Lock()
         self._log_files: dict[str, Any] = {}
+        # Supervisor events in force, for the alarm service: restarting services, verify failures.
+        self._restarting: set[str] = set()
+        self._ledger_failed = False
         self.ready_after_s = 0.0
 
     # ----------------------------------------------------------------- lifecycle
@@ -179,6 +191,8 @@ class Launcher:
             raise
         self.ready_after_s = time.monotonic() - started
         self._write_run_file()
+        if any(spec.name == AUDIT for spec in self._table):
+            self._spawn(self._verify_ledger_forever())
         log.info("cell ready", extra={"ready_after_s": round(self.ready_after_s, 3)})
         return self
 
@@ -323,6 +337,10 @@ class Launcher:
             minted = await instance.exports["auditMinter"].writerFor("launcher")
             self._launcher_audit = AuditWriterClient(minted.writer)
             await self._flush_audit()
+        if spec.name == ALARMS:
+            await self._push_events()  # a restarted alarm service learns what is in force
+        if generation > 1:
+            self._spawn(self._end_restart_event(spec.name))
         action = "service.start" if generation == 1 else "service.restart"
         await self._record(
             action,
@@ -357,6 +375,8 @@ class Launcher:
         await self._record(
             "service.crash", "crashed", {"service": name, "exit_code": code, "revoked": cut}
         )
+        self._restarting.add(name)
+        await self._push_events()
         if time.monotonic() - instance.started_at > BACKOFF_RESET_AFTER_S:
             self._restarts[name] = 0
         delay = min(self._backoff_first_s * 2 ** self._restarts[name], self._backoff_max_s)
@@ -454,18 +474,69 @@ class Launcher:
 
     async def _flush_audit(self) -> None:
         # Entries made while the ledger service is down wait here and go in once it is back.
-        if self._launcher_audit is None or not self._up[AUDIT].is_set():
+        # One flush at a time, so two callers never append (or drop) the same entry.
+        async with self._audit_lock:
+            while self._pending_audit:
+                if self._launcher_audit is None or not self._up[AUDIT].is_set():
+                    return
+                try:
+                    await self._launcher_audit.append(self._pending_audit[0])
+                except Exception as err:
+                    log.warning(
+                        "ledger not reachable; %d entries wait: %s", len(self._pending_audit), err
+                    )
+                    self._launcher_audit = None
+                    return
+                self._pending_audit.pop(0)
+
+    # ----------------------------------------------------------------- supervisor events
+
+    def _events(self) -> frozenset[str]:
+        events = set()
+        if self._restarting:
+            events.add(EVENT_SERVICE_RESTARTED)
+        if self._ledger_failed:
+            events.add(EVENT_LEDGER_VERIFY_FAILED)
+        return frozenset(events)
+
+    async def _push_events(self) -> None:
+        # The alarm service turns these into alarms; while it is itself down they wait here and
+        # are sent again when it is back.
+        alarms = self._instances.get(ALARMS)
+        if alarms is None or not self._up[ALARMS].is_set():
             return
-        while self._pending_audit:
-            try:
-                await self._launcher_audit.append(self._pending_audit[0])
-            except Exception as err:
-                log.warning(
-                    "ledger not reachable; %d entries wait: %s", len(self._pending_audit), err
-                )
-                self._launcher_audit = None
-                return
-            self._pending_audit.pop(0)
+        try:
+            await SupervisorEventsClient(alarms.exports["supervisorEvents"]).set(self._events())
+        except Exception as err:
+            log.warning("could not tell the alarm service about supervisor events: %s", err)
+
+    async def _end_restart_event(self, name: str) -> None:
+        await asyncio.sleep(RESTART_EVENT_HOLD_S)
+        instance = self._instances.get(name)
+        if instance is not None and self._up[name].is_set():
+            self._restarting.discard(name)
+            await self._push_events()
+
+    async def _verify_ledger_forever(self) -> None:
+        while not self._stopping:
+            audit = self._instances.get(AUDIT)
+            if audit is not None and self._up[AUDIT].is_set():
+                try:
+                    report = (await audit.exports["auditReader"].verify()).report
+                except Exception as err:
+                    log.warning("ledger verification could not run: %s", err)
+                else:
+                    ok, reason = bool(report.ok), str(report.reason)
+                    await self._record(
+                        "ledger.verify",
+                        "ok" if ok else "failed",
+                        {"entries": int(report.entries), "reason": reason},
+                    )
+                    if not ok and not self._ledger_failed:
+                        log.error("the audit ledger failed verification: %s", reason)
+                        self._ledger_failed = True
+                        await self._push_events()
+            await asyncio.sleep(LEDGER_VERIFY_PERIOD_S)
 
     # ----------------------------------------------------------------- helpers
 

@@ -45,4 +45,5 @@ CAPABILITY_INTERFACES: dict[str, Any] = {
     "auditReader": audit.AuditReader,
     "auditMinter": audit.AuditMinter,
     "identity": identity.Identity,
+    "supervisorEvents": alarms.SupervisorEvents,
 }

@@ -129,3 +129,11 @@ interface AlarmActions {
   # `roles` are the roles the relaying service verified for the person (the web asks the
   # identity service); `refusal` names why not (`role`, `reasonRequired`, ...), empty when done.
 }
+
+interface SupervisorEvents {
+  # Holding this cap grants authority to tell the alarm service which supervisor events are in
+  # force (a service restarted, the ledger failed verification). Only the launcher holds it; it
+  # grants no action on alarms and nothing on the cell.
+  set @0 (events :List(Text)) -> ();
+  # The whole set in force now (e.g. `supervisor.service_restarted`); an event not named is over.
+}

@@ -29,6 +29,7 @@ struct Capabilities {
   auditReader @13 :Audit.AuditReader;
   auditMinter @14 :Audit.AuditMinter;
   identity @15 :Identity.Identity;
+  supervisorEvents @16 :Alarms.SupervisorEvents;
 }
 
 interface ServiceHost {

@@ -24,6 +24,7 @@ from cell import (
     AlarmKpis,
     AlarmViewServer,
     AuditEntryDraft,
+    CapabilityRevoked,
     CellStatus,
     Clock,
     Exports,
@@ -38,6 +39,8 @@ from cell import (
     mirror_status,
     unknown_safety,
 )
+from cell._approvalcaps import IdentityClient
+from cell._approvaltypes import Session
 
 log = logging.getLogger(__name__)
 
@@ -97,8 +100,13 @@ class AlarmService:
         roles: frozenset[Role],
         comment: str,
         duration_s: int,
+        session_token: str = "",
     ) -> ActionResult:
-        """Take an action for a named person (the role checked here too), and record it."""
+        """Take an action for a named person (the role checked here too), and record it.
+
+        `session_token` is verified at the capability boundary (AlarmActionsServer), which
+        hands this method the person and roles of the session; in-process callers pass none.
+        """
         if not actor.person:
             result = ActionResult.refused(ActionRefusal.ROLE, "an alarm action needs a person")
         else:
@@ -198,6 +206,25 @@ class AlarmService:
         await self._wake.wait()
 
 
+class _SessionCheck:
+    """Asks the identity service who a console session belongs to, with a fresh grant after a
+    restart of the approval service (a check is safe to ask twice)."""
+
+    def __init__(self, context: ServiceContext) -> None:
+        self._context = context
+        self._identity = IdentityClient(context.grants.raw("identity"))
+
+    async def __call__(self, token: str) -> Session | None:
+        """The session behind the token, or None."""
+        if not token:
+            return None
+        try:
+            return await self._identity.check(token)
+        except CapabilityRevoked:
+            self._identity = IdentityClient(await self._context.grants.regrant("identity"))
+            return await self._identity.check(token)
+
+
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Mirror safety and status, run the engine and its journal, serve the alarm caps."""
@@ -217,7 +244,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         yield Exports(
             servers={
                 "alarmView": AlarmViewServer(service.alarms, service, context.tasks),
-                "alarmActions": AlarmActionsServer(service),
+                "alarmActions": AlarmActionsServer(service, _SessionCheck(context)),
                 "supervisorEvents": SupervisorEventsServer(service),
             }
         )

@@ -7,7 +7,8 @@ A refused action travels as a value; an exception here means the service failed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, Protocol
 
 from cell import _schema as schema
@@ -23,7 +24,7 @@ from cell._alarmtypes import (
     JournalEntry,
     JournalQuery,
 )
-from cell._approvaltypes import Role
+from cell._approvaltypes import Role, Session
 from cell._caps import FeedSubscription, SubscriptionServer, TaskSpawner, _push_feed
 from cell._errors import rpc_call
 from cell._feed import Feed
@@ -253,11 +254,18 @@ class AlarmViewServer(schema.alarms.AlarmView.Server):  # type: ignore[misc]
         _context.results.subscription = SubscriptionServer(task)
 
 
+SessionVerifier = Callable[[str], Awaitable[Session | None]]
+"""Looks a console session token up with the identity service: the session, or None."""
+
+
 class AlarmActionsServer(schema.alarms.AlarmActions.Server):  # type: ignore[misc]
     """Serves a handler as the AlarmActions capability."""
 
-    def __init__(self, handler: AlarmActionsHandler) -> None:
+    def __init__(
+        self, handler: AlarmActionsHandler, sessions: SessionVerifier | None = None
+    ) -> None:
         self._handler = handler
+        self._sessions = sessions
 
     async def act(
         self,
@@ -267,16 +275,31 @@ class AlarmActionsServer(schema.alarms.AlarmActions.Server):  # type: ignore[mis
         comment: str,
         durationS: int,
         roles: Any,
+        sessionToken: str,
         _context: Any,
         **_: Any,
     ) -> None:
         """Take one action on behalf of the actor."""
+        person = wire.actor_from_wire(actor)
         # A role name this side does not know is dropped, never widened.
         known = frozenset(_ROLES_BY_NAME[str(r)] for r in roles if str(r) in _ROLES_BY_NAME)
+        if self._sessions is not None:
+            # Who acts and with which roles comes from the identity service, not the relay.
+            session = await self._sessions(str(sessionToken))
+            if session is None:
+                result = ActionResult.refused(
+                    ActionRefusal.ROLE, "no valid console session came with this action"
+                )
+                _context.results.done = False
+                _context.results.reason = result.reason
+                _context.results.refusal = _REFUSAL_TO_WIRE[ActionRefusal.ROLE]
+                return
+            person = dataclasses.replace(person, person=session.username)
+            known = frozenset(session.roles)
         result = await self._handler.act(
             str(key),
             _ACTION_FROM_WIRE[str(action)],
-            wire.actor_from_wire(actor),
+            person,
             known,
             str(comment),
             int(durationS),
@@ -377,8 +400,9 @@ class AlarmActionsClient:
         roles: frozenset[Role],
         comment: str = "",
         duration_s: int = 0,
+        session_token: str = "",
     ) -> ActionResult:
-        """Ask for one action; the alarm service checks the role again and may refuse."""
+        """Ask for one action; the alarm service checks the session and role again."""
         call = self._cap.act_request()
         call.key = key
         call.action = _ACTION_TO_WIRE[action]
@@ -386,6 +410,7 @@ class AlarmActionsClient:
         call.comment = comment
         call.durationS = max(0, min(duration_s, 0xFFFFFFFF))
         call.roles = sorted(role.value for role in roles)
+        call.sessionToken = session_token
         response = await call.send()
         refusal = str(response.refusal)
         return ActionResult(

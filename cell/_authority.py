@@ -103,6 +103,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
         holds=(
             _g("safetyState", PLC),
             _g("cellStatus", PLC),
+            _g("identity", APPROVAL),
             _g("auditWriter", AUDIT),
         ),
         serves=("alarmView", "alarmActions", "supervisorEvents"),

@@ -265,7 +265,13 @@ async def _act(
     body = body or ActionIn()
     port = _alarms(console)
     result = await port.act(
-        key, action, caller.actor, caller.session.roles, body.comment, body.duration_s
+        key,
+        action,
+        caller.actor,
+        caller.session.roles,
+        body.comment,
+        body.duration_s,
+        session_token=caller.session.token,
     )
     if not result.done:
         refusal = result.refusal or ActionRefusal.UNAVAILABLE

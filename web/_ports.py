@@ -119,6 +119,7 @@ class AlarmsPort(Protocol):
         roles: frozenset[Role],
         comment: str,
         duration_s: int,
+        session_token: str = "",
     ) -> ActionResult:
-        """Ask the alarm service for an action; it checks the role again and may refuse."""
+        """Ask the alarm service for an action; it checks the session and role again."""
         ...

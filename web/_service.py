@@ -194,9 +194,12 @@ class _Alarms:
         roles: frozenset[Role],
         comment: str,
         duration_s: int,
+        session_token: str = "",
     ) -> ActionResult:
-        """Relay."""
-        return await self._actions.client.act(key, action, actor, roles, comment, duration_s)
+        """Relay, with the person's session so the alarm service can verify it itself."""
+        return await self._actions.client.act(
+            key, action, actor, roles, comment, duration_s, session_token
+        )
 
 
 @contextlib.asynccontextmanager

@@ -125,9 +125,11 @@ interface AlarmActions {
   # Holding this cap grants authority to act on alarms on behalf of the named actor, whose role
   # the alarm service checks; it grants no command to the cell.
   act @0 (key :Text, action :AlarmActionKind, actor :Common.Actor, comment :Text,
-          durationS :UInt32, roles :List(Text)) -> (done :Bool, reason :Text, refusal :Text);
-  # `roles` are the roles the relaying service verified for the person (the web asks the
-  # identity service); `refusal` names why not (`role`, `reasonRequired`, ...), empty when done.
+          durationS :UInt32, roles :List(Text), sessionToken :Text)
+      -> (done :Bool, reason :Text, refusal :Text);
+  # `sessionToken` is the person's console session: where the alarm service holds Identity it
+  # takes the person and the roles from that session itself, and `roles` (what the relaying
+  # service verified) only where it does not. `refusal` names why not (`role`, ...).
 }
 
 interface SupervisorEvents {

@@ -502,6 +502,7 @@ class FakeAlarms(_Fake):
         roles: frozenset[Role],
         comment: str,
         duration_s: int,
+        session_token: str = "",
     ) -> ActionResult:
         """Done, always."""
         self._called("act", key, action, actor, roles, comment, duration_s)

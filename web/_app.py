@@ -17,7 +17,17 @@ from cell._clock import Clock, SystemClock
 from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import CellStatus, SafetySnapshot
-from web import _alarms, _approvals, _events, _jobs, _leases, _pages, _session, _status
+from web import (
+    _alarms,
+    _approvals,
+    _events,
+    _jobs,
+    _leases,
+    _pages,
+    _pages_console,
+    _session,
+    _status,
+)
 from web._auth import AuthoriseDep
 from web._bodylimit import BodyLimit
 from web._console import Console, Recorder, console_of
@@ -132,7 +142,17 @@ def create_app(
     # Added first, so it runs inside SecurityHeaders and its 413 gets the headers too.
     app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
     app.add_middleware(SecurityHeaders)
-    for module in (_session, _status, _events, _jobs, _approvals, _leases, _alarms, _pages):
+    for module in (
+        _session,
+        _status,
+        _events,
+        _jobs,
+        _approvals,
+        _leases,
+        _alarms,
+        _pages,
+        _pages_console,
+    ):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=_HERE / "static"), name="static")
     _check_every_route_has_a_rule(app)

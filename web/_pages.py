@@ -31,6 +31,7 @@ async def status_page(request: Request, caller: CallerDep, console: ConsoleDep) 
         request,
         "status.html",
         {
+            "page": "status",
             "status": status,
             "user": caller.session.username,
             "roles": ", ".join(sorted(role.value for role in caller.session.roles)),

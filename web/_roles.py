@@ -56,6 +56,8 @@ _ALARMS = "alarms"
 ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("GET", "/", READERS, page=True),
     RouteRule("GET", "/login", NOBODY, public=True, page=True),
+    RouteRule("GET", "/approvals", READERS, page=True),
+    RouteRule("GET", "/jobs", READERS, page=True),
     RouteRule("POST", "/api/session", NOBODY, public=True, backend=_IDENTITY),
     RouteRule("GET", "/api/session", READERS, backend=_IDENTITY),
     RouteRule("DELETE", "/api/session", READERS, backend=_IDENTITY),

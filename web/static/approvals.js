@@ -1,0 +1,177 @@
+// The approvals queue: lists the pending requests every two seconds and signs one through a
+// single dialog that says what will happen before it is confirmed. The approval service decides;
+// its refusal (four-eyes, password, role, safety, expiry) is shown as it gave it.
+"use strict";
+
+(() => {
+  const page = window.consolePage;
+  const { byId, element, show, localTime, labels } = page;
+  const dialog = byId("sign-dialog");
+  const form = byId("sign-form");
+  const password = byId("sign-password");
+  const comment = byId("sign-comment");
+  const confirm = byId("sign-confirm");
+  let shown = "";
+  let current = null;
+
+  function times(n) {
+    return n === 1 ? "1 time" : `${n} times`;
+  }
+
+  function safetyWords(seen) {
+    if (seen.ok) {
+      return "Safe";
+    }
+    const reasons = seen.reasons.map((name) => labels.reason[name] ?? name);
+    return reasons.length > 0 ? `Not safe: ${reasons.join("; ")}` : "Not safe";
+  }
+
+  function actionText(approval) {
+    return labels.action[approval.action] ?? approval.action;
+  }
+
+  // In words, what approving executes.
+  function approveEffect(approval) {
+    const job = approval.job_id;
+    switch (approval.action) {
+      case "run_program":
+        return `Program ${approval.program} will be selected and run ${times(approval.runs)} (job ${job}).`;
+      case "resume_after_trip":
+        return `Job ${job} will resume program ${approval.program} after the safety trip.`;
+      case "fault_reset":
+        return `The robot fault will be reset (job ${job}).`;
+      case "drive_enable":
+        return "The drives will be enabled.";
+      default:
+        return `${actionText(approval)} will be carried out (job ${job}).`;
+    }
+  }
+
+  function meaning() {
+    return form.elements.meaning.value;
+  }
+
+  function effect() {
+    if (current === null) {
+      return "";
+    }
+    if (meaning() === "reject") {
+      return `The request will be rejected: nothing is executed, and your comment says why. (${actionText(current)}, job ${current.job_id})`;
+    }
+    const warning = current.safety_now.ok
+      ? ""
+      : " The cell is not safe now, so the approval service will refuse it.";
+    return approveEffect(current) + warning;
+  }
+
+  function updateDialog() {
+    const rejecting = meaning() === "reject";
+    comment.required = rejecting;
+    byId("comment-need").textContent = rejecting ? "(required to reject)" : "(optional)";
+    confirm.textContent = rejecting ? "Confirm: reject" : "Confirm: approve";
+    byId("sign-effect").textContent = effect();
+  }
+
+  function fact(list, label, text, abnormal) {
+    const row = element("div");
+    row.append(element("dt", label));
+    const value = element("dd", text);
+    if (abnormal !== undefined) {
+      value.dataset.abnormal = String(abnormal);
+    }
+    row.append(value);
+    list.append(row);
+  }
+
+  function item(approval) {
+    const li = element("li", undefined, "item");
+    li.dataset.approvalId = approval.id;
+    li.dataset.jobId = approval.job_id;
+    li.append(element("h3", `${actionText(approval)} · job ${approval.job_id}`));
+    const facts = element("dl", undefined, "item-facts");
+    fact(facts, "Program", String(approval.program));
+    fact(facts, "Runs", String(approval.runs));
+    fact(facts, "Asked by", `${approval.requested_by} (via ${approval.requested_via})`);
+    fact(facts, "Asked at", localTime(approval.requested_at));
+    fact(facts, "Expires", localTime(approval.expires_at));
+    fact(facts, "Safety when asked", safetyWords(approval.safety_then), !approval.safety_then.ok);
+    fact(facts, "Safety now", safetyWords(approval.safety_now), !approval.safety_now.ok);
+    li.append(facts);
+    if (page.canOperate) {
+      const button = element("button", "Approve or reject…", "sign-open");
+      button.type = "button";
+      button.addEventListener("click", () => openDialog(approval));
+      li.append(button);
+    }
+    return li;
+  }
+
+  function render(approvals) {
+    const text = JSON.stringify(approvals);
+    if (text === shown) {
+      return;
+    }
+    shown = text;
+    byId("approvals").replaceChildren(...approvals.map(item));
+    byId("queue-empty").hidden = approvals.length > 0;
+  }
+
+  function openDialog(approval) {
+    current = approval;
+    form.reset();
+    show("sign-error", "");
+    byId("sign-what").textContent =
+      `${actionText(approval)} · job ${approval.job_id} · program ${approval.program}, ` +
+      `${times(approval.runs)} · asked by ${approval.requested_by}`;
+    byId("sign-safety").textContent = `Safety now: ${safetyWords(approval.safety_now)}`;
+    updateDialog();
+    dialog.showModal();
+    password.focus();
+  }
+
+  form.addEventListener("change", updateDialog);
+  byId("sign-cancel").addEventListener("click", () => dialog.close());
+
+  form.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    if (current === null) {
+      return;
+    }
+    const chosen = meaning();
+    if (chosen === "reject" && comment.value.trim() === "") {
+      show("sign-error", "A comment is required to reject: say why.");
+      comment.focus();
+      return;
+    }
+    const approval = current;
+    const told = effect();
+    show("sign-error", "");
+    confirm.disabled = true;
+    try {
+      const answer = await page.call("POST", `/api/approvals/${encodeURIComponent(approval.id)}/${chosen}`, {
+        password: password.value,
+        comment: comment.value,
+      });
+      if (!answer.ok) {
+        show("sign-error", `Refused: ${answer.data.error}`);
+        password.value = "";
+        password.focus();
+        return;
+      }
+      dialog.close();
+      current = null;
+      const record = answer.data;
+      const outcome =
+        chosen === "approve" ? `Approved by you: ${told}` : `Rejected by you (job ${approval.job_id}).`;
+      const reason = record.reason ? ` ${record.reason}` : "";
+      show("sign-result", `${outcome} The request is now ${record.state}.${reason}`);
+      shown = "";
+    } catch {
+      show("sign-error", "The console cannot be reached. Try again.");
+    } finally {
+      confirm.disabled = false;
+    }
+  });
+
+  page.poll("/api/approvals?state=pending", render);
+})();

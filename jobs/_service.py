@@ -14,8 +14,6 @@ from pathlib import Path
 
 from cell import (
     Actor,
-    AuditEntryDraft,
-    AuditWriterClient,
     CapabilityError,
     CapabilityRevoked,
     CellStatus,
@@ -99,22 +97,6 @@ class _Stop:
             return await self._client.stop(actor, reason)
 
 
-class _Ledger:
-    """Records through the granted AuditWriter; re-asks for it once after a revocation."""
-
-    def __init__(self, context: ServiceContext) -> None:
-        self._context = context
-        self._writer = context.audit()
-
-    async def __call__(self, draft: AuditEntryDraft) -> int:
-        """Append one entry; raises when the ledger cannot take it."""
-        try:
-            return await self._writer.append(draft)
-        except CapabilityRevoked:
-            self._writer = AuditWriterClient(await self._context.grants.regrant("auditWriter"))
-            return await self._writer.append(draft)
-
-
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Open the job store, start the sequencer, and serve JobOrders and JobResults."""
@@ -131,7 +113,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             safety,
             status,
             context.clock,
-            _Ledger(context),
+            context.recorder(),
         ) as sequencer:
             control = JobOrderControl(book, sequencer, context.settings.programs, context.clock)
             stats = store.statistics()

@@ -89,11 +89,17 @@ async def test_a_job_is_approved_runs_on_the_plc_and_ends_successful(launcher: L
     assert ended.parts_good + ended.parts_bad == 2  # pick-and-place: one part a cycle
     assert await results.ended(ended.started_at_ns) == [ended]
 
-    records = search(ledger_paths(launcher._settings.state_dir).db, source="jobs", limit=100)
-    actions = {r.action for r in records if r.parameters.get("job_order_id") == "IT-1"}
-    assert {"job.store_and_start", "job.approval_requested", "job.running", "job.completed"} <= (
-        actions
-    )
+    # The jobs service writes its ledger entries from a queue after the state change, so the
+    # last one may land a moment after the job reads Ended.
+    wanted = {"job.store_and_start", "job.approval_requested", "job.running", "job.completed"}
+    deadline = time.monotonic() + 5.0
+    while True:
+        records = search(ledger_paths(launcher._settings.state_dir).db, source="jobs", limit=100)
+        actions = {r.action for r in records if r.parameters.get("job_order_id") == "IT-1"}
+        if wanted <= actions or time.monotonic() > deadline:
+            break
+        await asyncio.sleep(0.05)
+    assert wanted <= actions
 
 
 async def test_a_safety_trip_suspends_a_running_job(launcher: Launcher, mock_plc: MockPlc) -> None:

@@ -49,6 +49,7 @@ test: lint typecheck contracts pytest
 
 bench: setup
 	$(BIN)/python -m bench
+	$(BIN)/python -m bench.console_latency
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md

@@ -48,8 +48,13 @@ from cell._approvalcaps import (
     LeaseHandler,
     LeaseOffer,
     TicketHandler,
+    UserAdminClient,
+    UserAdminHandler,
+    UserAdminServer,
 )
 from cell._approvaltypes import (
+    AdminRefusal,
+    AdminResult,
     ApprovalAction,
     ApprovalRecord,
     ApprovalRequest,
@@ -63,7 +68,10 @@ from cell._approvaltypes import (
     Session,
     Signature,
     UserInfo,
+    UserListing,
 )
+from cell._auditcaps import AuditReaderClient
+from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._caps import (
     AuditWriterClient,
     CellCommandClient,
@@ -126,6 +134,8 @@ __all__ = [
     "ActionResult",
     "ActiveAlarms",
     "Actor",
+    "AdminRefusal",
+    "AdminResult",
     "AlarmAction",
     "AlarmActionsClient",
     "AlarmActionsHandler",
@@ -152,6 +162,10 @@ __all__ = [
     "AskOutcome",
     "AskResult",
     "AuditEntryDraft",
+    "AuditQuery",
+    "AuditReaderClient",
+    "AuditRecord",
+    "AuditVerdict",
     "AuditWriterClient",
     "CapabilityError",
     "CapabilityRevoked",
@@ -224,7 +238,11 @@ __all__ = [
     "TicketHandler",
     "Transition",
     "TransitionResult",
+    "UserAdminClient",
+    "UserAdminHandler",
+    "UserAdminServer",
     "UserInfo",
+    "UserListing",
     "journal_csv",
     "load_settings",
     "mirror_safety",

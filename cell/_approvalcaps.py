@@ -15,6 +15,8 @@ from typing import Any, Protocol
 from cell import _schema as schema
 from cell import _wire as wire
 from cell._approvaltypes import (
+    AdminRefusal,
+    AdminResult,
     ApprovalAction,
     ApprovalRecord,
     ApprovalRequest,
@@ -27,6 +29,8 @@ from cell._approvaltypes import (
     Role,
     Session,
     Signature,
+    UserInfo,
+    UserListing,
 )
 from cell._errors import rpc_call
 from cell._types import CommandResult, RobotMode
@@ -47,6 +51,8 @@ _ACTION_FROM_WIRE = {name: action for action, name in _ACTION_TO_WIRE.items()}
 _STATE_FROM_WIRE = {name: state for state, name in _STATE_TO_WIRE.items()}
 _ROLE_FROM_WIRE = {name: role for role, name in _ROLE_TO_WIRE.items()}
 _ROBOT_MODE_FROM_WIRE = {name: mode for mode, name in _ROBOT_MODE_TO_WIRE.items()}
+_REFUSAL_TO_WIRE = {refusal: _camel(refusal.value) for refusal in AdminRefusal}
+_REFUSAL_FROM_WIRE = {name: refusal for refusal, name in _REFUSAL_TO_WIRE.items()}
 
 
 def request_to_wire(request: ApprovalRequest, msg: Any) -> None:
@@ -231,6 +237,63 @@ def login_result_from_wire(msg: Any) -> LoginResult:
     return LoginResult(ok=ok, reason=str(msg.reason), session=session)
 
 
+def roles_to_wire(roles: frozenset[Role]) -> list[str]:
+    """A set of roles as a wire list, in a stable order."""
+    return [_ROLE_TO_WIRE[role] for role in sorted(roles, key=lambda r: r.value)]
+
+
+def roles_from_wire(names: Any) -> frozenset[Role]:
+    """A wire list of roles; a role this side does not know is dropped, never widened."""
+    return frozenset(_ROLE_FROM_WIRE[str(n)] for n in names if str(n) in _ROLE_FROM_WIRE)
+
+
+def user_to_wire(user: UserInfo, msg: Any) -> None:
+    """Fill a UserRecord struct in place."""
+    msg.username = user.username
+    msg.roles = roles_to_wire(user.roles)
+    msg.disabled = bool(user.disabled)
+    msg.createdAtNs = user.created_at_ns
+    msg.updatedAtNs = user.updated_at_ns
+
+
+def user_from_wire(msg: Any) -> UserInfo:
+    """Read a UserRecord struct."""
+    return UserInfo(
+        username=str(msg.username),
+        roles=roles_from_wire(msg.roles),
+        disabled=bool(msg.disabled),
+        created_at_ns=int(msg.createdAtNs),
+        updated_at_ns=int(msg.updatedAtNs),
+    )
+
+
+def admin_result_to_wire(result: AdminResult, msg: Any) -> None:
+    """Fill an AdminResult struct in place."""
+    msg.done = result.done
+    msg.refusal = "none" if result.refusal is None else _REFUSAL_TO_WIRE[result.refusal]
+    msg.reason = result.reason
+    msg.field = result.field
+    if result.user is not None:
+        user_to_wire(result.user, msg.init("user"))
+    msg.sessionsEnded = max(0, min(result.sessions_ended, 0xFFFFFFFF))
+
+
+def admin_result_from_wire(msg: Any) -> AdminResult:
+    """Read an AdminResult struct; a refusal this side does not know still reads as refused."""
+    done = bool(msg.done)
+    refusal = _REFUSAL_FROM_WIRE.get(str(msg.refusal))
+    if not done and refusal is None:
+        refusal = AdminRefusal.NOT_ADMIN
+    return AdminResult(
+        done=done,
+        reason=str(msg.reason),
+        refusal=None if done else refusal,
+        field=str(msg.field),
+        user=user_from_wire(msg.user) if msg._has("user") else None,
+        sessions_ended=int(msg.sessionsEnded),
+    )
+
+
 # ----------------------------------------------------------------------------- server side
 
 
@@ -344,12 +407,44 @@ class IdentityHandler(Protocol):
         """Verify credentials and open a session."""
         ...
 
-    async def check(self, token: str) -> Session | None:
-        """The session behind a token, refreshed; None when not valid."""
+    async def check(self, token: str, touch: bool = True) -> Session | None:
+        """The session behind a token (refreshed when `touch`); None when not valid."""
         ...
 
     async def logout(self, token: str) -> None:
         """End a session."""
+        ...
+
+
+class UserAdminHandler(Protocol):
+    """What a UserAdmin server delegates to; each call verifies the admin's session itself."""
+
+    async def list_users(self, admin_token: str) -> UserListing:
+        """Every user, by name."""
+        ...
+
+    async def add_user(
+        self, admin_token: str, username: str, roles: frozenset[Role], password: str
+    ) -> AdminResult:
+        """Create a user."""
+        ...
+
+    async def reset_password(self, admin_token: str, username: str, password: str) -> AdminResult:
+        """Set a new password; the user's sessions end."""
+        ...
+
+    async def disable(self, admin_token: str, username: str) -> AdminResult:
+        """Disable a user; their sessions end."""
+        ...
+
+    async def enable(self, admin_token: str, username: str) -> AdminResult:
+        """Enable a user."""
+        ...
+
+    async def set_roles(
+        self, admin_token: str, username: str, roles: frozenset[Role]
+    ) -> AdminResult:
+        """Replace a user's roles."""
         ...
 
 
@@ -491,9 +586,9 @@ class IdentityServer(schema.identity.Identity.Server):  # type: ignore[misc]
         result = await self._handler.login(str(username), str(password), str(terminal))
         login_result_to_wire(result, _context.results.init("result"))
 
-    async def check(self, token: str, _context: Any, **_: Any) -> None:
+    async def check(self, token: str, touch: bool, _context: Any, **_: Any) -> None:
         """The session behind a token."""
-        session = await self._handler.check(str(token))
+        session = await self._handler.check(str(token), bool(touch))
         _context.results.valid = session is not None
         if session is not None:
             session_to_wire(session, _context.results.init("session"))
@@ -501,6 +596,56 @@ class IdentityServer(schema.identity.Identity.Server):  # type: ignore[misc]
     async def logout(self, token: str, **_: Any) -> None:
         """End a session."""
         await self._handler.logout(str(token))
+
+
+class UserAdminServer(schema.identity.UserAdmin.Server):  # type: ignore[misc]
+    """Serves a UserAdminHandler as the UserAdmin capability."""
+
+    def __init__(self, handler: UserAdminHandler) -> None:
+        self._handler = handler
+
+    async def list(self, adminToken: str, _context: Any, **_: Any) -> None:
+        """Every user."""
+        listing = await self._handler.list_users(str(adminToken))
+        admin_result_to_wire(listing.result, _context.results.init("result"))
+        out = _context.results.init("users", len(listing.users))
+        for slot, user in zip(out, listing.users, strict=True):
+            user_to_wire(user, slot)
+
+    async def add(
+        self, adminToken: str, username: str, roles: Any, password: str, _context: Any, **_: Any
+    ) -> None:
+        """Create a user."""
+        result = await self._handler.add_user(
+            str(adminToken), str(username), roles_from_wire(roles), str(password)
+        )
+        admin_result_to_wire(result, _context.results.init("result"))
+
+    async def resetPassword(
+        self, adminToken: str, username: str, password: str, _context: Any, **_: Any
+    ) -> None:
+        """Set a new password."""
+        result = await self._handler.reset_password(str(adminToken), str(username), str(password))
+        admin_result_to_wire(result, _context.results.init("result"))
+
+    async def disable(self, adminToken: str, username: str, _context: Any, **_: Any) -> None:
+        """Disable a user."""
+        result = await self._handler.disable(str(adminToken), str(username))
+        admin_result_to_wire(result, _context.results.init("result"))
+
+    async def enable(self, adminToken: str, username: str, _context: Any, **_: Any) -> None:
+        """Enable a user."""
+        result = await self._handler.enable(str(adminToken), str(username))
+        admin_result_to_wire(result, _context.results.init("result"))
+
+    async def setRoles(
+        self, adminToken: str, username: str, roles: Any, _context: Any, **_: Any
+    ) -> None:
+        """Replace a user's roles."""
+        result = await self._handler.set_roles(
+            str(adminToken), str(username), roles_from_wire(roles)
+        )
+        admin_result_to_wire(result, _context.results.init("result"))
 
 
 # ----------------------------------------------------------------------------- client side
@@ -681,12 +826,64 @@ class IdentityClient:
         return login_result_from_wire(response.result)
 
     @rpc_call
-    async def check(self, token: str) -> Session | None:
-        """The session behind a token, refreshed; None when it is not a valid session."""
-        response = await self._cap.check(token)
+    async def check(self, token: str, touch: bool = True) -> Session | None:
+        """The session behind a token; None when it is not a valid session.
+
+        With `touch` (the default) the check refreshes the session's inactivity expiry; a
+        background reader (the console's event stream) passes False.
+        """
+        response = await self._cap.check(token, touch)
         return session_from_wire(response.session) if response.valid else None
 
     @rpc_call
     async def logout(self, token: str) -> None:
         """End the session; idempotent."""
         await self._cap.logout(token)
+
+
+class UserAdminClient:
+    """User management, as the web console relays it for an administrator's session."""
+
+    def __init__(self, cap: Any) -> None:
+        self._cap = cap
+
+    @rpc_call
+    async def list_users(self, admin_token: str) -> UserListing:
+        """Every user, by name; refused unless the token is an admin's session."""
+        response = await self._cap.list(admin_token)
+        return UserListing(
+            result=admin_result_from_wire(response.result),
+            users=tuple(user_from_wire(user) for user in response.users),
+        )
+
+    @rpc_call
+    async def add_user(
+        self, admin_token: str, username: str, roles: frozenset[Role], password: str
+    ) -> AdminResult:
+        """Create an enabled user with an initial password."""
+        response = await self._cap.add(admin_token, username, roles_to_wire(roles), password)
+        return admin_result_from_wire(response.result)
+
+    @rpc_call
+    async def reset_password(self, admin_token: str, username: str, password: str) -> AdminResult:
+        """Give a user a new password; their sessions end."""
+        response = await self._cap.resetPassword(admin_token, username, password)
+        return admin_result_from_wire(response.result)
+
+    @rpc_call
+    async def disable(self, admin_token: str, username: str) -> AdminResult:
+        """Disable a user; their sessions end. Not oneself, not the last admin."""
+        return admin_result_from_wire((await self._cap.disable(admin_token, username)).result)
+
+    @rpc_call
+    async def enable(self, admin_token: str, username: str) -> AdminResult:
+        """Let a disabled user log in again."""
+        return admin_result_from_wire((await self._cap.enable(admin_token, username)).result)
+
+    @rpc_call
+    async def set_roles(
+        self, admin_token: str, username: str, roles: frozenset[Role]
+    ) -> AdminResult:
+        """Replace a user's roles; an admin keeps their own admin role."""
+        response = await self._cap.setRoles(admin_token, username, roles_to_wire(roles))
+        return admin_result_from_wire(response.result)

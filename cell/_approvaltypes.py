@@ -162,3 +162,35 @@ class UserInfo:
     disabled: bool
     created_at_ns: int
     updated_at_ns: int
+
+
+class AdminRefusal(enum.Enum):
+    """Why the identity service did not carry out an administrator's user-management call."""
+
+    NOT_LOGGED_IN = "not_logged_in"  # the admin token is not a valid session
+    NOT_ADMIN = "not_admin"  # a valid session without the admin role
+    UNKNOWN_USER = "unknown_user"
+    USER_EXISTS = "user_exists"
+    INVALID = "invalid"  # a user name, role list or password breaks the rules; see `field`
+    SELF_LOCKOUT = "self_lockout"  # disabling oneself or taking away one's own admin role
+    LAST_ADMIN = "last_admin"  # the last enabled admin would be disabled or demoted
+
+
+@dataclass(frozen=True, slots=True)
+class AdminResult:
+    """The answer to a user-management call: done, or refused with a typed reason."""
+
+    done: bool
+    reason: str = ""
+    refusal: AdminRefusal | None = None
+    field: str = ""  # with INVALID: `username`, `roles` or `password`
+    user: UserInfo | None = None  # the user as it stands after the change
+    sessions_ended: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class UserListing:
+    """The answer to listing users: every user when allowed, or the refusal."""
+
+    result: AdminResult
+    users: tuple[UserInfo, ...] = ()

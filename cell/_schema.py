@@ -46,4 +46,5 @@ CAPABILITY_INTERFACES: dict[str, Any] = {
     "auditMinter": audit.AuditMinter,
     "identity": identity.Identity,
     "supervisorEvents": alarms.SupervisorEvents,
+    "userAdmin": identity.UserAdmin,
 }

@@ -27,9 +27,17 @@ from cell._alarmtypes import (
 from cell._errors import ServiceUnavailable
 from web._auth import CallerDep
 from web._console import Console, ConsoleDep
-from web._errors import COMMON_RESPONSES, ApiError, FieldErrorOut, Responses, answer
+from web._errors import (
+    COMMON_RESPONSES,
+    ApiError,
+    FieldErrorOut,
+    Responses,
+    answer,
+    checked_ns,
+)
 from web._models import wall_time
 from web._ports import AlarmsPort
+from web._seatroutes import SeatDep
 
 router = APIRouter(prefix="/api/alarms", tags=["alarms"], responses=COMMON_RESPONSES)
 
@@ -173,8 +181,14 @@ def _alarms(console: Console) -> AlarmsPort:
     return console.alarms
 
 
-def _ns(at: datetime | None) -> int:
-    return 0 if at is None else int(at.timestamp() * 1e9)
+def _ns(field: str, at: datetime | None) -> int:
+    if at is None:
+        return 0
+    try:
+        ns = int(at.timestamp() * 1e9)
+    except (OverflowError, OSError, ValueError):
+        ns = 2**63
+    return checked_ns(field, ns)
 
 
 FromQ = Annotated[datetime | None, Query(alias="from", description="ISO 8601; default: any.")]
@@ -190,7 +204,12 @@ def _query(
     limit: int,
 ) -> JournalQuery:
     return JournalQuery(
-        from_ns=_ns(from_), to_ns=_ns(to), key=key, priority=priority, state=state, limit=limit
+        from_ns=_ns("from", from_),
+        to_ns=_ns("to", to),
+        key=key,
+        priority=priority,
+        state=state,
+        limit=limit,
     )
 
 
@@ -241,7 +260,7 @@ async def export_journal(
 @router.get("/kpis", response_model=KpisOut)
 async def read_kpis(console: ConsoleDep, from_: FromQ = None, to: ToQ = None) -> KpisOut:
     """Alarm KPIs over a window (default: the last 24 h)."""
-    return _kpis_out(await _alarms(console).kpis(_ns(from_), _ns(to)))
+    return _kpis_out(await _alarms(console).kpis(_ns("from", from_), _ns("to", to)))
 
 
 _ACTION_RESPONSES: Responses = {
@@ -285,6 +304,10 @@ async def _act(
     return ActionDoneOut(key=key, action=action, alarm=alarm_out(alarm) if alarm else None)
 
 
+# Resets lead back towards motion: they need the control seat (see web._seat).
+_NEEDS_SEAT = frozenset({AlarmAction.RESET})
+
+
 def _action_route(action: AlarmAction, path: str, summary: str) -> None:
     async def take(
         key: str, caller: CallerDep, console: ConsoleDep, body: ActionIn | None = None
@@ -297,6 +320,7 @@ def _action_route(action: AlarmAction, path: str, summary: str) -> None:
         response_model=ActionDoneOut,
         responses=_ACTION_RESPONSES,
         name=f"alarm_{action.value}",
+        dependencies=[SeatDep] if action in _NEEDS_SEAT else [],
     )(take)
 
 

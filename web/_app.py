@@ -20,13 +20,19 @@ from cell._types import CellStatus, SafetySnapshot
 from web import (
     _alarms,
     _approvals,
+    _audit,
     _events,
     _jobs,
     _leases,
     _pages,
+    _pages_alarms,
+    _pages_audit,
     _pages_console,
+    _pages_users,
+    _seatroutes,
     _session,
     _status,
+    _users,
 )
 from web._auth import AuthoriseDep
 from web._bodylimit import BodyLimit
@@ -34,10 +40,20 @@ from web._console import Console, Recorder, console_of
 from web._errors import install_error_handlers
 from web._headers import SecurityHeaders
 from web._hub import StatusHub
-from web._jobwatch import CurrentJobWatch
-from web._ports import AlarmsPort, ApprovalDeskPort, IdentityPort, JobOrdersPort
+from web._jobwatch import CurrentJobWatch, jobs_json
+from web._lists import follow_seat, list_watches
+from web._ports import (
+    AlarmsPort,
+    ApprovalDeskPort,
+    AuditPort,
+    IdentityPort,
+    JobOrdersPort,
+    UserAdminPort,
+)
 from web._ratelimit import LoginLimit, LoginLimiter
 from web._roles import rule_for
+from web._seat import DEFAULT_IDLE_S, ControlSeat
+from web._seatroutes import sweep_seat
 
 _HERE = Path(__file__).parent
 
@@ -82,11 +98,15 @@ def create_app(
     job_poll_s: float = 1.0,
     record: Recorder | None = None,
     alarms: AlarmsPort | None = None,
+    audit: AuditPort | None = None,
+    users: UserAdminPort | None = None,
+    seat_idle_s: float = DEFAULT_IDLE_S,
 ) -> FastAPI:
     """Build the console app on read-only feeds and the services it relays people's requests to.
 
     `secret` keys the CSRF tokens (per install, at least 32 random bytes); `secure_cookies` marks
-    the session cookie Secure, for when TLS terminates in front of the console.
+    the session cookie Secure, for when TLS terminates in front of the console; `seat_idle_s`
+    is how long the control seat's holder may be idle before the seat is released.
     """
     if heartbeat_s <= 0:
         raise ValueError(f"heartbeat_s must be positive, got {heartbeat_s}")
@@ -95,17 +115,26 @@ def create_app(
     clock = SystemClock() if clock is None else clock
     current_job: Feed[JobStatus | None] = Feed(None)
     job_watch = CurrentJobWatch(jobs, current_job, clock, period_s=job_poll_s)
+    seat = ControlSeat(clock, idle_s=seat_idle_s)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        hub = console_of(app).hub
+        console = console_of(app)
+        hub = console.hub
+        job_watch.on_list = lambda jobs: hub.publish("jobs", jobs_json(jobs))
         async with asyncio.TaskGroup() as tasks:
             tasks.create_task(hub.run())
-            watching = tasks.create_task(job_watch.run())
+            watchers = [
+                tasks.create_task(job_watch.run()),
+                tasks.create_task(follow_seat(console)),
+                tasks.create_task(sweep_seat(console)),
+            ]
+            watchers += [tasks.create_task(watch.run()) for watch in list_watches(console)]
             try:
                 yield
             finally:
-                watching.cancel()
+                for watcher in watchers:
+                    watcher.cancel()
                 hub.close()
 
     app = _ConsoleApp(
@@ -134,9 +163,12 @@ def create_app(
         clock=clock,
         login_limiter=LoginLimiter(login_limit or LoginLimit(), clock),
         secure_cookies=secure_cookies,
+        seat=seat,
         secret=secret,
         record=record,
         alarms=alarms,
+        audit=audit,
+        users=users,
     )
     install_error_handlers(app, secure_cookies=secure_cookies, clock=clock)
     # Added first, so it runs inside SecurityHeaders and its 413 gets the headers too.
@@ -150,8 +182,14 @@ def create_app(
         _approvals,
         _leases,
         _alarms,
+        _audit,
         _pages,
+        _pages_alarms,
+        _pages_audit,
         _pages_console,
+        _seatroutes,
+        _users,
+        _pages_users,
     ):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=_HERE / "static"), name="static")

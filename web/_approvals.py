@@ -15,6 +15,7 @@ from web._approvalmodels import ApprovalOut, ApproveIn, RejectIn, approval_out
 from web._auth import Caller, CallerDep
 from web._console import Console, ConsoleDep
 from web._errors import COMMON_RESPONSES, ApiError, Responses, answer
+from web._seatroutes import SeatDep
 
 router = APIRouter(prefix="/api/approvals", tags=["approvals"], responses=COMMON_RESPONSES)
 
@@ -49,7 +50,13 @@ async def read_approval(approval_id: str, console: ConsoleDep) -> ApprovalOut:
     return approval_out(record, console.safety.latest)
 
 
-@router.post("/{approval_id}/approve", response_model=ApprovalOut, responses=_SIGN_RESPONSES)
+@router.post(
+    "/{approval_id}/approve",
+    response_model=ApprovalOut,
+    responses=_SIGN_RESPONSES,
+    # Approving leads straight to motion: it needs the control seat (see web._seat).
+    dependencies=[SeatDep],
+)
 async def approve(
     approval_id: str, body: ApproveIn, caller: CallerDep, console: ConsoleDep
 ) -> ApprovalOut:

@@ -23,8 +23,12 @@ from web._console import Console, ConsoleDep
 from web._cookies import SESSION_COOKIE
 from web._errors import ApiError, LoginRequired, calling
 from web._roles import RouteRule, rule_for
+from web._seatledger import end_seat_of
 
 CSRF_HEADER = "X-CSRF-Token"
+
+# Requests a page makes by itself, not a person: they do not keep a control seat held.
+_NOT_ACTIVITY = frozenset({"/api/events", "/api/seat"})
 SERVICE_NAME = "web"
 
 _session_cookie = APIKeyCookie(
@@ -101,6 +105,7 @@ async def authorise(
     session = await console.identity.check(token)
     calling(request, rule.backend)
     if session is None:
+        await end_seat_of(console, token)
         raise LoginRequired(
             "your session has ended; log in again", page=rule.page, stale_cookie=True
         )
@@ -112,6 +117,9 @@ async def authorise(
         if rule.mutating:
             await _record_denial(console, request, session, reason)
         raise ApiError(403, reason)
+    if rule.path not in _NOT_ACTIVITY:
+        # The person did something: a control seat they hold stays theirs.
+        console.seat.touch(token)
     return Caller(session, f"{client_address(request)}#{session_tag(token)}")
 
 

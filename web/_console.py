@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -14,8 +15,16 @@ from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import AuditEntryDraft, CellStatus, SafetySnapshot
 from web._hub import StatusHub
-from web._ports import AlarmsPort, ApprovalDeskPort, IdentityPort, JobOrdersPort
+from web._ports import (
+    AlarmsPort,
+    ApprovalDeskPort,
+    AuditPort,
+    IdentityPort,
+    JobOrdersPort,
+    UserAdminPort,
+)
 from web._ratelimit import LoginLimiter
+from web._seat import ControlSeat
 
 Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
 """Appends one entry to the audit ledger and returns its sequence number."""
@@ -38,12 +47,20 @@ class Console:
     clock: Clock
     login_limiter: LoginLimiter
     secure_cookies: bool
+    # Which console session controls the cell (see web._seat).
+    seat: ControlSeat
     # The CSRF key; kept out of repr so it never reaches a log line.
     secret: bytes = field(repr=False)
     # Where refusals of verified people go (the ledger); None in tests that do not care.
     record: Recorder | None = None
     # The alarm service; None where a console is built without one (its routes answer 503).
     alarms: AlarmsPort | None = None
+    # The ledger's reader; None where a console is built without one (its routes answer 503).
+    audit: AuditPort | None = None
+    # Held while a ledger verification runs: one at a time per console, it reads the whole file.
+    audit_verifying: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)
+    # User management (admins); None where a console is built without it (its routes answer 503).
+    users: UserAdminPort | None = None
 
 
 def console_of(app: FastAPI) -> Console:

@@ -122,6 +122,10 @@ def install_error_handlers(app: FastAPI, *, secure_cookies: bool, clock: Clock) 
 
     async def http_error(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, StarletteHTTPException)
+        if exc.status_code == 400:
+            # The framework's answer to a body it cannot even decode (not UTF-8, say): refused
+            # like any other body that is not JSON, with the 422 the schema documents.
+            return JSONResponse({"error": "the body is not valid JSON", "field": None}, 422)
         return JSONResponse(
             {"error": str(exc.detail)}, status_code=exc.status_code, headers=exc.headers
         )
@@ -207,3 +211,14 @@ def _backend_of(request: Request) -> str:
         return ""
     rule = rule_for(request.method, path)
     return rule.backend if rule is not None else ""
+
+
+# What an Int64 of nanoseconds since 1970 can hold, the services' time fields.
+_NS_LIMIT = 2**63
+
+
+def checked_ns(field: str, ns: int) -> int:
+    """A query time in ns, refused (422 naming the field) when no service field can hold it."""
+    if not -_NS_LIMIT <= ns < _NS_LIMIT:
+        raise ApiError(422, f"{field}: give a time between 1678 and 2261", extra={"field": field})
+    return ns

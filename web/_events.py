@@ -1,4 +1,9 @@
-"""`GET /api/events`: live status as Server-Sent Events, coalesced, with a heartbeat."""
+"""`GET /api/events`: the console's live topics as Server-Sent Events, coalesced, with a heartbeat.
+
+Named events, each carrying the JSON of its GET route: `status` (/api/status), `approvals`
+(/api/approvals), `jobs` (/api/jobs), `leases` (/api/leases), `alarms` (/api/alarms) and `seat`
+(/api/seat, without the caller's own fields). Each is sent on connect and on every change.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +18,7 @@ from web._auth import CallerDep
 from web._console import Console, ConsoleDep
 from web._errors import COMMON_RESPONSES, ApiError
 from web._hub import StatusHub
+from web._seatledger import end_seat_of
 
 log = logging.getLogger(__name__)
 
@@ -36,10 +42,12 @@ SESSION_ENDED = "event: session-ended\ndata: {}\n\n"
     responses={200: {"content": {"text/event-stream": {}}, "description": "An event stream."}},
 )
 async def stream_events(caller: CallerDep, console: ConsoleDep) -> StreamingResponse:
-    """A `status` event with the `/api/status` JSON on connect and on every change.
+    """Named events (`status`, `approvals`, `jobs`, `leases`, `alarms`, `seat`), each with the
+    JSON of its GET route, on connect and on every change.
 
-    The session is checked again about every heartbeat; the stream ends (after a
-    `session-ended` event) once it is no longer valid.
+    The session is checked again about every heartbeat, without counting as activity (an open
+    page does not keep its session alive); the stream ends (after a `session-ended` event) once
+    it is no longer valid.
     """
     if not console.hub.serving:
         # Without the lifespan nothing follows the feeds, and a stream would silently go stale.
@@ -61,18 +69,21 @@ async def _status_events(console: Console, token: str) -> AsyncIterator[str]:
         while not hub.closed:
             if console.clock.monotonic_ns() - checked_ns >= check_every_ns:
                 try:
-                    valid = await console.identity.check(token) is not None
+                    valid = await console.identity.check(token, touch=False) is not None
                 except CapabilityError as err:
                     # Fail closed, but it is not a logout: the page reconnects into a 503 and
                     # shows the connection lost until the identity service is back.
                     log.warning("event stream ended: identity service unavailable (%s)", err)
                     return
                 if not valid:
+                    await end_seat_of(console, token)
                     yield SESSION_ENDED
                     return
                 checked_ns = console.clock.monotonic_ns()
-            if hub.version != seen:
+            changes = hub.changed_since(seen)
+            if changes:
                 seen = hub.version
-                yield f"event: status\ndata: {hub.status_json}\n\n"
+                for topic, payload in changes:
+                    yield f"event: {topic}\ndata: {payload}\n\n"
             elif not await hub.wait_newer(seen, console.heartbeat_s):
                 yield HEARTBEAT

@@ -1,4 +1,6 @@
-"""The console's combined live status: followed once per process, read by every event stream."""
+"""The console's live topics: the combined status, followed from the feeds, and the lists
+(approvals, jobs, leases, alarms, the control seat) published by their watchers. Followed once
+per process, read by every event stream."""
 
 from __future__ import annotations
 
@@ -14,6 +16,9 @@ from cell._types import CellStatus, SafetySnapshot
 from web._models import StatusOut, status_from
 
 T = TypeVar("T")
+
+
+STATUS_TOPIC = "status"
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,6 +49,8 @@ class StatusHub:
         self._status = self._combined()
         self._status_json = self._status.model_dump_json()
         self._version = 0
+        # Topic name -> (the version at which it last changed, its JSON).
+        self._topics: dict[str, tuple[int, str]] = {STATUS_TOPIC: (0, self._status_json)}
         self._changed = asyncio.Event()
         self._running = False
         self._closed = False
@@ -57,8 +64,28 @@ class StatusHub:
 
     @property
     def version(self) -> int:
-        """How many distinct statuses have been seen."""
+        """Moves whenever any topic changes."""
         return self._version
+
+    @property
+    def streams_open(self) -> int:
+        """How many event streams are reading the hub now (watchers idle while it is zero)."""
+        return self._streams_open
+
+    def publish(self, topic: str, payload_json: str) -> None:
+        """Set a topic's JSON; streams send it when it differs from what they last sent."""
+        current = self._topics.get(topic)
+        if current is not None and current[1] == payload_json:
+            return
+        self._version += 1
+        self._topics[topic] = (self._version, payload_json)
+        self._wake()
+
+    def changed_since(self, seen: int) -> list[tuple[str, str]]:
+        """(topic, JSON) of every topic that changed after version `seen`, status first."""
+        return [
+            (topic, payload) for topic, (version, payload) in self._topics.items() if version > seen
+        ]
 
     @property
     def serving(self) -> bool:
@@ -130,8 +157,7 @@ class StatusHub:
             return
         self._status = status
         self._status_json = status.model_dump_json()
-        self._version += 1
-        self._wake()
+        self.publish(STATUS_TOPIC, self._status_json)
 
     def _wake(self) -> None:
         # A fresh Event per change: waiters hold the old one, which stays set for them.

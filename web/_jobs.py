@@ -13,7 +13,15 @@ from fastapi import APIRouter, Query, Response
 from cell._jobtypes import JobState, Refusal, Transition, TransitionResult
 from web._auth import CallerDep
 from web._console import ConsoleDep
-from web._errors import COMMON_RESPONSES, ApiError, FieldErrorOut, RefusalOut, Responses, answer
+from web._errors import (
+    COMMON_RESPONSES,
+    ApiError,
+    ErrorOut,
+    FieldErrorOut,
+    RefusalOut,
+    Responses,
+    answer,
+)
 from web._jobmodels import (
     JobIn,
     JobOut,
@@ -23,6 +31,7 @@ from web._jobmodels import (
     job_out,
     job_summary_out,
 )
+from web._seatroutes import SeatDep
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"], responses=COMMON_RESPONSES)
 
@@ -46,6 +55,15 @@ _REFUSALS: Responses = {
     409: answer("The job's state, or the cell, does not allow it now.", RefusalOut),
     # FieldErrorOut, because a malformed body has no refusal; the jobs service's carries one.
     422: answer("A field is wrong; `field` names it (a refusal adds `refusal`).", FieldErrorOut),
+}
+# A route behind the control seat check: its 409 may also be that check's plain refusal.
+_SEAT_REFUSALS: Responses = {
+    **_REFUSALS,
+    409: {
+        "model": RefusalOut | ErrorOut,
+        "description": "The job's state, or the cell, does not allow it now; "
+        "or you do not hold the control seat.",
+    },
 }
 
 
@@ -141,8 +159,10 @@ def _add_control_route(segment: str, transition: Transition, summary: str) -> No
         control_job,
         methods=["POST"],
         response_model=TransitionOut,
-        responses=_REFUSALS,
+        responses=_SEAT_REFUSALS if transition is Transition.RESUME else _REFUSALS,
         name=f"job_{segment.replace('-', '_')}",
+        # Resuming leads straight back to motion: it needs the control seat (see web._seat).
+        dependencies=[SeatDep] if transition is Transition.RESUME else [],
         summary=f"{transition.value} a job order",
         description=f"{summary} An optional body `{{reason}}` goes into the job's history.",
     )

@@ -7,7 +7,7 @@ from datetime import datetime
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 
-from web._auth import CallerDep, csrf_token
+from web._auth import CallerDep
 from web._console import ConsoleDep
 from web._labels import (
     ABNORMAL_CELL_MODES,
@@ -16,9 +16,9 @@ from web._labels import (
     CELL_MODE_TEXT,
     ROBOT_MODE_TEXT,
     STOP_CAUSE_TEXT,
-    page_labels,
 )
 from web._models import status_from
+from web._pages_console import page_context
 
 router = APIRouter(include_in_schema=False)
 
@@ -31,14 +31,8 @@ async def status_page(request: Request, caller: CallerDep, console: ConsoleDep) 
         request,
         "status.html",
         {
-            "page": "status",
+            **page_context(caller, console, "status"),
             "status": status,
-            "user": caller.session.username,
-            "roles": ", ".join(sorted(role.value for role in caller.session.roles)),
-            "csrf_token": csrf_token(console.secret, caller.session.token),
-            "sim": console.sim,
-            "heartbeat_s": console.heartbeat_s,
-            "labels": page_labels(),
             "mode_text": CELL_MODE_TEXT[status.safety.mode],
             "mode_abnormal": status.safety.mode in ABNORMAL_CELL_MODES,
             "robot_mode_text": ROBOT_MODE_TEXT[status.cell.robot_mode],

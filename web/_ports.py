@@ -18,6 +18,7 @@ from cell._alarmtypes import (
     JournalQuery,
 )
 from cell._approvaltypes import (
+    AdminResult,
     ApprovalRecord,
     Decision,
     LeaseInfo,
@@ -25,7 +26,9 @@ from cell._approvaltypes import (
     Role,
     Session,
     Signature,
+    UserListing,
 )
+from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from cell._types import Actor
 
@@ -37,12 +40,49 @@ class IdentityPort(Protocol):
         """Verify the credentials (the identity service does, never the web) and open a session."""
         ...
 
-    async def check(self, token: str) -> Session | None:
-        """The session behind a token, or None when it is not valid; refreshes inactivity."""
+    async def check(self, token: str, touch: bool = True) -> Session | None:
+        """The session behind a token, or None when it is not valid.
+
+        With `touch` (the default) the check refreshes the session's inactivity expiry; a
+        background reader such as the event stream passes False so it does not keep it alive.
+        """
         ...
 
     async def logout(self, token: str) -> None:
         """End the session; idempotent."""
+        ...
+
+
+class UserAdminPort(Protocol):
+    """Relays an administrator's user management; every call carries the admin's own session
+    token, and the identity service checks it (valid, role admin) and the guard rails itself."""
+
+    async def list_users(self, admin_token: str) -> UserListing:
+        """Every user, by name."""
+        ...
+
+    async def add_user(
+        self, admin_token: str, username: str, roles: frozenset[Role], password: str
+    ) -> AdminResult:
+        """Create an enabled user with an initial password."""
+        ...
+
+    async def reset_password(self, admin_token: str, username: str, password: str) -> AdminResult:
+        """Give a user a new password; their sessions end."""
+        ...
+
+    async def disable(self, admin_token: str, username: str) -> AdminResult:
+        """Disable a user; their sessions end."""
+        ...
+
+    async def enable(self, admin_token: str, username: str) -> AdminResult:
+        """Let a disabled user log in again."""
+        ...
+
+    async def set_roles(
+        self, admin_token: str, username: str, roles: frozenset[Role]
+    ) -> AdminResult:
+        """Replace a user's roles."""
         ...
 
 
@@ -122,4 +162,16 @@ class AlarmsPort(Protocol):
         session_token: str = "",
     ) -> ActionResult:
         """Ask the alarm service for an action; it checks the session and role again."""
+        ...
+
+
+class AuditPort(Protocol):
+    """Searches and verifies the audit ledger; it grants no write."""
+
+    async def search(self, query: AuditQuery) -> list[AuditRecord]:
+        """Stored entries matching every filter of the query, newest first."""
+        ...
+
+    async def verify(self) -> AuditVerdict:
+        """Check the ledger's whole keyed hash chain (slow on a large ledger)."""
         ...

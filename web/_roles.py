@@ -52,13 +52,24 @@ _IDENTITY = "identity"
 _JOBS = "jobs"
 _APPROVAL = "approval"
 _ALARMS = "alarms"
+_AUDIT = "audit"
 
 ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("GET", "/", READERS, page=True),
     RouteRule("GET", "/login", NOBODY, public=True, page=True),
     RouteRule("GET", "/approvals", READERS, page=True),
     RouteRule("GET", "/jobs", READERS, page=True),
+    RouteRule("GET", "/alarms", READERS, page=True),
+    RouteRule("GET", "/audit", READERS, page=True),
+    RouteRule("GET", "/users", ADMINS, page=True),
     RouteRule("POST", "/api/session", NOBODY, public=True, backend=_IDENTITY),
+    # User management; the identity service checks the admin's session and role again.
+    RouteRule("GET", "/api/users", ADMINS, backend=_IDENTITY),
+    RouteRule("POST", "/api/users", ADMINS, backend=_IDENTITY),
+    RouteRule("POST", "/api/users/{username}/password", ADMINS, backend=_IDENTITY),
+    RouteRule("POST", "/api/users/{username}/disable", ADMINS, backend=_IDENTITY),
+    RouteRule("POST", "/api/users/{username}/enable", ADMINS, backend=_IDENTITY),
+    RouteRule("PUT", "/api/users/{username}/roles", ADMINS, backend=_IDENTITY),
     RouteRule("GET", "/api/session", READERS, backend=_IDENTITY),
     RouteRule("DELETE", "/api/session", READERS, backend=_IDENTITY),
     RouteRule("GET", "/api/status", READERS),
@@ -80,6 +91,13 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("POST", "/api/approvals/{approval_id}/reject", OPERATORS, backend=_APPROVAL),
     RouteRule("GET", "/api/leases", READERS, backend=_APPROVAL),
     RouteRule("POST", "/api/leases/{lease_id}/revoke", SUPERVISORS, backend=_APPROVAL),
+    # The control seat lives in the console; viewers watch, they never hold it.
+    RouteRule("GET", "/api/seat", READERS),
+    RouteRule("POST", "/api/seat/take", OPERATORS),
+    RouteRule("POST", "/api/seat/take-over", SUPERVISORS),
+    RouteRule("POST", "/api/seat/request", OPERATORS),
+    RouteRule("POST", "/api/seat/hand-over", OPERATORS),
+    RouteRule("POST", "/api/seat/release", OPERATORS),
     # The alarm service checks the role again (ISA-18.2: shelving is for authorised roles).
     RouteRule("GET", "/api/alarms", READERS, backend=_ALARMS),
     RouteRule("GET", "/api/alarms/journal", READERS, backend=_ALARMS),
@@ -92,6 +110,12 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("POST", "/api/alarms/{key}/unshelve", SUPERVISORS, backend=_ALARMS),
     RouteRule("POST", "/api/alarms/{key}/out-of-service", ADMINS, backend=_ALARMS),
     RouteRule("POST", "/api/alarms/{key}/return-to-service", ADMINS, backend=_ALARMS),
+    # A viewer account is how an auditor reads the ledger. Verify changes nothing: it is a POST
+    # because it is slow, and one runs at a time per console.
+    RouteRule("GET", "/api/audit", READERS, backend=_AUDIT),
+    RouteRule("POST", "/api/audit/verify", READERS, backend=_AUDIT),
+    RouteRule("GET", "/api/audit/export.csv", READERS, backend=_AUDIT),
+    RouteRule("GET", "/api/audit/export.json", READERS, backend=_AUDIT),
 )
 
 _BY_ROUTE = {(rule.method, rule.path): rule for rule in ROUTE_RULES}

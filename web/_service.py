@@ -31,8 +31,9 @@ from cell._alarmtypes import (
     JournalEntry,
     JournalQuery,
 )
-from cell._approvalcaps import ApprovalDeskClient, IdentityClient
+from cell._approvalcaps import ApprovalDeskClient, IdentityClient, UserAdminClient
 from cell._approvaltypes import (
+    AdminResult,
     ApprovalRecord,
     Decision,
     LeaseInfo,
@@ -40,7 +41,10 @@ from cell._approvaltypes import (
     Role,
     Session,
     Signature,
+    UserListing,
 )
+from cell._auditcaps import AuditReaderClient
+from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._jobcaps import JobOrdersClient
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from web._app import create_app
@@ -100,13 +104,48 @@ class _Identity:
         """Relay a login."""
         return await self._grant.client.login(username, password, terminal)
 
-    async def check(self, token: str) -> Session | None:
+    async def check(self, token: str, touch: bool = True) -> Session | None:
         """Relay a session check."""
-        return await self._grant.client.check(token)
+        return await self._grant.client.check(token, touch)
 
     async def logout(self, token: str) -> None:
         """Relay a logout."""
         await self._grant.client.logout(token)
+
+
+class _UserAdmin:
+    """UserAdminPort over the current userAdmin grant."""
+
+    def __init__(self, grant: _FreshGrant[UserAdminClient]) -> None:
+        self._grant = grant
+
+    async def list_users(self, admin_token: str) -> UserListing:
+        """Relay, with the admin's session so the identity service can verify it itself."""
+        return await self._grant.client.list_users(admin_token)
+
+    async def add_user(
+        self, admin_token: str, username: str, roles: frozenset[Role], password: str
+    ) -> AdminResult:
+        """Relay."""
+        return await self._grant.client.add_user(admin_token, username, roles, password)
+
+    async def reset_password(self, admin_token: str, username: str, password: str) -> AdminResult:
+        """Relay."""
+        return await self._grant.client.reset_password(admin_token, username, password)
+
+    async def disable(self, admin_token: str, username: str) -> AdminResult:
+        """Relay."""
+        return await self._grant.client.disable(admin_token, username)
+
+    async def enable(self, admin_token: str, username: str) -> AdminResult:
+        """Relay."""
+        return await self._grant.client.enable(admin_token, username)
+
+    async def set_roles(
+        self, admin_token: str, username: str, roles: frozenset[Role]
+    ) -> AdminResult:
+        """Relay."""
+        return await self._grant.client.set_roles(admin_token, username, roles)
 
 
 class _ApprovalDesk:
@@ -202,6 +241,21 @@ class _Alarms:
         )
 
 
+class _AuditReader:
+    """AuditPort over the current auditReader grant."""
+
+    def __init__(self, grant: _FreshGrant[AuditReaderClient]) -> None:
+        self._grant = grant
+
+    async def search(self, query: AuditQuery) -> list[AuditRecord]:
+        """Relay."""
+        return await self._grant.client.search(query)
+
+    async def verify(self) -> AuditVerdict:
+        """Relay."""
+        return await self._grant.client.verify()
+
+
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Start the HTTP console on the configured address; stop it on the way out."""
@@ -216,7 +270,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     orders = _FreshGrant(context, "jobOrders", JobOrdersClient)
     alarm_view = _FreshGrant(context, "alarmView", AlarmViewClient)
     alarm_actions = _FreshGrant(context, "alarmActions", AlarmActionsClient)
-    for grant in (identity, desk, orders, alarm_view, alarm_actions):
+    audit_reader = _FreshGrant(context, "auditReader", AuditReaderClient)
+    user_admin = _FreshGrant(context, "userAdmin", UserAdminClient)
+    for grant in (identity, desk, orders, alarm_view, alarm_actions, audit_reader, user_admin):
         context.tasks.create_task(grant.keep_fresh())
     app = create_app(
         safety=safety,
@@ -226,6 +282,8 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         approvals=_ApprovalDesk(desk),
         jobs=_JobOrders(orders),
         alarms=_Alarms(alarm_view, alarm_actions),
+        audit=_AuditReader(audit_reader),
+        users=_UserAdmin(user_admin),
         secret=secret,
         clock=context.clock,
         secure_cookies=settings.web_tls_in_front,

@@ -18,6 +18,7 @@ from web._cookies import SESSION_COOKIE, clear_session_cookie, set_session_cooki
 from web._errors import COMMON_RESPONSES, ApiError, answer
 from web._models import wall_time
 from web._roles import CONSOLE_ROLES
+from web._seatledger import end_seat_of
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +113,9 @@ async def read_session(caller: CallerDep, console: ConsoleDep) -> SessionOut:
 
 @router.delete("/session", status_code=204, response_class=Response)
 async def log_out(caller: CallerDep, console: ConsoleDep) -> Response:
-    """Log out: ends the session at the identity service and clears the cookie."""
+    """Log out: ends the session at the identity service and clears the cookie; a control seat
+    the session held is released."""
+    await end_seat_of(console, caller.session.token)
     await console.identity.logout(caller.session.token)
     response = Response(status_code=204)
     clear_session_cookie(response, secure=console.secure_cookies)

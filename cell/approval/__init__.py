@@ -41,6 +41,7 @@ from cell.approval._requests import (
     ApprovalService,
 )
 from cell.approval._store import ApprovalStore, approvals_db_path
+from cell.approval._useradmin import UserAdminService
 
 __all__ = [
     "ASK_ROLES",
@@ -72,6 +73,7 @@ __all__ = [
     "SessionPolicy",
     "StoreError",
     "UnknownUserError",
+    "UserAdminService",
     "UserExistsError",
     "add_user_commands",
     "approvals_db_path",

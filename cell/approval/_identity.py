@@ -146,6 +146,14 @@ class UnknownUserError(IdentityError):
     """There is no user with that name."""
 
 
+def valid_user_name(name: str) -> str:
+    """The normalized name of a new user; raises InvalidUserError when it breaks the rule."""
+    username = normalize_user_name(name)
+    if not _USER_NAME.fullmatch(username):
+        raise InvalidUserError(f"user name {name!r} is not allowed: {USER_NAME_RULE}")
+    return username
+
+
 def check_new_password(password: str) -> None:
     """Refuse a password too short or too long to be set (sim passwords are exempt)."""
     if len(password) < MIN_PASSWORD_LENGTH:
@@ -202,9 +210,18 @@ class IdentityStore:
     # -- users -----------------------------------------------------------------------------
 
     def add_user(
-        self, name: str, password: str, roles: frozenset[Role], *, check_password: bool = True
+        self,
+        name: str,
+        password: str,
+        roles: frozenset[Role],
+        *,
+        check_password: bool = True,
+        person: str = "",
     ) -> UserInfo:
-        """Create a user; raises UserExistsError or InvalidUserError."""
+        """Create a user; raises UserExistsError or InvalidUserError.
+
+        `person` is the administrator making the change, when one does (for the ledger).
+        """
         username = self._valid_name(name)
         if not roles:
             raise InvalidUserError("a user needs at least one role (--role)")
@@ -220,14 +237,18 @@ class IdentityStore:
                     (username, password_hash, _roles_text(roles), now, now),
                 )
                 self._event(
-                    "identity.user_add", username, {"roles": sorted(r.value for r in roles)}, now
+                    "identity.user_add",
+                    username,
+                    {"roles": sorted(r.value for r in roles)},
+                    now,
+                    person,
                 )
         except sqlite3.IntegrityError as err:
             raise UserExistsError(f"user {username!r} already exists") from err
         return UserInfo(username, roles, False, now, now)
 
-    def set_password(self, name: str, password: str) -> None:
-        """Replace a user's password; their sessions end."""
+    def set_password(self, name: str, password: str, *, person: str = "") -> int:
+        """Replace a user's password; their sessions end (how many is returned)."""
         username = normalize_user_name(name)
         check_new_password(password)
         password_hash = self._hasher.hash(password)
@@ -240,9 +261,10 @@ class IdentityStore:
             if not changed:
                 raise UnknownUserError(f"no user {username!r}")
             ended = self._end_sessions(username)
-            self._event("identity.user_passwd", username, {"sessions_ended": ended}, now)
+            self._event("identity.user_passwd", username, {"sessions_ended": ended}, now, person)
+        return ended
 
-    def set_disabled(self, name: str, disabled: bool) -> bool:
+    def set_disabled(self, name: str, disabled: bool, *, person: str = "") -> bool:
         """Disable (ending every session) or enable a user; whether anything changed."""
         username = normalize_user_name(name)
         now = self._wall_ns()
@@ -260,7 +282,38 @@ class IdentityStore:
             )
             ended = self._end_sessions(username) if disabled else 0
             action = "identity.user_disable" if disabled else "identity.user_enable"
-            self._event(action, username, {"sessions_ended": ended}, now)
+            self._event(action, username, {"sessions_ended": ended}, now, person)
+        return True
+
+    def set_roles(self, name: str, roles: frozenset[Role], *, person: str = "") -> bool:
+        """Replace a user's roles (read at every session check); whether anything changed."""
+        username = normalize_user_name(name)
+        if not roles:
+            raise InvalidUserError("a user needs at least one role")
+        now = self._wall_ns()
+        with transaction(self._conn):
+            row = self._conn.execute(
+                "SELECT roles FROM users WHERE username = ?", (username,)
+            ).fetchone()
+            if row is None:
+                raise UnknownUserError(f"no user {username!r}")
+            before = _roles_from_text(row[0])
+            if before == roles:
+                return False
+            self._conn.execute(
+                "UPDATE users SET roles = ?, updated_at_ns = ? WHERE username = ?",
+                (_roles_text(roles), now, username),
+            )
+            self._event(
+                "identity.user_roles",
+                username,
+                {
+                    "roles": sorted(r.value for r in roles),
+                    "roles_before": sorted(r.value for r in before),
+                },
+                now,
+                person,
+            )
         return True
 
     def users(self) -> list[UserInfo]:
@@ -278,7 +331,9 @@ class IdentityStore:
             "WHERE username = ?",
             (normalize_user_name(name),),
         ).fetchone()
-        return None if row is None else UserInfo(row[0], _roles_from_text(row[1]), *row[2:])
+        if row is None:
+            return None
+        return UserInfo(row[0], _roles_from_text(row[1]), bool(row[2]), row[3], row[4])
 
     def user_count(self) -> int:
         """How many users exist, enabled or not."""
@@ -299,10 +354,7 @@ class IdentityStore:
         )
 
     def _valid_name(self, name: str) -> str:
-        username = normalize_user_name(name)
-        if not _USER_NAME.fullmatch(username):
-            raise InvalidUserError(f"user name {name!r} is not allowed: {USER_NAME_RULE}")
-        return username
+        return valid_user_name(name)
 
     # -- sessions --------------------------------------------------------------------------
 
@@ -349,20 +401,31 @@ class IdentityStore:
             (created_before_ns, seen_before_ns),
         ).rowcount
 
-    def session_count(self) -> int:
-        """How many sessions are stored."""
-        return int(self._conn.execute("SELECT count(*) FROM sessions").fetchone()[0])
+    def session_count(self, username: str | None = None) -> int:
+        """How many sessions are stored, of one user or of everyone."""
+        if username is None:
+            return int(self._conn.execute("SELECT count(*) FROM sessions").fetchone()[0])
+        return int(
+            self._conn.execute(
+                "SELECT count(*) FROM sessions WHERE username = ?", (username,)
+            ).fetchone()[0]
+        )
 
     def _end_sessions(self, username: str) -> int:
         return self._conn.execute("DELETE FROM sessions WHERE username = ?", (username,)).rowcount
 
     # -- outbox ----------------------------------------------------------------------------
 
-    def _event(self, action: str, username: str, parameters: dict[str, object], now: int) -> None:
+    def _event(
+        self, action: str, username: str, parameters: dict[str, object], now: int, person: str
+    ) -> None:
+        # `person` (the administrator, for changes made from the console) becomes the ledger
+        # entry's person; `by` says through which door the change came.
+        noted = parameters | {"by": self._actor} | ({"person": person} if person else {})
         self._conn.execute(
             "INSERT INTO user_events (at_ns, action, username, parameters_json) "
             "VALUES (?, ?, ?, ?)",
-            (now, action, username, json.dumps(parameters | {"by": self._actor}, sort_keys=True)),
+            (now, action, username, json.dumps(noted, sort_keys=True)),
         )
 
     def unledgered_events(self, limit: int = 100) -> list[UserEvent]:
@@ -427,7 +490,7 @@ class LoginLimits:
 
 @dataclass(frozen=True, slots=True)
 class SessionPolicy:
-    """How long a session lives: idle time, refreshed by each check, and an absolute limit."""
+    """How long a session lives: idle time, refreshed by each touching check, and a hard limit."""
 
     inactivity_s: float = 15 * 60.0
     absolute_s: float = 12 * 3600.0
@@ -520,6 +583,9 @@ class IdentityService:
         # Each argon2 check takes 64 MiB and ~80 ms of a core; a flood must queue, not fan out.
         self._hash_slots = asyncio.Semaphore(hash_slots)
         self._dummy_hash = ""
+        # Housekeeping and the user-admin calls both drain the outbox; one at a time, so no
+        # change is copied into the ledger twice.
+        self._draining = asyncio.Lock()
         self._logins = 0
         self._failed_logins = 0
 
@@ -559,20 +625,26 @@ class IdentityService:
         return self._store.user_count() > 0
 
     async def ledger_user_changes(self) -> int:
-        """Copy the command line's user changes into the ledger; how many were copied."""
+        """Copy the outbox's user changes into the ledger; how many were copied.
+
+        The command line's changes have no person (the OS user is in `by`); an administrator's
+        from the console name them as the entry's person.
+        """
         copied = 0
-        for event in self._store.unledgered_events():
-            await self._record(
-                AuditEntryDraft(
-                    action=event.action,
-                    result="ok",
-                    person="",
-                    parameters={"username": event.username, "at_ns": event.at_ns}
-                    | event.parameters,
+        async with self._draining:
+            for event in self._store.unledgered_events():
+                parameters = dict(event.parameters)
+                person = str(parameters.pop("person", ""))
+                await self._record(
+                    AuditEntryDraft(
+                        action=event.action,
+                        result="ok",
+                        person=person,
+                        parameters={"username": event.username, "at_ns": event.at_ns} | parameters,
+                    )
                 )
-            )
-            self._store.mark_ledgered(event.event_id)
-            copied += 1
+                self._store.mark_ledgered(event.event_id)
+                copied += 1
         return copied
 
     # -- credentials -----------------------------------------------------------------------
@@ -690,8 +762,12 @@ class IdentityService:
             created_ns + round(self._sessions.absolute_s * 1e9),
         )
 
-    async def check(self, token: str) -> Session | None:
-        """The session behind a token, with the user's roles now; refreshes inactivity."""
+    async def check(self, token: str, touch: bool = True) -> Session | None:
+        """The session behind a token, with the user's roles now.
+
+        With `touch` the check counts as use and refreshes the inactivity expiry; without, it
+        only reads, so a live stream on an open page does not keep an idle session alive.
+        """
         if not token or len(token) > _TOKEN_MAX_LENGTH:
             return None
         row = self._store.find_session(token)
@@ -702,7 +778,7 @@ class IdentityService:
             self._store.end_session(token)
             return None
         last_seen = row.last_seen_ns
-        if now_ns - last_seen >= _TOUCH_GRANULARITY_NS:
+        if touch and now_ns - last_seen >= _TOUCH_GRANULARITY_NS:
             self._store.touch_session(token, now_ns)
             last_seen = now_ns
         return Session(row.username, row.roles, token, self._expiry(row.created_at_ns, last_seen))

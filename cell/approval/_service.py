@@ -1,9 +1,9 @@
 """The `cell.approval` process: identity, requests, signatures and leases behind capabilities.
 
 It holds CellCommand, SafetyState, CellStatus and its AuditWriter from the launcher and serves
-ApprovalRequests (to jobs), ApprovalDesk and Identity (to web). The logic lives in plain classes
-(`IdentityService`, `ApprovalService`); this module only wires them to the grants and the
-databases under `<state_dir>/approval/`.
+ApprovalRequests (to jobs), ApprovalDesk, Identity and UserAdmin (to web). The logic lives in
+plain classes (`IdentityService`, `UserAdminService`, `ApprovalService`); this module only wires
+them to the grants and the databases under `<state_dir>/approval/`.
 """
 
 from __future__ import annotations
@@ -13,7 +13,12 @@ import contextlib
 import logging
 from collections.abc import AsyncIterator
 
-from cell._approvalcaps import ApprovalDeskServer, ApprovalRequestsServer, IdentityServer
+from cell._approvalcaps import (
+    ApprovalDeskServer,
+    ApprovalRequestsServer,
+    IdentityServer,
+    UserAdminServer,
+)
 from cell._caps import CellCommandClient
 from cell._clock import Clock
 from cell._errors import CapabilityError, CapabilityRevoked
@@ -35,6 +40,7 @@ from cell.approval._identity import (
 )
 from cell.approval._requests import ApprovalService
 from cell.approval._store import ApprovalStore, approvals_db_path
+from cell.approval._useradmin import UserAdminService
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +108,7 @@ async def _housekeeping(identity: IdentityService, clock: Clock) -> None:
 
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
-    """Open the identity and approval stores, recover, and serve the three capabilities."""
+    """Open the identity and approval stores, recover, and serve the four capabilities."""
     settings = context.settings
     clock = context.clock
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
@@ -139,6 +145,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                     "approvalDesk": ApprovalDeskServer(approvals),
                     "approvalRequests": ApprovalRequestsServer(approvals),
                     "identity": IdentityServer(identity),
+                    "userAdmin": UserAdminServer(
+                        UserAdminService(identity, identity_store, record)
+                    ),
                 }
             )
     finally:

@@ -30,6 +30,7 @@ struct Capabilities {
   auditMinter @14 :Audit.AuditMinter;
   identity @15 :Identity.Identity;
   supervisorEvents @16 :Alarms.SupervisorEvents;
+  userAdmin @17 :Identity.UserAdmin;
 }
 
 interface ServiceHost {

@@ -59,6 +59,9 @@ def test_estop_is_critical_latched_first_out_and_needs_a_reset(shared_cell: Runn
 
     refused = viewer.post(f"/api/alarms/{ESTOP}/ack", json={})
     assert refused.status_code == 403
+    # Resets lead back towards motion: they need the console's control seat.
+    assert op.post(f"/api/alarms/{ESTOP}/reset", json={}).status_code == 409
+    assert op.post("/api/seat/take").status_code == 200
     present = op.post(f"/api/alarms/{ESTOP}/reset", json={"comment": "too early"})
     assert present.status_code == 409 and present.json()["refusal"] == "condition_present"
 
@@ -66,6 +69,7 @@ def test_estop_is_critical_latched_first_out_and_needs_a_reset(shared_cell: Runn
     still = _alarms(op)[ESTOP]
     assert still["latched"] and still["state"] == "unack_active", "a latched alarm waits"
     done = op.post(f"/api/alarms/{ESTOP}/reset", json={"comment": "cell inspected"})
+    assert op.post("/api/seat/release").status_code == 200
     assert done.status_code == 200, done.text
     assert done.json()["alarm"]["state"] == "returned_unack"
     assert op.post(f"/api/alarms/{ESTOP}/ack", json={}).status_code == 200
@@ -95,6 +99,7 @@ def test_a_chattering_door_gives_a_handful_of_activations(shared_cell: RunningCe
     assert 1 <= len(activations) <= 3, activations
     assert any(e["event"] == "chattering" for e in _journal(op, DOOR))
     # The door's off-delay (1 s) must pass before the cause counts as gone.
+    assert op.post("/api/seat/take").status_code == 200
     wait_for(
         lambda: (
             op.post(f"/api/alarms/{DOOR}/reset", json={"comment": "switch ok"}).status_code == 200
@@ -103,6 +108,7 @@ def test_a_chattering_door_gives_a_handful_of_activations(shared_cell: RunningCe
         interval_s=0.2,
         what="the door reset accepted",
     )
+    assert op.post("/api/seat/release").status_code == 200
 
 
 def test_a_dropped_link_raises_the_link_alarm_and_returns(shared_cell: RunningCell) -> None:

@@ -124,6 +124,7 @@ async def test_refusals_map_to_statuses(console: Console) -> None:
     )
     assert too_long.status_code == 422 and too_long.json()["field"] == "duration_s"
     assert (await sup.post("/api/alarms/no.such/ack", {})).status_code == 404
+    await sup.take_seat()  # resets need the control seat
     nothing = await sup.post("/api/alarms/safety.image_corrupt/reset", {})
     assert nothing.status_code == 409 and nothing.json()["refusal"] == "not_latched"
     shelved = await sup.post(
@@ -156,3 +157,19 @@ async def test_journal_search_csv_and_kpis(console: Console) -> None:
     kpis = (await op.get("/api/alarms/kpis")).json()
     assert kpis["activations"] == 1 and kpis["acks"] == 1
     assert kpis["top_ten"] == [{"key": "safety.image_corrupt", "count": 1}]
+
+
+@pytest.mark.parametrize(
+    "path", ["/api/alarms/journal", "/api/alarms/journal.csv", "/api/alarms/kpis"]
+)
+async def test_a_time_past_what_the_journal_holds_is_a_422_naming_the_field(
+    console: Console, path: str
+) -> None:
+    op = await console.as_user("viewer")
+    # Nanoseconds since 1970 in 64 bits end in 2262.
+    response = await op.get(
+        path, params={"from": "2000-01-01T00:00:00Z", "to": "6120-10-06T02:13:37Z"}
+    )
+
+    assert response.status_code == 422
+    assert response.json() == {"error": "to: give a time between 1678 and 2261", "field": "to"}

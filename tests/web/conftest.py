@@ -67,6 +67,7 @@ def app(feeds: Feeds, services: Services, heartbeat_s: float) -> FastAPI:
         approvals=services.desk,
         jobs=services.jobs,
         alarms=services.alarms,
+        audit=services.audit,
         secret=secrets.token_bytes(32),
         clock=services.clock,
         heartbeat_s=heartbeat_s,

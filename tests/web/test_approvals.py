@@ -86,6 +86,7 @@ async def test_one_request_reads_in_any_state(viewer: LoggedIn, services: Servic
 async def test_approve_relays_the_sessions_user_and_ignores_one_in_the_body(
     operator: LoggedIn, services: Services
 ) -> None:
+    await operator.take_seat()
     response = await operator.post(
         "/api/approvals/A1/approve",
         {"password": "op1-sim", "comment": "checked the fixture", "username": "admin"},
@@ -108,6 +109,7 @@ async def test_approve_relays_the_sessions_user_and_ignores_one_in_the_body(
 async def test_a_wrong_password_is_403_with_the_reason(
     operator: LoggedIn, services: Services
 ) -> None:
+    await operator.take_seat()
     response = await operator.post("/api/approvals/A1/approve", {"password": "admin-sim"})
 
     assert response.status_code == 403
@@ -116,7 +118,7 @@ async def test_a_wrong_password_is_403_with_the_reason(
 
 
 async def test_four_eyes_is_403(client: httpx.AsyncClient, services: Services) -> None:
-    requester = await log_in(client, "op2")
+    requester = await (await log_in(client, "op2")).take_seat()
 
     response = await requester.post("/api/approvals/A1/approve", {"password": "op2-sim"})
 
@@ -129,6 +131,7 @@ async def test_a_request_no_longer_pending_is_409(operator: LoggedIn, services: 
         services.desk.records["A1"], state=ApprovalState.EXPIRED
     )
 
+    await operator.take_seat()
     response = await operator.post("/api/approvals/A1/approve", {"password": "op1-sim"})
 
     assert response.status_code == 409
@@ -136,6 +139,7 @@ async def test_a_request_no_longer_pending_is_409(operator: LoggedIn, services: 
 
 
 async def test_signing_an_unknown_request_is_404(operator: LoggedIn) -> None:
+    await operator.take_seat()
     response = await operator.post("/api/approvals/A9/approve", {"password": "op1-sim"})
 
     assert response.status_code == 404
@@ -158,6 +162,7 @@ async def test_reject_needs_a_comment(operator: LoggedIn, services: Services) ->
 
 
 async def test_a_signature_needs_a_password(operator: LoggedIn, services: Services) -> None:
+    await operator.take_seat()
     for body in ({}, {"password": ""}, {"password": 1234}):
         response = await operator.post("/api/approvals/A1/approve", body)
         assert response.status_code == 422, body

@@ -106,7 +106,13 @@ async def test_the_login_page_and_the_login_are_public(client: httpx.AsyncClient
 
 
 async def test_a_viewer_may_read_everything(viewer: LoggedIn) -> None:
+    # Everything but the user list and its page: who may log in is for admins to see.
+    admin_reads = {_rule_id(rule) for rule in READS if Role.VIEWER not in rule.roles}
+    assert admin_reads == {"GET /api/users", "GET /users"}
     for rule in READS:
+        if Role.VIEWER not in rule.roles:
+            assert (await viewer.get(_url(rule))).status_code == 403, _rule_id(rule)
+            continue
         response = await viewer.get(_url(rule))
         # The event stream needs the lifespan, which ASGITransport does not run.
         expected = 503 if rule.path == "/api/events" else 200
@@ -115,7 +121,8 @@ async def test_a_viewer_may_read_everything(viewer: LoggedIn) -> None:
 
 async def test_a_viewer_may_change_nothing(viewer: LoggedIn, services: Services) -> None:
     forbidden = [rule for rule in MUTATING if Role.VIEWER not in rule.roles]
-    assert len(forbidden) == len(MUTATING) - 1  # all but logging out
+    # All but logging out, and verifying the ledger (a POST only because it is slow).
+    assert len(forbidden) == len(MUTATING) - 2
 
     for rule in forbidden:
         response = await _call(viewer.client, rule, "viewer", viewer.csrf)

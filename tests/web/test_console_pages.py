@@ -43,7 +43,9 @@ async def _log_in(page: Page, base_url: str, username: str, password: str, to: s
 
 async def _navigation_and_notice(page: Page) -> None:
     await expect(page.locator("#not-safety-notice")).to_have_text(NOTICE)
-    await expect(page.locator("nav.pages a")).to_have_text(["Status", "Approvals", "Jobs"])
+    await expect(page.locator("nav.pages a")).to_have_text(
+        ["Status", "Approvals", "Jobs", "Alarms", "Audit"]
+    )
 
 
 async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
@@ -80,6 +82,8 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
     await expect(item).to_contain_text("op1 (via web)")
     await expect(item.locator("dd").nth(5)).to_have_text("Safe")
     await expect(item.locator("dd").nth(6)).to_have_text("Safe")
+    await page.locator("#seat-take").click()
+    await expect(page.locator("#seat-text")).to_contain_text("You have control")
     await item.locator(".sign-open").click()
     await expect(page.locator("#sign-effect")).to_have_text(
         "Program 2 will be selected and run 3 times (job P-1)."
@@ -100,7 +104,17 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
         errors2 = _collect_errors(page2)
         await _log_in(page2, base_url, "op2", "op2-sim", "/approvals")
         item2 = page2.locator('li[data-job-id="P-1"]')
+        # Signing needs the control seat, which op1 holds: the dialog says so, op2 asks for it.
         await item2.locator(".sign-open").click()
+        await expect(page2.locator("#sign-seat")).to_contain_text("take control first")
+        await page2.locator("#sign-cancel").click()
+        await page2.locator("#seat-ask").click()
+        await expect(page.locator("#seat-requests button")).to_have_text(["Hand control to op2"])
+        await page.locator("#seat-requests button").click()
+        await expect(page2.locator("#seat-text")).to_contain_text("You have control")
+        await expect(page.locator("#seat-text")).to_contain_text("op2 has control")
+        await item2.locator(".sign-open").click()
+        await expect(page2.locator("#sign-seat")).to_be_hidden()
         await page2.locator("#sign-password").fill("op2-sim")
         await expect(page2.locator("#sign-confirm")).to_have_text("Confirm: approve")
         await page2.locator("#sign-confirm").click()
@@ -131,12 +145,15 @@ async def test_abort_asks_first_and_a_refused_program_is_named_at_its_field(
     errors = _collect_errors(page)
     base_url = running_console.base_url
     services.jobs.put(job_status("J1", JobState.RUNNING))
+    await services.clock.advance(1.0)  # the console's job watcher reads the list again
     await _log_in(page, base_url, "op1", "op1-sim", "/jobs")
     row = page.locator('tr[data-job-id="J1"]')
     await expect(row.locator(".job-state")).to_have_text("Running")
 
     await row.locator("button[data-control='abort']").click()
-    await expect(page.locator("#confirm-text")).to_have_text("Abort job J1? It ends now (Aborted).")
+    await expect(page.locator("#confirm-text")).to_have_text(
+        "Abort job J1? The robot stops now and the job ends (Aborted)."
+    )
     await page.locator("#confirm-no").click()
     await expect(page.locator("#confirm-dialog")).to_be_hidden()
     assert services.jobs.changes == []
@@ -160,11 +177,12 @@ async def test_a_viewer_sees_the_lists_without_the_controls(
 ) -> None:
     errors = _collect_errors(page)
     services.jobs.put(job_status("J1", JobState.RUNNING))
+    await services.clock.advance(1.0)  # the console's job watcher reads the list again
     await _log_in(page, running_console.base_url, "viewer", "viewer-sim", "/jobs")
     await _navigation_and_notice(page)
     await expect(page.locator('tr[data-job-id="J1"] .job-state')).to_have_text("Running")
     await expect(page.locator("#create-form")).to_have_count(0)
-    await expect(page.locator("#job-rows button")).to_have_count(0)
+    await expect(page.locator("#job-rows button.control")).to_have_count(0)
     await page.locator("#nav-approvals").click()
     await _navigation_and_notice(page)
     await expect(page.locator("#nav-approvals")).to_have_attribute("aria-current", "page")

@@ -33,6 +33,7 @@ async def test_a_service_that_is_down_is_a_503_naming_it(
     body: object,
     service: str,
 ) -> None:
+    await operator.take_seat()
     services.jobs.down = True
     services.desk.down = True
 
@@ -97,6 +98,20 @@ async def test_a_chunked_body_is_cut_off_at_the_limit(
 
     assert response.status_code == 413
     assert response.json() == {"error": "the request body is larger than 65536 bytes"}
+    assert services.jobs.calls == []
+
+
+async def test_a_body_that_is_not_utf8_is_a_422_like_any_body_that_is_not_json(
+    operator: LoggedIn, services: Services
+) -> None:
+    response = await operator.client.post(
+        "/api/jobs",
+        content=b'{"id": "J\xff1", "program": 1, "runs_planned": 1}',
+        headers={"X-CSRF-Token": operator.csrf, "Content-Type": "application/json"},
+    )
+
+    assert response.status_code == 422
+    assert response.json() == {"error": "the body is not valid JSON", "field": None}
     assert services.jobs.calls == []
 
 

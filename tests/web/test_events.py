@@ -27,6 +27,9 @@ from web._console import console_of
 # Generous for a loaded CI machine; a healthy run takes milliseconds.
 WAIT_S = 3.0
 
+# The named events that carry data (the rest are heartbeat and session-ended).
+TOPICS = {"status", "approvals", "jobs", "leases", "alarms", "seat"}
+
 
 @dataclass
 class ServerSentEvent:
@@ -157,7 +160,7 @@ async def test_an_idle_stream_sends_heartbeats(
         await next_status(events)
         async with asyncio.timeout(WAIT_S):
             beat = await anext(events)
-            while beat.event == "status":
+            while beat.event in TOPICS:
                 beat = await anext(events)
         # A comment for proxies, and a named event so the page can tell silence from death.
         assert beat.comments == ["heartbeat"]
@@ -277,7 +280,7 @@ async def test_a_stream_ends_when_its_session_does(
         await services.clock.advance(heartbeat_s * 2)
         async with asyncio.timeout(WAIT_S):
             while len(services.identity.called("check")) == checks:
-                assert (await anext(events)).event in {"heartbeat", "status"}
+                assert (await anext(events)).event in {"heartbeat", *TOPICS}
 
         services.identity.expire_all()
         await services.clock.advance(heartbeat_s * 2)

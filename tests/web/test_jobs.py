@@ -74,6 +74,7 @@ async def test_an_operator_starts_a_stored_job(operator: LoggedIn, services: Ser
 async def test_each_transition_route_relays_its_transition(
     operator: LoggedIn, services: Services, segment: str, transition: Transition, _summary: str
 ) -> None:
+    await operator.take_seat()  # resuming needs it; the others do not mind
     await operator.post(f"/api/jobs/J1/{segment}")
 
     (control,) = services.jobs.called("control")

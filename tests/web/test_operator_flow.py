@@ -43,6 +43,16 @@ def _mock(cell: RunningCell) -> MockPlc:
     return MockPlc(cell.settings.mockplc_control, "127.0.0.1", cell.settings.plc_port)
 
 
+def _take_seat(client: httpx.Client) -> None:
+    # Signing and resuming need the control seat; the other person gives it up first.
+    taken = client.post("/api/seat/take")
+    assert taken.status_code == 200, taken.text
+
+
+def _release_seat(client: httpx.Client) -> None:
+    assert client.post("/api/seat/release").status_code == 200
+
+
 def _ledger(cell: RunningCell) -> list[Any]:
     return search(ledger_paths(cell.settings.state_dir).db, limit=100_000)
 
@@ -69,11 +79,16 @@ def test_a_job_runs_only_after_a_second_person_signs(running_cell: RunningCell) 
     assert _mock(running_cell).registers(22, 1)[0] != 2 or True  # nothing selected yet is below
     seq_before = _mock(running_cell).registers(103, 1)[0]
 
+    unseated = op2.post(f"/api/approvals/{approval['id']}/approve", json={"password": "op2-sim"})
+    assert unseated.status_code == 409, "approving needs the control seat"
+    _take_seat(op1)
     own = op1.post(f"/api/approvals/{approval['id']}/approve", json={"password": "op1-sim"})
     assert own.status_code == 403
     assert "four-eyes" in own.json()["error"].lower() or "own request" in own.json()["error"]
     by_viewer = viewer.post(f"/api/approvals/{approval['id']}/approve", json={"password": "x"})
     assert by_viewer.status_code == 403
+    _release_seat(op1)
+    _take_seat(op2)
     wrong = op2.post(f"/api/approvals/{approval['id']}/approve", json={"password": "nope"})
     assert wrong.status_code == 403
     assert _mock(running_cell).registers(103, 1)[0] == seq_before, "nothing moved before approval"
@@ -103,7 +118,9 @@ def test_a_job_runs_only_after_a_second_person_signs(running_cell: RunningCell) 
     assert {r.person for r in refused} >= {"op1", "op2"}
     starts = [r for r in records if r.action == "cell.command.start" and r.result == "accepted"]
     assert [r.approval_id for r in starts] == [approval["id"]]
-    assert next(r for r in records if r.action == "web.denied").person == "viewer"
+    denied = {r.person: r.parameters["reason"] for r in records if r.action == "web.denied"}
+    assert denied["viewer"].startswith("your roles (viewer) may not do this")
+    assert denied["op2"].startswith("you do not hold the control seat")
     paths = ledger_paths(running_cell.settings.state_dir)
     assert verify(paths.db, paths.key).ok
 
@@ -121,6 +138,7 @@ def test_an_estop_suspends_the_job_and_resuming_needs_a_fresh_approval(
         == 201
     )
     first = wait_for(lambda: _pending_for(op1, "J-2"), 10, what="approval")
+    _take_seat(op2)
     assert (
         op2.post(f"/api/approvals/{first['id']}/approve", json={"password": "op2-sim"}).status_code
         == 200
@@ -139,7 +157,13 @@ def test_an_estop_suspends_the_job_and_resuming_needs_a_fresh_approval(
     mock.clear("estop")
     mock.inject("safety-reset")
     wait_for(lambda: running_cell.status()["safety"]["ok"], 5, what="safe again")
+    # Resuming needs the seat, which op2 holds; op2 hands it over when op1 asks.
+    assert op1.post("/api/jobs/J-2/resume", json={"reason": "door checked"}).status_code == 409
+    assert op1.post("/api/seat/request").status_code == 200
+    assert op2.post("/api/seat/hand-over", json={"to": "op1"}).status_code == 200
     assert op1.post("/api/jobs/J-2/resume", json={"reason": "door checked"}).status_code == 200
+    _release_seat(op1)
+    _take_seat(op2)
     second = wait_for(lambda: _pending_for(op1, "J-2"), 10, what="a new approval")
     assert second["id"] != first["id"]
     assert second["action"] == "resume_after_trip"
@@ -171,6 +195,7 @@ def test_abort_works_at_once_for_the_second_operator(running_cell: RunningCell) 
         == 201
     )
     pending = wait_for(lambda: _pending_for(op1, "J-3"), 10, what="approval")
+    _take_seat(op2)
     assert (
         op2.post(
             f"/api/approvals/{pending['id']}/approve", json={"password": "op2-sim"}

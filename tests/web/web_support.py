@@ -32,6 +32,7 @@ from cell._approvaltypes import (
     Session,
     Signature,
 )
+from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._clock import FakeClock
 from cell._feed import Feed
 from cell._jobtypes import (
@@ -204,9 +205,9 @@ class FakeIdentity(_Fake):
         self.sessions[session.token] = session
         return LoginResult(ok=True, session=session)
 
-    async def check(self, token: str) -> Session | None:
-        """The session, or None once it ended."""
-        self._called("check", token)
+    async def check(self, token: str, touch: bool = True) -> Session | None:
+        """The session, or None once it ended (sessions here never idle out, touched or not)."""
+        self._called("check", token, touch)
         return self.sessions.get(token)
 
     async def logout(self, token: str) -> None:
@@ -509,6 +510,20 @@ class FakeAlarms(_Fake):
         return ActionResult(done=True)
 
 
+class FakeAudit(_Fake):
+    """The ledger reader: an empty ledger that verifies intact (test_audit.py fills its own)."""
+
+    async def search(self, query: AuditQuery) -> list[AuditRecord]:
+        """Nothing stored."""
+        self._called("search", query)
+        return []
+
+    async def verify(self) -> AuditVerdict:
+        """Intact."""
+        self._called("verify")
+        return AuditVerdict(ok=True, entries=0, first_bad_seq=None, reason="ok")
+
+
 @dataclass
 class Services:
     """The fakes behind one console app."""
@@ -518,6 +533,7 @@ class Services:
     desk: FakeApprovalDesk
     jobs: FakeJobOrders
     alarms: FakeAlarms = field(default_factory=FakeAlarms)
+    audit: FakeAudit = field(default_factory=FakeAudit)
 
 
 @dataclass
@@ -539,6 +555,13 @@ class LoggedIn:
     async def delete(self, path: str) -> httpx.Response:
         """DELETE with the session cookie and the CSRF header."""
         return await self.client.delete(path, headers={"X-CSRF-Token": self.csrf})
+
+    async def take_seat(self) -> LoggedIn:
+        """Take the control seat (signing, resuming and resets need it); fail if refused."""
+        response = await self.post("/api/seat/take")
+        assert response.status_code == 200, response.text
+        assert response.json()["you_hold"] is True
+        return self
 
 
 async def log_in(client: httpx.AsyncClient, user: str) -> LoggedIn:

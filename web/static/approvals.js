@@ -1,6 +1,8 @@
-// The approvals queue: lists the pending requests every two seconds and signs one through a
-// single dialog that says what will happen before it is confirmed. The approval service decides;
-// its refusal (four-eyes, password, role, safety, expiry) is shown as it gave it.
+// The approvals queue, live from the `approvals` event, signed through a single dialog that says
+// what will happen before it is confirmed; and the cycle leases in force, live from `leases`, which
+// a supervisor may revoke with a password and a reason. The approval service decides; its refusal
+// (four-eyes, password, role, safety, expiry) is shown as it gave it. Approving needs the control
+// seat; the dialog says so before the password is typed.
 "use strict";
 
 (() => {
@@ -120,6 +122,12 @@
     current = approval;
     form.reset();
     show("sign-error", "");
+    show(
+      "sign-seat",
+      seatIsMine
+        ? ""
+        : "You do not have control of the cell: to approve, take control first (top of the page).",
+    );
     byId("sign-what").textContent =
       `${actionText(approval)} · job ${approval.job_id} · program ${approval.program}, ` +
       `${times(approval.runs)} · asked by ${approval.requested_by}`;
@@ -165,7 +173,6 @@
         chosen === "approve" ? `Approved by you: ${told}` : `Rejected by you (job ${approval.job_id}).`;
       const reason = record.reason ? ` ${record.reason}` : "";
       show("sign-result", `${outcome} The request is now ${record.state}.${reason}`);
-      shown = "";
     } catch {
       show("sign-error", "The console cannot be reached. Try again.");
     } finally {
@@ -173,5 +180,83 @@
     }
   });
 
-  page.poll("/api/approvals?state=pending", render);
+  // Leases in force, with revoke for supervisors.
+  const revokeDialog = byId("revoke-dialog");
+  const revokeForm = byId("revoke-form");
+  let revoking = null;
+  let seatIsMine = false;
+
+  function leaseItem(lease) {
+    const li = element("li", undefined, "item");
+    li.dataset.leaseId = lease.id;
+    li.append(element("h3", `Lease ${lease.id} · program ${lease.program}`));
+    const facts = element("dl", undefined, "item-facts");
+    fact(facts, "Cycles allowed", String(lease.cycles_allowed));
+    fact(facts, "Approval", lease.approval_id);
+    fact(facts, "Held by", lease.holder);
+    fact(facts, "Expires", localTime(lease.expires_at));
+    li.append(facts);
+    if (page.canSupervise) {
+      const button = element("button", "Revoke…", "revoke-open");
+      button.type = "button";
+      button.addEventListener("click", () => {
+        revoking = lease;
+        revokeForm.reset();
+        show("revoke-error", "");
+        byId("revoke-what").textContent =
+          `Lease ${lease.id}: program ${lease.program}, up to ${times(lease.cycles_allowed)}. ` +
+          "Revoking stops the robot's cycle if one is running; no further cycle runs under " +
+          "this lease, and the job needs a new approval to continue.";
+        revokeDialog.showModal();
+        byId("revoke-password").focus();
+      });
+      li.append(button);
+    }
+    return li;
+  }
+
+  function renderLeases(leases) {
+    byId("leases").replaceChildren(...leases.map(leaseItem));
+    byId("leases-empty").hidden = leases.length > 0;
+  }
+
+  byId("revoke-cancel").addEventListener("click", () => revokeDialog.close());
+  revokeForm.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    if (revoking === null) {
+      return;
+    }
+    const reason = byId("revoke-comment").value;
+    if (reason.trim() === "") {
+      show("revoke-error", "Say why the lease is revoked.");
+      return;
+    }
+    const lease = revoking;
+    const answer = await page.call("POST", `/api/leases/${encodeURIComponent(lease.id)}/revoke`, {
+      password: byId("revoke-password").value,
+      comment: reason,
+    });
+    if (!answer.ok) {
+      show("revoke-error", `Refused: ${answer.data.error}`);
+      return;
+    }
+    revokeDialog.close();
+    revoking = null;
+    show("sign-result", `Lease ${lease.id} revoked by you: ${answer.data.reason}`);
+  });
+
+  page.onEvent("approvals", render);
+  page.onEvent("leases", renderLeases);
+  // The first lists at once, before the stream has said anything.
+  page
+    .call("GET", "/api/approvals?state=pending")
+    .then((answer) => answer.ok && render(answer.data))
+    .catch(() => {});
+  page
+    .call("GET", "/api/leases")
+    .then((answer) => answer.ok && renderLeases(answer.data))
+    .catch(() => {});
+  page.onEvent("seat", (seat) => {
+    seatIsMine = seat.holder !== null && seat.holder.session === page.sessionTag;
+  });
 })();

@@ -1,6 +1,7 @@
-// The job list, refreshed every two seconds, with the create form and the per-job controls.
-// The jobs service decides every transition; its refusals are shown as it gave them, next to
-// the form (naming the field) or above the list.
+// The job list, live from the `jobs` event, with filters, the create form, the per-job controls
+// and a detail view (results, parameters, every state change). The jobs service decides every
+// transition; its refusals are shown as they were given, next to the form (naming the field) or
+// above the list. Actions that lead to motion say what will happen and ask first.
 "use strict";
 
 (() => {
@@ -30,9 +31,17 @@
     clear: "Clear",
   };
   const confirmText = {
-    stop: (id) => `Stop job ${id}? It ends normally after the current cycle (Ended).`,
-    abort: (id) => `Abort job ${id}? It ends now (Aborted).`,
+    start: (job) =>
+      `Start job ${job.id}? It waits for an approval; once a second person approves, the robot ` +
+      `runs program ${job.program} ${job.runs_planned - job.runs_completed} more time(s).`,
+    resume: (job) =>
+      `Resume job ${job.id}? The robot continues program ${job.program}; after a safety trip ` +
+      "the job first waits for a fresh approval.",
+    stop: (job) => `Stop job ${job.id}? The robot stops and the job ends (Ended).`,
+    abort: (job) => `Abort job ${job.id}? The robot stops now and the job ends (Aborted).`,
   };
+  let jobs = [];
+  let detailId = null;
 
   function ask(text) {
     byId("confirm-text").textContent = text;
@@ -48,7 +57,7 @@
   async function control(job, segment) {
     show("action-error", "");
     show("action-result", "");
-    if (segment in confirmText && !(await ask(confirmText[segment](job.id)))) {
+    if (segment in confirmText && !(await ask(confirmText[segment](job)))) {
       return;
     }
     try {
@@ -56,7 +65,6 @@
       if (answer.ok) {
         const state = answer.data.job ? ` It is now ${answer.data.job.state}.` : "";
         show("action-result", `${controlText[segment]}: done for job ${job.id}.${state}`);
-        shown = "";
         refreshSoon();
       } else {
         show("action-error", `${controlText[segment]} job ${job.id} refused: ${answer.data.error}`);
@@ -77,8 +85,13 @@
   function row(job) {
     const tr = element("tr");
     tr.dataset.jobId = job.id;
-    const name = element("th", job.name ? `${job.id} (${job.name})` : job.id);
+    const name = element("th");
     name.scope = "row";
+    const open = element("button", job.name ? `${job.id} (${job.name})` : job.id, "job-open");
+    open.type = "button";
+    open.title = "Show the job's results and history";
+    open.addEventListener("click", () => showDetail(job.id));
+    name.append(open);
     const state = cell(job.state, labels.abnormal_job_state.includes(job.state));
     state.className = "job-state";
     const substate = cell(job.substate ?? "—");
@@ -102,14 +115,37 @@
     return tr;
   }
 
-  function render(jobs) {
-    const text = JSON.stringify(jobs);
-    if (text === shown) {
-      return;
+  // The filter: which states, and a part of the id or name.
+  const FILTERS = {
+    all: () => true,
+    open: (job) => !["Ended", "Aborted"].includes(job.state),
+    done: (job) => ["Ended", "Aborted"].includes(job.state),
+  };
+
+  function visible(job) {
+    const which = byId("filter-state").value;
+    const text = byId("filter-text").value.trim().toLowerCase();
+    const inState = FILTERS[which] ? FILTERS[which](job) : job.state === which;
+    const named = text === "" || `${job.id} ${job.name}`.toLowerCase().includes(text);
+    return inState && named;
+  }
+
+  function render(list) {
+    jobs = list;
+    const chosen = list.filter(visible);
+    const text = JSON.stringify(chosen);
+    if (text !== shown) {
+      shown = text;
+      byId("job-rows").replaceChildren(...chosen.map(row));
     }
-    shown = text;
-    byId("job-rows").replaceChildren(...jobs.map(row));
-    byId("jobs-empty").hidden = jobs.length > 0;
+    byId("jobs-empty").hidden = list.length > 0;
+    byId("jobs-filtered").hidden = list.length === 0 || chosen.length > 0;
+    if (detailId !== null) {
+      const job = list.find((candidate) => candidate.id === detailId);
+      if (job !== undefined && byId("detail").dataset.seen !== JSON.stringify(job)) {
+        showDetail(detailId);
+      }
+    }
   }
 
   async function refresh() {
@@ -117,6 +153,57 @@
     if (answer.ok) {
       render(answer.data);
     }
+  }
+
+  function detailFact(list, label, text) {
+    const row = element("div");
+    row.append(element("dt", label), element("dd", text));
+    list.append(row);
+  }
+
+  async function showDetail(id) {
+    detailId = id;
+    const answer = await page.call("GET", `/api/jobs/${encodeURIComponent(id)}`);
+    const detail = byId("detail");
+    if (!answer.ok) {
+      show("detail-error", answer.data.error);
+      return;
+    }
+    show("detail-error", "");
+    const job = answer.data;
+    const summary = jobs.find((candidate) => candidate.id === id);
+    detail.dataset.seen = summary === undefined ? "" : JSON.stringify(summary);
+    detail.dataset.jobId = id;
+    byId("detail-title").textContent = `Job ${job.id}${job.name ? ` (${job.name})` : ""}`;
+    const facts = byId("detail-facts");
+    facts.replaceChildren();
+    detailFact(facts, "State", job.substate ? `${job.state} (${job.substate})` : job.state);
+    detailFact(facts, "Result", job.result);
+    detailFact(facts, "Program", String(job.program));
+    detailFact(facts, "Runs", `${job.runs_completed} of ${job.runs_planned}`);
+    detailFact(facts, "Parts", `${job.parts_good} good, ${job.parts_bad} bad`);
+    detailFact(facts, "Priority", String(job.priority));
+    detailFact(facts, "Approval", job.approval_id ?? "—");
+    detailFact(facts, "Started", page.localTime(job.started_at));
+    detailFact(facts, "Ended", page.localTime(job.ended_at));
+    for (const parameter of job.parameters) {
+      const unit = parameter.unit ? ` ${parameter.unit}` : "";
+      detailFact(facts, `Parameter ${parameter.key}`, `${parameter.value}${unit}`);
+    }
+    byId("history-rows").replaceChildren(
+      ...job.history.map((change) => {
+        const tr = element("tr");
+        const by = change.by.person ? `${change.by.person} (${change.by.service})` : change.by.service;
+        tr.append(
+          element("td", page.localTime(change.at)),
+          element("td", change.substate ? `${change.state} (${change.substate})` : change.state),
+          element("td", change.reason || "—"),
+          element("td", by),
+        );
+        return tr;
+      }),
+    );
+    detail.hidden = false;
   }
 
   function refreshSoon() {
@@ -172,7 +259,6 @@
           const started = form.elements.start.checked ? " It waits for an approval on the Approvals page." : "";
           show("create-result", `Job ${id} created${job ? ` (${job.state})` : ""}.${started}`);
           form.reset();
-          shown = "";
           refreshSoon();
         } else {
           showFieldError(form, answer.data.field ?? null, answer.data.error);
@@ -185,5 +271,12 @@
     });
   }
 
-  page.poll("/api/jobs", render);
+  byId("filter-state").addEventListener("change", () => render(jobs));
+  byId("filter-text").addEventListener("input", () => render(jobs));
+  byId("detail-close").addEventListener("click", () => {
+    detailId = null;
+    byId("detail").hidden = true;
+  });
+  page.onEvent("jobs", render);
+  refreshSoon(); // the first list at once, before the stream has said anything
 })();

@@ -1,12 +1,24 @@
-// Shared by the approvals and jobs pages: the CSRF token from /api/session, JSON calls with it,
-// the connection marker, logging out, and small helpers. Plain script, no build step; every value
-// is written with textContent, never as HTML.
+// Shared by every console page: the one event stream (/api/events) with its named topics, the
+// live safety banner, the connection marker, the CSRF token from /api/session and JSON calls with
+// it, logging out, and small helpers. Plain script, no build step; every value is written with
+// textContent, never as HTML.
 "use strict";
 
 (() => {
   const loginPage = "/login";
   const body = document.body;
   let tokenPromise = null;
+  const heartbeatS = Number(body.dataset.heartbeatS) || 15;
+  // Two missed heartbeats mean the stream is dead even if the socket has not noticed yet.
+  const silenceLimitMs = (2 * heartbeatS + 1) * 1000;
+  const retryMinMs = 1000;
+  const retryMaxMs = 10000;
+  const handlers = new Map();
+  const latest = new Map();
+  let source = null;
+  let silenceTimer = null;
+  let retryTimer = null;
+  let retryMs = retryMinMs;
 
   const byId = (id) => document.getElementById(id);
 
@@ -69,26 +81,157 @@
     body.dataset.connection = state;
     byId("connection-text").textContent = live
       ? "Live"
-      : "Connection lost: the lists are not live. Retrying…";
+      : "Connection lost: values are not live. Reconnecting…";
+    if (!live) {
+      // What the page last heard may be wrong by now, and unknown is unsafe.
+      showBanner(null);
+      dispatch("connection", { live: false });
+    }
   }
 
-  // Reads `path` now and every `periodMs`, handing the JSON to `render`.
-  function poll(path, render, periodMs = 2000) {
-    async function once() {
-      try {
-        const answer = await call("GET", path);
-        if (answer.ok) {
-          render(answer.data);
-          setLive(true);
-        } else {
-          setLive(false);
-        }
-      } catch {
-        setLive(false);
-      }
-      setTimeout(once, periodMs);
+  // The banner on every page: the live safety state in words, unknown when not live.
+  function showBanner(safety) {
+    const banner = byId("safety-banner");
+    if (safety === null) {
+      banner.dataset.ok = "unknown";
+      byId("banner-state").textContent = "SAFETY UNKNOWN";
+      byId("banner-reasons").textContent = "No live data: the console has lost its connection";
+      return;
     }
-    once();
+    banner.dataset.ok = String(safety.ok);
+    byId("banner-state").textContent = safety.ok ? "SAFE" : "NOT SAFE";
+    const texts = safety.reasons.map(
+      (name, i) => safety.reason_texts?.[i] ?? labels.reason?.[name] ?? name,
+    );
+    byId("banner-reasons").textContent = safety.ok
+      ? "No safety reason stops the cell"
+      : texts.join("; ");
+  }
+
+  // Which job the strip under the banner shows: the running one, else an interrupted one, else
+  // the next allowed to start, else the one that ended last.
+  const JOB_RANK = { Running: 0, Interrupted: 1, AllowedToStart: 2 };
+
+  function jobOfInterest(jobs) {
+    const active = jobs.filter((job) => job.state in JOB_RANK);
+    if (active.length > 0) {
+      active.sort((a, b) => JOB_RANK[a.state] - JOB_RANK[b.state] || b.priority - a.priority);
+      return active[0];
+    }
+    const ended = jobs.filter((job) => job.ended_at !== null);
+    ended.sort((a, b) => (a.ended_at < b.ended_at ? 1 : -1));
+    return ended[0] ?? null;
+  }
+
+  function showJobStrip(jobs) {
+    const strip = byId("job-strip");
+    const job = jobOfInterest(jobs);
+    if (job === null) {
+      strip.hidden = true;
+      return;
+    }
+    const state = job.substate ? `${job.state} (${job.substate})` : job.state;
+    const result = job.result && job.result !== "unknown" ? `, ${job.result}` : "";
+    strip.dataset.jobId = job.id;
+    strip.dataset.state = job.state;
+    strip.textContent =
+      `Job ${job.id}: ${state}${result} · program ${job.program} · ` +
+      `runs ${job.runs_completed} of ${job.runs_planned} · ` +
+      `parts ${job.parts_good} good, ${job.parts_bad} bad`;
+    strip.hidden = false;
+  }
+
+  function dispatch(name, data) {
+    latest.set(name, data);
+    for (const handler of handlers.get(name) ?? []) {
+      try {
+        handler(data);
+      } catch (error) {
+        console.error(`the ${name} view failed: ${error}`);
+      }
+    }
+  }
+
+  // Calls `handler(data)` with each `name` event of the stream (and at once with the last one
+  // heard). Names: status, approvals, jobs, leases, alarms, seat; and connection {live}.
+  function onEvent(name, handler) {
+    if (!handlers.has(name)) {
+      handlers.set(name, []);
+    }
+    handlers.get(name).push(handler);
+    if (latest.has(name)) {
+      handler(latest.get(name));
+    }
+  }
+
+  function armSilenceTimer() {
+    clearTimeout(silenceTimer);
+    silenceTimer = setTimeout(() => {
+      setLive(false);
+      reconnectLater();
+    }, silenceLimitMs);
+  }
+
+  function reconnectLater() {
+    if (source !== null) {
+      source.close();
+      source = null;
+    }
+    clearTimeout(silenceTimer);
+    clearTimeout(retryTimer);
+    retryTimer = setTimeout(connect, retryMs);
+    retryMs = Math.min(retryMs * 2, retryMaxMs);
+  }
+
+  // An EventSource cannot see why the server refused it; ask, and go to the login page when the
+  // session is what ended.
+  async function reconnectOrLogin() {
+    try {
+      const response = await fetch("/api/session", { credentials: "same-origin" });
+      if (response.status === 401) {
+        toLogin();
+        return;
+      }
+    } catch {
+      // Unreachable: keep retrying the stream below.
+    }
+    reconnectLater();
+  }
+
+  const TOPICS = ["status", "approvals", "jobs", "leases", "alarms", "seat"];
+
+  function connect() {
+    source = new EventSource("/api/events");
+    armSilenceTimer();
+    for (const topic of TOPICS) {
+      source.addEventListener(topic, (event) => {
+        const data = JSON.parse(event.data);
+        if (topic === "status") {
+          showBanner(data.safety);
+        } else if (topic === "jobs") {
+          showJobStrip(data);
+        }
+        setLive(true);
+        retryMs = retryMinMs;
+        armSilenceTimer();
+        dispatch(topic, data);
+      });
+    }
+    source.addEventListener("heartbeat", armSilenceTimer);
+    source.addEventListener("session-ended", () => {
+      source.close();
+      toLogin();
+    });
+    source.addEventListener("error", () => {
+      setLive(false);
+      // CONNECTING means the browser retries by itself; CLOSED (an HTTP error) means it gave up.
+      if (source !== null && source.readyState === EventSource.CLOSED) {
+        source.close();
+        source = null;
+        clearTimeout(silenceTimer);
+        reconnectOrLogin();
+      }
+    });
   }
 
   function show(id, text) {
@@ -138,15 +281,21 @@
 
   byId("logout").addEventListener("click", logOut);
   body.dataset.connection = "connecting";
+  const labels = JSON.parse(byId("labels").textContent);
 
   window.consolePage = {
     byId,
     call,
-    poll,
+    onEvent,
     show,
     localTime,
     element,
     canOperate: body.dataset.canOperate === "true",
-    labels: JSON.parse(byId("labels").textContent),
+    canSupervise: body.dataset.canSupervise === "true",
+    isAdmin: body.dataset.isAdmin === "true",
+    sessionTag: body.dataset.sessionTag,
+    labels,
   };
+  // After the page's own scripts (deferred, in order) have registered their handlers.
+  document.addEventListener("DOMContentLoaded", connect);
 })();

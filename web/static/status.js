@@ -1,4 +1,5 @@
-// Keeps the status page live from /api/events. Plain script, no dependencies, no build step.
+// Keeps the status page live from the `status` event of the page's stream (pages.js). Plain
+// script, no dependencies, no build step.
 // Every value is written with textContent, never as HTML, so nothing from the server can inject
 // markup.
 "use strict";
@@ -6,18 +7,6 @@
 (() => {
   const body = document.body;
   const labels = JSON.parse(document.getElementById("labels").textContent);
-  const heartbeatS = Number(body.dataset.heartbeatS) || 15;
-  // Two missed heartbeats mean the stream is dead even if the socket has not noticed yet.
-  const silenceLimitMs = (2 * heartbeatS + 1) * 1000;
-  const retryMinMs = 1000;
-  const retryMaxMs = 10000;
-  const loginPage = "/login";
-  const csrfToken = document.querySelector('meta[name="csrf-token"]').content;
-
-  let source = null;
-  let silenceTimer = null;
-  let retryTimer = null;
-  let retryMs = retryMinMs;
 
   const byId = (id) => document.getElementById(id);
 
@@ -87,105 +76,28 @@
     setText("parts-good", String(cell.parts_good));
     setText("parts-bad", String(cell.parts_bad));
 
+    const job = status.job;
+    byId("job-none").hidden = job !== null;
+    byId("job-facts").hidden = job === null;
+    if (job !== null) {
+      setText("job-id", job.id);
+      setText("job-state", job.substate ? `${job.state} (${job.substate})` : job.state);
+      setText("job-program", String(job.program));
+      setText("job-runs", `${job.runs_completed} of ${job.runs_planned}`);
+    }
+
     byId("link").dataset.up = String(status.link.up);
     setValue("link-state", status.link.up ? "Up" : "Down", !status.link.up);
     setText("link-since", localTime(status.link.since));
   }
 
-  function showLive() {
-    body.dataset.connection = "live";
-    setText("connection-text", "Live");
-  }
-
-  function showLost() {
-    if (body.dataset.connection === "lost") {
-      return;
-    }
-    body.dataset.connection = "lost";
-    setText("connection-text", "Connection lost: values are not live. Reconnecting…");
+  function showUnknown() {
     // What the page last heard may be wrong by now, and unknown is unsafe.
     byId("safety").dataset.ok = "unknown";
     setText("safety-state", "UNKNOWN");
     setReasons([["connection_lost", "No live data: the console has lost its connection"]]);
   }
 
-  function armSilenceTimer() {
-    clearTimeout(silenceTimer);
-    silenceTimer = setTimeout(() => {
-      showLost();
-      reconnectLater();
-    }, silenceLimitMs);
-  }
-
-  function reconnectLater() {
-    if (source !== null) {
-      source.close();
-      source = null;
-    }
-    clearTimeout(silenceTimer);
-    clearTimeout(retryTimer);
-    retryTimer = setTimeout(connect, retryMs);
-    retryMs = Math.min(retryMs * 2, retryMaxMs);
-  }
-
-  function toLogin() {
-    window.location.assign(loginPage);
-  }
-
-  // An EventSource cannot see why the server refused it; ask, and go to the login page when the
-  // session is what ended.
-  async function reconnectOrLogin() {
-    try {
-      const response = await fetch("/api/session", { credentials: "same-origin" });
-      if (response.status === 401) {
-        toLogin();
-        return;
-      }
-    } catch {
-      // Unreachable: keep retrying the stream below.
-    }
-    reconnectLater();
-  }
-
-  async function logOut() {
-    try {
-      await fetch("/api/session", {
-        method: "DELETE",
-        credentials: "same-origin",
-        headers: { "X-CSRF-Token": csrfToken },
-      });
-    } catch {
-      // The server may be gone; the login page says so when it is.
-    }
-    toLogin();
-  }
-
-  function connect() {
-    source = new EventSource("/api/events");
-    armSilenceTimer();
-    source.addEventListener("status", (event) => {
-      render(JSON.parse(event.data));
-      showLive();
-      retryMs = retryMinMs;
-      armSilenceTimer();
-    });
-    source.addEventListener("heartbeat", armSilenceTimer);
-    source.addEventListener("session-ended", () => {
-      source.close();
-      toLogin();
-    });
-    source.addEventListener("error", () => {
-      showLost();
-      // CONNECTING means the browser retries by itself; CLOSED (an HTTP error) means it gave up.
-      if (source !== null && source.readyState === EventSource.CLOSED) {
-        source.close();
-        source = null;
-        clearTimeout(silenceTimer);
-        reconnectOrLogin();
-      }
-    });
-  }
-
-  byId("logout").addEventListener("click", logOut);
-  connect();
+  window.consolePage.onEvent("status", render);
+  window.consolePage.onEvent("connection", showUnknown);
 })();

@@ -165,6 +165,22 @@ async def test_a_session_expires_after_15_minutes_idle_and_each_check_refreshes_
     assert await identity.check(session.token) is None  # and it stays gone
 
 
+async def test_a_session_checked_only_without_touch_expires_after_15_minutes_idle(
+    identity: IdentityService, clock: FakeClock
+) -> None:
+    # What the console's event stream does: it keeps asking, but only a person's use counts.
+    session = (await identity.login("op1", "op1-sim", "t")).session
+    assert session is not None
+    for _ in range(14):
+        await clock.advance(60)
+        checked = await identity.check(session.token, touch=False)
+        assert checked is not None
+        assert checked.expires_at_ns == session.expires_at_ns  # not moved on
+    await clock.advance(60)
+    assert await identity.check(session.token, touch=False) is None
+    assert await identity.check(session.token) is None  # ended, not only unseen
+
+
 async def test_a_session_ends_after_12_hours_however_busy(
     identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
 ) -> None:

@@ -25,6 +25,8 @@ class Settings:
     web_host: str = "127.0.0.1"
     web_port: int = 8080
     web_tls_in_front: bool = False
+    # How long the console's control seat stays with a holder who does nothing.
+    web_seat_idle_s: int = 300
     opcua_host: str = "127.0.0.1"
     opcua_port: int = 4840
     plc_protocol: str = "modbus"
@@ -65,7 +67,12 @@ class Settings:
 
 _KEYS = {f.name: f.type for f in dataclasses.fields(Settings)}
 _TOML_SECTIONS = {
-    "web": {"host": "web_host", "port": "web_port", "tls_in_front": "web_tls_in_front"},
+    "web": {
+        "host": "web_host",
+        "port": "web_port",
+        "tls_in_front": "web_tls_in_front",
+        "seat_idle_s": "web_seat_idle_s",
+    },
     "opcua": {"host": "opcua_host", "port": "opcua_port"},
     "plc": {
         "protocol": "plc_protocol",
@@ -150,6 +157,8 @@ def _check(settings: Settings) -> None:
             raise ConfigError(f"{name}: a bind or peer address must be given explicitly")
     if settings.plc_protocol not in {"modbus", "opcua"}:
         raise ConfigError(f"plc protocol {settings.plc_protocol!r}: expected modbus or opcua")
+    if not 10 <= settings.web_seat_idle_s <= 86_400:
+        raise ConfigError(f"web seat_idle_s: {settings.web_seat_idle_s} outside 10..86400")
     if not 5 <= settings.poll_period_ms <= 1000:
         raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
 

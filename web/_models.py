@@ -56,6 +56,8 @@ class CurrentJobOut(_Response):
     runs_completed: int
     runs_planned: int
     program: int
+    parts_good: int = Field(default=0, description="Good parts this job made so far.")
+    parts_bad: int = Field(default=0, description="Rejected parts this job made so far.")
 
 
 class StatusOut(_Response):
@@ -112,6 +114,8 @@ def current_job_out(job: JobStatus) -> CurrentJobOut:
         runs_completed=job.runs_completed,
         runs_planned=job.order.runs_planned,
         program=job.order.program,
+        parts_good=job.parts_good,
+        parts_bad=job.parts_bad,
     )
 
 

@@ -287,6 +287,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         secret=secret,
         clock=context.clock,
         secure_cookies=settings.web_tls_in_front,
+        seat_idle_s=settings.web_seat_idle_s,
         record=context.recorder(),
     )
     config = uvicorn.Config(

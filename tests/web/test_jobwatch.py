@@ -56,6 +56,8 @@ async def test_status_shows_the_current_job_and_follows_it(
         "runs_completed": 4,
         "runs_planned": 10,
         "program": 3,
+        "parts_good": 4,
+        "parts_bad": 0,
     }
     # The event stream's copy moves with it.
     assert '"id":"J1"' in console_of(app).hub.status_json

@@ -34,6 +34,8 @@
     start: (job) =>
       `Start job ${job.id}? It waits for an approval; once a second person approves, the robot ` +
       `runs program ${job.program} ${job.runs_planned - job.runs_completed} more time(s).`,
+    pause: (job) =>
+      `Pause job ${job.id}? The robot holds where it is; Resume continues the cycle.`,
     resume: (job) =>
       `Resume job ${job.id}? The robot continues program ${job.program}; after a safety trip ` +
       "the job first waits for a fresh approval.",

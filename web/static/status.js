@@ -84,6 +84,7 @@
       setText("job-state", job.substate ? `${job.state} (${job.substate})` : job.state);
       setText("job-program", String(job.program));
       setText("job-runs", `${job.runs_completed} of ${job.runs_planned}`);
+      setText("job-parts", `${job.parts_good} / ${job.parts_bad}`);
     }
 
     byId("link").dataset.up = String(status.link.up);

@@ -8,46 +8,23 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import random
-import socket
 import statistics
-import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 import capnp
 from pymodbus.client import AsyncModbusTcpClient
 
-from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, Settings, schema
+from bench._support import control, pct, sim_settings
+from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, schema
 from cell._approvalcaps import ApprovalDeskClient, ApprovalRequestsClient
 from cell._approvaltypes import ApprovalAction, ApprovalRequest, Signature
 from cell._caps import SafetyStateClient
 from cell._feed import Feed
 from cell._launcher import Launcher
 from cell._mirror import unknown_safety
-
-
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
-def _pct(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
-
-
-async def _control(path: str, message: dict[str, object]) -> dict[str, Any]:
-    reader, writer = await asyncio.open_unix_connection(path)
-    writer.write(json.dumps(message).encode() + b"\n")
-    await writer.drain()
-    answer = json.loads(await reader.readline())
-    writer.close()
-    return dict(answer)
 
 
 def _rss_kib(pid: int) -> int:
@@ -59,17 +36,7 @@ def _rss_kib(pid: int) -> int:
 
 async def _bench(rounds: int) -> list[tuple[str, str, str]]:
     rows: list[tuple[str, str, str]] = []
-    work = Path(tempfile.mkdtemp(prefix="cell-bench-"))
-    control_dir = Path(f"/tmp/cell-bench-{os.getpid()}")
-    control_dir.mkdir(mode=0o700, exist_ok=True)  # noqa: ASYNC240 - once, before any I/O
-    settings = Settings(
-        sim=True,
-        state_dir=str(work / "state"),
-        web_port=_free_port(),
-        opcua_port=_free_port(),
-        plc_port=_free_port(),
-        mockplc_control=str(control_dir / "control.sock"),
-    )
+    settings = sim_settings("cell-bench-")
     started = time.monotonic()
     async with Launcher(settings) as launcher:
         ready_s = time.monotonic() - started
@@ -98,7 +65,7 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
         safety = SafetyStateClient(schema.safety.SafetyState._new_client(wrapper))
         feed = Feed(unknown_safety())
         subscription = await safety.mirror_into(feed)
-        control = settings.mockplc_control
+        control_path = settings.mockplc_control
 
         async def wait_feed(ok: bool, timeout_s: float = 5.0) -> float:
             deadline = time.perf_counter() + timeout_s
@@ -117,14 +84,14 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
             await asyncio.sleep(phase.uniform(0, poll_s))
             waiter = asyncio.ensure_future(wait_feed(False))
             t0 = time.perf_counter()
-            await _control(control, {"op": "inject", "kind": "estop", "args": {}})
+            await control(control_path, {"op": "inject", "kind": "estop", "args": {}})
             t1 = await asyncio.wait_for(waiter, 5)
             latencies.append(t1 - t0)
-            await _control(control, {"op": "clear", "kind": "estop"})
-            await _control(control, {"op": "inject", "kind": "safety-reset", "args": {}})
+            await control(control_path, {"op": "clear", "kind": "estop"})
+            await control(control_path, {"op": "inject", "kind": "safety-reset", "args": {}})
             await asyncio.wait_for(wait_feed(True), 5)
         await subscription.cancel()
-        median_s, p99_s = statistics.median(latencies), _pct(latencies, 0.99)
+        median_s, p99_s = statistics.median(latencies), pct(latencies, 0.99)
         rows.append(("poll period (baseline)", f"{poll_s * 1e3:.0f} ms", "1.00"))
         rows.append(
             (
@@ -216,7 +183,7 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
             approve_to_running.append(t1 - t0)
             signing.append(t_signed - t0)
             await grant.lease.finish()
-        med, p99 = statistics.median(approve_to_running), _pct(approve_to_running, 0.99)
+        med, p99 = statistics.median(approve_to_running), pct(approve_to_running, 0.99)
         rows.append(
             (
                 f"approve to program running, median (n={approval_rounds})",

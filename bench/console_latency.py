@@ -12,20 +12,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
-import os
 import random
-import socket
 import statistics
-import tempfile
 import time
-from pathlib import Path
-from typing import Any
 
 import capnp
 from playwright.async_api import async_playwright
 
-from cell import Settings
+from bench._support import control, pct, sim_settings
 from cell._launcher import Launcher
 
 CHROMIUM = "/usr/bin/chromium"
@@ -41,38 +35,8 @@ _OBSERVE = """() => {
 }"""
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
-def _pct(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
-
-
-async def _control(path: str, message: dict[str, object]) -> dict[str, Any]:
-    reader, writer = await asyncio.open_unix_connection(path)
-    writer.write(json.dumps(message).encode() + b"\n")
-    await writer.drain()
-    answer = json.loads(await reader.readline())
-    writer.close()
-    return dict(answer)
-
-
 async def _measure(rounds: int) -> list[tuple[str, str, str]]:
-    work = Path(tempfile.mkdtemp(prefix="cell-bench-console-"))
-    control_dir = Path(f"/tmp/cell-bench-console-{os.getpid()}")
-    control_dir.mkdir(mode=0o700, exist_ok=True)  # noqa: ASYNC240 - once, before any I/O
-    settings = Settings(
-        sim=True,
-        state_dir=str(work / "state"),
-        web_port=_free_port(),
-        opcua_port=_free_port(),
-        plc_port=_free_port(),
-        mockplc_control=str(control_dir / "control.sock"),
-    )
+    settings = sim_settings("cell-bench-console-")
     poll_ms = float(settings.poll_period_ms)
     base_url = f"http://127.0.0.1:{settings.web_port}"
     samples: list[float] = []
@@ -94,7 +58,7 @@ async def _measure(rounds: int) -> list[tuple[str, str, str]]:
             fault: dict[str, object] = {"op": "clear", "kind": "guard-open"}
             if opening:
                 fault = {"op": "inject", "kind": "guard-open", "args": {}}
-            answer = await _control(settings.mockplc_control, fault)
+            answer = await control(settings.mockplc_control, fault)
             if not answer.get("ok", True):
                 raise RuntimeError(f"the mock PLC refused {fault}: {answer}")
             await page.wait_for_function(
@@ -110,7 +74,7 @@ async def _measure(rounds: int) -> list[tuple[str, str, str]]:
             samples.append(shown_ms - sent_ms)
         await browser.close()
     median = statistics.median(samples)
-    p99 = _pct(samples, 0.99)
+    p99 = pct(samples, 0.99)
     return [
         ("PLC poll period (baseline)", f"{poll_ms:.1f} ms", "1.00"),
         (

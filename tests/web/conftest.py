@@ -14,6 +14,7 @@ from fastapi import FastAPI
 
 from cell._clock import FakeClock
 from cell._feed import Feed
+from cell._types import AuditEntryDraft
 from tests.web.web_support import (
     SIM_USERS,
     FakeApprovalDesk,
@@ -57,8 +58,32 @@ def services() -> Services:
 
 
 @pytest.fixture
-def app(feeds: Feeds, services: Services, heartbeat_s: float) -> FastAPI:
-    """The console app on the test's feeds and fakes, in simulation mode."""
+def recorded() -> list[AuditEntryDraft]:
+    """What the console appended to the ledger."""
+    return []
+
+
+@pytest.fixture
+def seat_idle_s() -> float:
+    """How long the control seat stays with an idle holder; tests of the seat override it."""
+    return 300.0
+
+
+@pytest.fixture
+def app(
+    feeds: Feeds,
+    services: Services,
+    heartbeat_s: float,
+    recorded: list[AuditEntryDraft],
+    seat_idle_s: float,
+) -> FastAPI:
+    """The console app on the test's feeds and fakes, in simulation mode, its ledger entries
+    kept in `recorded`."""
+
+    async def record(draft: AuditEntryDraft) -> int:
+        recorded.append(draft)
+        return len(recorded)
+
     return create_app(
         safety=feeds.safety,
         cell=feeds.cell,
@@ -71,6 +96,8 @@ def app(feeds: Feeds, services: Services, heartbeat_s: float) -> FastAPI:
         secret=secrets.token_bytes(32),
         clock=services.clock,
         heartbeat_s=heartbeat_s,
+        record=record,
+        seat_idle_s=seat_idle_s,
     )
 
 

@@ -90,12 +90,6 @@ def ledger() -> FakeLedger:
 
 
 @pytest.fixture
-def recorded() -> list[AuditEntryDraft]:
-    """What the console appended to the ledger."""
-    return []
-
-
-@pytest.fixture
 def app(
     feeds: Feeds, services: Services, ledger: FakeLedger, recorded: list[AuditEntryDraft]
 ) -> FastAPI:

@@ -9,27 +9,16 @@ import io
 import re
 
 import pytest
-from playwright.async_api import ConsoleMessage, Page, ViewportSize, expect
+from playwright.async_api import Page, ViewportSize, expect
 
 from tests.conftest import RunningCell, wait_for
+from tests.web.browser_support import collect_errors
 
 pytestmark = pytest.mark.timeout(90)
 
 PORTRAIT = ViewportSize(width=800, height=1280)
 # The panel's local time, as every console page writes it.
 LOCAL_TIME = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d$")
-
-
-def _collect_errors(page: Page) -> list[str]:
-    errors: list[str] = []
-
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            errors.append(message.text)
-
-    page.on("console", on_console)
-    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
-    return errors
 
 
 async def _fits_the_width(page: Page) -> bool:
@@ -51,7 +40,7 @@ async def test_a_viewer_finds_what_op1_did_verifies_and_exports(
         what="the job in the ledger",
     )
     base_url = running_cell.base_url
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
 
     await page.goto(base_url + "/audit")
     await expect(page).to_have_url(base_url + "/login")

@@ -4,25 +4,14 @@ violations are errors)."""
 
 from __future__ import annotations
 
-from playwright.async_api import ConsoleMessage, Page, expect
+from playwright.async_api import Page, expect
 
+from tests.web.browser_support import collect_errors
 from tests.web.web_support import Feeds, RunningConsole, estop_snapshot
 
 SCREENSHOT = "/tmp/status.png"
 LOGIN_SCREENSHOT = "/tmp/login.png"
 TIMEOUT_MS = 5000
-
-
-def _collect_errors(page: Page) -> list[str]:
-    errors: list[str] = []
-
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            errors.append(message.text)
-
-    page.on("console", on_console)
-    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
-    return errors
 
 
 async def _log_in(page: Page, base_url: str, username: str, password: str) -> None:
@@ -37,7 +26,7 @@ async def _log_in(page: Page, base_url: str, username: str, password: str) -> No
 async def test_status_page_follows_an_estop_and_a_lost_connection(
     running_console: RunningConsole, feeds: Feeds, page: Page
 ) -> None:
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
     base_url = running_console.base_url
 
     await _log_in(page, base_url, "viewer", "not-the-password")
@@ -92,7 +81,7 @@ async def test_status_page_follows_an_estop_and_a_lost_connection(
 
 
 async def test_log_out_ends_the_session(running_console: RunningConsole, page: Page) -> None:
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
     base_url = running_console.base_url
     await _log_in(page, base_url, "op1", "op1-sim")
     await expect(page.locator("body")).to_have_attribute("data-connection", "live")

@@ -9,9 +9,10 @@ import os
 from pathlib import Path
 
 import pytest
-from playwright.async_api import Browser, Page, ViewportSize, expect
+from playwright.async_api import Browser, ViewportSize, expect
 
 from tests.conftest import ROOT, RunningCell, wait_for
+from tests.web.browser_support import log_in
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -70,14 +71,6 @@ _PROBLEMS = """() => {
 }"""
 
 
-async def _log_in(page: Page, base_url: str, user: str) -> None:
-    await page.goto(base_url + "/login")
-    await page.locator("#username").fill(user)
-    await page.locator("#password").fill(f"{user}-sim")
-    await page.locator("#login-submit").click()
-    await expect(page).to_have_url(base_url + "/")
-
-
 def _fill_the_cell(cell: RunningCell) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
     wait_for(lambda: cell.status()["safety"]["ok"], 10, what="a safe cell")
@@ -101,13 +94,13 @@ async def test_the_main_pages_fit_both_panel_orientations(
     asker = await browser.new_context()
     try:
         asking = await asker.new_page()
-        await _log_in(asking, base_url, "op2")
+        await log_in(asking, base_url, "op2")
         found: dict[str, list[str]] = {}
         for size in SIZES:
             context = await browser.new_context(viewport=size)
             try:
                 page = await context.new_page()
-                await _log_in(page, base_url, "op1")
+                await log_in(page, base_url, "op1")
                 await page.locator("#seat-take").click()
                 await expect(page.locator("#seat-text")).to_contain_text("You have control")
                 if size is SIZES[0]:

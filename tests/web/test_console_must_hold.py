@@ -14,26 +14,15 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 import pytest
-from playwright.async_api import Browser, BrowserContext, ConsoleMessage, Page, expect
+from playwright.async_api import Browser, BrowserContext, Page, expect
 
 from tests.conftest import VIEWPORT, RunningCell, wait_for
+from tests.web.browser_support import collect_errors, log_in
 
 pytestmark = pytest.mark.timeout(120)
 
 # "Within 1 s" of the must-hold, measured by the browser's own waiting.
 LIVE_MS = 1000
-
-
-def _collect_errors(page: Page) -> list[str]:
-    errors: list[str] = []
-
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            errors.append(message.text)
-
-    page.on("console", on_console)
-    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
-    return errors
 
 
 @asynccontextmanager
@@ -44,12 +33,8 @@ async def _person(
     context: BrowserContext = await browser.new_context(viewport=VIEWPORT)
     try:
         page = await context.new_page()
-        errors = _collect_errors(page)
-        await page.goto(base_url + to)
-        await page.locator("#username").fill(user)
-        await page.locator("#password").fill(f"{user}-sim")
-        await page.locator("#login-submit").click()
-        await expect(page).to_have_url(base_url + "/")
+        errors = collect_errors(page)
+        await log_in(page, base_url, user)
         await page.goto(base_url + to)
         await expect(page.locator("body")).to_have_attribute("data-connection", "live")
         # A reload or a navigation would lose this mark.

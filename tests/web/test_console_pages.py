@@ -5,10 +5,11 @@ runs to Ended; without a single console error (CSP violations are errors)."""
 from __future__ import annotations
 
 import pytest
-from playwright.async_api import Browser, ConsoleMessage, Page, expect
+from playwright.async_api import Browser, Page, expect
 
 from cell._jobtypes import JobState
 from tests.conftest import VIEWPORT, RunningCell
+from tests.web.browser_support import collect_errors
 from tests.web.web_support import RunningConsole, Services, job_status
 
 pytestmark = pytest.mark.timeout(90)
@@ -17,18 +18,6 @@ NOTICE = (
     "This console is not a safety function. The safety PLC, the robot's safety controller "
     "and the hard-wired e-stop are the safety layer."
 )
-
-
-def _collect_errors(page: Page) -> list[str]:
-    errors: list[str] = []
-
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            errors.append(message.text)
-
-    page.on("console", on_console)
-    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
-    return errors
 
 
 async def _log_in(page: Page, base_url: str, username: str, password: str, to: str) -> None:
@@ -52,7 +41,7 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
     running_cell: RunningCell, browser: Browser, page: Page
 ) -> None:
     base_url = running_cell.base_url
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
 
     # op1 creates P-1 on the jobs page; a wrong field is named next to the form first.
     await _log_in(page, base_url, "op1", "op1-sim", "/jobs")
@@ -101,7 +90,7 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
     context2 = await browser.new_context(viewport=VIEWPORT)
     try:
         page2 = await context2.new_page()
-        errors2 = _collect_errors(page2)
+        errors2 = collect_errors(page2)
         await _log_in(page2, base_url, "op2", "op2-sim", "/approvals")
         item2 = page2.locator('li[data-job-id="P-1"]')
         # Signing needs the control seat, which op1 holds: the dialog says so, op2 asks for it.
@@ -142,7 +131,7 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
 async def test_abort_asks_first_and_a_refused_program_is_named_at_its_field(
     running_console: RunningConsole, services: Services, page: Page
 ) -> None:
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
     base_url = running_console.base_url
     services.jobs.put(job_status("J1", JobState.RUNNING))
     await services.clock.advance(1.0)  # the console's job watcher reads the list again
@@ -175,7 +164,7 @@ async def test_abort_asks_first_and_a_refused_program_is_named_at_its_field(
 async def test_a_viewer_sees_the_lists_without_the_controls(
     running_console: RunningConsole, services: Services, page: Page
 ) -> None:
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
     services.jobs.put(job_status("J1", JobState.RUNNING))
     await services.clock.advance(1.0)  # the console's job watcher reads the list again
     await _log_in(page, running_console.base_url, "viewer", "viewer-sim", "/jobs")

@@ -9,6 +9,7 @@ from playwright.async_api import Page, expect
 
 from cell._approvaltypes import Role
 from tests.conftest import RunningCell, wait_for
+from tests.web.browser_support import log_in
 from web._roles import ROUTE_RULES
 
 pytestmark = pytest.mark.timeout(120)
@@ -92,11 +93,7 @@ async def test_a_viewer_sees_everything_and_can_change_nothing(
         what="the door alarm",
     )
 
-    await page.goto(base_url + "/login")
-    await page.locator("#username").fill("viewer")
-    await page.locator("#password").fill("viewer-sim")
-    await page.locator("#login-submit").click()
-    await expect(page).to_have_url(base_url + "/")
+    await log_in(page, base_url, "viewer")
     for path in PAGES:
         await page.goto(base_url + path)
         await expect(page.locator("body")).to_have_attribute("data-connection", "live")

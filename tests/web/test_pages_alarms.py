@@ -18,11 +18,12 @@ import re
 
 import httpx
 import pytest
-from playwright.async_api import Browser, ConsoleMessage, Page, expect
+from playwright.async_api import Browser, Page, expect
 
 from alarms._engine import EngineSettings
 from cell._alarmtypes import AlarmInfo, AlarmPriority, AlarmState
 from tests.conftest import VIEWPORT, RunningCell
+from tests.web.browser_support import collect_errors
 from tests.web.web_support import LoggedIn, RunningConsole, Services
 from web._lists import ALARMS_PERIOD_S
 from web._pages_alarms import SHELVE_CHOICES_S
@@ -30,18 +31,6 @@ from web._pages_alarms import SHELVE_CHOICES_S
 pytestmark = pytest.mark.timeout(90)
 
 DOOR = "safety.guard_door_open"
-
-
-def _collect_errors(page: Page) -> list[str]:
-    errors: list[str] = []
-
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            errors.append(message.text)
-
-    page.on("console", on_console)
-    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
-    return errors
 
 
 async def _log_in(page: Page, base_url: str, username: str, password: str) -> None:
@@ -78,7 +67,7 @@ async def test_a_fault_sounds_the_horn_and_is_silenced_acknowledged_and_journale
     running_cell: RunningCell, browser: Browser, page: Page
 ) -> None:
     base_url = running_cell.base_url
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
     _acknowledge_what_is_there(running_cell)
     await _log_in(page, base_url, "op1", "op1-sim")
     horn = page.locator("#horn-toggle")
@@ -146,7 +135,7 @@ async def test_a_fault_sounds_the_horn_and_is_silenced_acknowledged_and_journale
     context = await browser.new_context(viewport=VIEWPORT)
     try:
         viewer_page = await context.new_page()
-        viewer_errors = _collect_errors(viewer_page)
+        viewer_errors = collect_errors(viewer_page)
         await _log_in(viewer_page, base_url, "viewer", "viewer-sim")
         viewer_row = viewer_page.locator(f'tr[data-alarm-key="{DOOR}"]')
         await expect(viewer_row.locator(".alarm-state")).to_have_text("acknowledged")
@@ -259,7 +248,7 @@ async def test_the_horn_asks_for_a_tap_then_sounds_until_silenced(
         services.alarms.alarms = list(alarms)
         await services.clock.advance(ALARMS_PERIOD_S)  # the console's list watcher reads it
 
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
     await page.add_init_script(HOLD_SOUND_UNTIL_A_GESTURE)
     base_url = running_console.base_url
     # Logged in without a click, so nobody has touched a page of the console yet.

@@ -5,7 +5,6 @@ approval, resuming and resetting need it; creating, starting and stopping do not
 from __future__ import annotations
 
 import asyncio
-import secrets
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 
@@ -18,7 +17,6 @@ from cell._jobtypes import JobState
 from cell._types import AuditEntryDraft
 from tests.web.test_events import TOPICS, read_events
 from tests.web.web_support import (
-    Feeds,
     LoggedIn,
     RunningConsole,
     Services,
@@ -26,7 +24,6 @@ from tests.web.web_support import (
     job_status,
     log_in,
 )
-from web import create_app
 from web._seat import ControlSeat, SeatChange, SeatRefusal
 
 WAIT_S = 3.0
@@ -95,35 +92,9 @@ def test_an_ended_session_loses_the_seat_and_its_request() -> None:
 
 
 @pytest.fixture
-def ledger() -> list[AuditEntryDraft]:
-    """What the console put into the ledger."""
-    return []
-
-
-@pytest.fixture
-def app(
-    feeds: Feeds, services: Services, heartbeat_s: float, ledger: list[AuditEntryDraft]
-) -> FastAPI:
-    """The console on the fakes, recording its ledger entries into `ledger`."""
-
-    async def record(draft: AuditEntryDraft) -> int:
-        ledger.append(draft)
-        return len(ledger)
-
-    return create_app(
-        safety=feeds.safety,
-        cell=feeds.cell,
-        sim=True,
-        identity=services.identity,
-        approvals=services.desk,
-        jobs=services.jobs,
-        alarms=services.alarms,
-        secret=secrets.token_bytes(32),
-        clock=services.clock,
-        heartbeat_s=heartbeat_s,
-        record=record,
-        seat_idle_s=60,
-    )
+def seat_idle_s() -> float:
+    """A short idle limit, so the tests can pass it on the fake clock."""
+    return 60.0
 
 
 Login = Callable[[str], Awaitable[LoggedIn]]
@@ -152,7 +123,7 @@ def _things_to_act_on(services: Services) -> None:
 
 
 async def test_approving_resuming_and_resetting_need_the_seat(
-    login: Login, services: Services, ledger: list[AuditEntryDraft]
+    login: Login, services: Services, recorded: list[AuditEntryDraft]
 ) -> None:
     op1 = await login("op1")
 
@@ -171,7 +142,7 @@ async def test_approving_resuming_and_resetting_need_the_seat(
     assert services.desk.called("sign") == []
     assert services.jobs.changes == []
     assert services.alarms.calls == []
-    assert [(d.action, d.person) for d in ledger] == [("web.denied", "op1")] * 3
+    assert [(d.action, d.person) for d in recorded] == [("web.denied", "op1")] * 3
 
     await op1.take_seat()
     approved = await op1.post("/api/approvals/A1/approve", {"password": "op1-sim"})
@@ -193,7 +164,7 @@ async def test_asking_and_stopping_do_not_need_the_seat(login: Login, services: 
 
 
 async def test_take_ask_hand_over_and_take_over(
-    login: Login, ledger: list[AuditEntryDraft]
+    login: Login, recorded: list[AuditEntryDraft]
 ) -> None:
     op1, op2, sup1 = await login("op1"), await login("op2"), await login("sup1")
     viewer = await login("viewer")
@@ -220,7 +191,7 @@ async def test_take_ask_hand_over_and_take_over(
     assert (await sup1.post("/api/seat/release")).json()["holder"] is None
     assert (await op2.post("/api/seat/release")).status_code == 409  # not the holder any more
 
-    changes = [(d.action, d.person, d.parameters) for d in ledger if d.action.startswith("seat")]
+    changes = [(d.action, d.person, d.parameters) for d in recorded if d.action.startswith("seat")]
     assert changes == [
         ("seat.take", "op1", {"from": "", "to": "op1"}),
         ("seat.hand_over", "op1", {"from": "op1", "to": "op2"}),
@@ -265,7 +236,7 @@ async def _next(events: AsyncIterator[str], topic: str) -> str:
 
 
 async def test_an_idle_holder_loses_the_seat_on_a_running_console(
-    running_console: RunningConsole, services: Services, ledger: list[AuditEntryDraft]
+    running_console: RunningConsole, services: Services, recorded: list[AuditEntryDraft]
 ) -> None:
     async with _stream(running_console.base_url, "op1") as (op1, events):
         assert '"holder":null' in await _next(events, "seat")
@@ -277,7 +248,7 @@ async def test_an_idle_holder_loses_the_seat_on_a_running_console(
             await services.clock.advance(1)
         assert '"holder":null' in await _next(events, "seat")
 
-    assert [(d.action, d.person) for d in ledger if d.action.startswith("seat")] == [
+    assert [(d.action, d.person) for d in recorded if d.action.startswith("seat")] == [
         ("seat.take", "op1"),
         ("seat.idle", "op1"),
     ]

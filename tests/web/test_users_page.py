@@ -5,23 +5,12 @@ refused the page. Without a single console error (CSP violations are errors)."""
 from __future__ import annotations
 
 import pytest
-from playwright.async_api import Browser, ConsoleMessage, Page, expect
+from playwright.async_api import Browser, Page, expect
 
 from tests.conftest import VIEWPORT, RunningCell
+from tests.web.browser_support import collect_errors
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def _collect_errors(page: Page) -> list[str]:
-    errors: list[str] = []
-
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            errors.append(message.text)
-
-    page.on("console", on_console)
-    page.on("pageerror", lambda error: errors.append(f"page error: {error}"))
-    return errors
 
 
 async def _log_in(page: Page, base_url: str, username: str, password: str) -> None:
@@ -36,7 +25,7 @@ async def test_the_admin_adds_and_disables_users_and_a_viewer_has_no_access(
     running_cell: RunningCell, browser: Browser, page: Page
 ) -> None:
     base_url = running_cell.base_url
-    errors = _collect_errors(page)
+    errors = collect_errors(page)
     await _log_in(page, base_url, "admin", "admin-sim")
     await page.locator("#nav-users").click()
     await expect(page).to_have_url(base_url + "/users")

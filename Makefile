@@ -9,7 +9,7 @@ PACKAGES := cell gateways jobs alarms mockplc web
 
 .PHONY: setup run test lint typecheck contracts pytest bench docs clean system-packages
 
-setup: $(STAMP) system-packages
+setup: $(STAMP) system-packages nodesets
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,32 @@ system-packages:
 		$(SUDO) apt-get update -qq && \
 		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
+
+# The OPC UA companion NodeSets the MES gateway imports (DI, IA, Machinery, ISA-95 Job Control,
+# Machinery Jobs), from the pinned npm package `node-opcua-nodesets`; only those five XML files
+# are kept, under share/nodesets (not in git). The stamp names the version, so a bump refetches.
+NODESETS_VERSION := 2.182.0
+NODESETS_SHA1 := 862295dd5005f6117f4b70c391100ae32247b973
+NODESETS_DIR := share/nodesets
+NODESETS_STAMP := $(NODESETS_DIR)/.stamp-$(NODESETS_VERSION)
+NODESETS_FILES := Opc.Ua.Di.NodeSet2.xml Opc.Ua.IA.NodeSet2.xml Opc.Ua.Machinery.NodeSet2.xml \
+	opc.ua.isa95-jobcontrol.nodeset2.xml Opc.Ua.Machinery.Jobs.Nodeset2.xml
+
+.PHONY: nodesets
+nodesets:
+	@for f in $(NODESETS_FILES); do test -f $(NODESETS_DIR)/$$f || rm -f $(NODESETS_STAMP); done
+	@$(MAKE) -s --no-print-directory $(NODESETS_STAMP)
+
+$(NODESETS_STAMP):
+	@set -euo pipefail; tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
+	echo "fetching node-opcua-nodesets@$(NODESETS_VERSION)"; \
+	(cd "$$tmp" && npm pack --silent node-opcua-nodesets@$(NODESETS_VERSION) >/dev/null); \
+	echo "$(NODESETS_SHA1)  $$tmp/node-opcua-nodesets-$(NODESETS_VERSION).tgz" | sha1sum --check --quiet; \
+	tar -xzf "$$tmp/node-opcua-nodesets-$(NODESETS_VERSION).tgz" -C "$$tmp" \
+		$(addprefix package/nodesets/,$(NODESETS_FILES)); \
+	mkdir -p $(NODESETS_DIR); rm -f $(NODESETS_DIR)/.stamp-*; \
+	cp $(addprefix "$$tmp"/package/nodesets/,$(NODESETS_FILES)) $(NODESETS_DIR)/; \
+	touch $@
 
 run: setup
 	$(BIN)/cell run --sim
@@ -50,6 +76,8 @@ test: lint typecheck contracts pytest
 bench: setup
 	$(BIN)/python -m bench
 	$(BIN)/python -m bench.console_latency
+	$(BIN)/python -m bench.plc_opcua
+	$(BIN)/python -m bench.mes_store
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md

@@ -120,6 +120,8 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("safetyState", PLC),
             _g("alarmView", ALARMS),
             _g("stop", PLC),
+            # OPC UA user names and passwords are checked by the identity service, never here.
+            _g("identity", APPROVAL),
             _g("auditWriter", AUDIT),
         ),
         serves=(),

@@ -18,8 +18,10 @@ _RUN_FLAGS = {
     "opcua_port": ("--opcua-port", int, "OPC UA port (default 4840)"),
     "plc_host": ("--plc-host", str, "PLC address (sim: the mock binds here; default 127.0.0.1)"),
     "plc_port": ("--plc-port", int, "PLC Modbus TCP port (sim default 5020)"),
+    "plc_protocol": ("--plc-protocol", str, "PLC link: modbus (default) or opcua (sim only)"),
     "poll_period_ms": ("--poll-ms", int, "PLC poll period in ms (default 20)"),
     "mockplc_control": ("--mockplc-control", str, "control socket of the mock PLC (sim)"),
+    "mockplc_opcua_port": ("--mockplc-opcua-port", int, "mock PLC OPC UA port (sim default 4841)"),
 }
 
 
@@ -57,6 +59,10 @@ def _parser() -> argparse.ArgumentParser:
     from cell.approval import add_user_commands
 
     add_user_commands(commands)
+
+    from cell._certs import add_certs_commands
+
+    add_certs_commands(commands)
     return parser
 
 
@@ -88,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "state_dir", None) is None:
             args.state_dir = Path(Settings().state_dir)
         return run_user_command(args)
+    if args.command == "certs":
+        from cell._certs import run_certs_command
+
+        if getattr(args, "state_dir", None) is None:
+            args.state_dir = Path(Settings().state_dir)
+        return run_certs_command(args)
     parser.error(f"unknown command {args.command}")
     return 2
 

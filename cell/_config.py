@@ -35,6 +35,9 @@ class Settings:
     plc_unit: int = 1
     plc_timeout_s: float = 0.3
     poll_period_ms: int = 20
+    # `[plc] opcua_endpoint` for protocol "opcua"; "" means the mock's, on plc_host at
+    # mockplc_opcua_port (sim only: a real PLC link over OPC UA needs security, not there yet).
+    plc_opcua_endpoint: str = ""
     mockplc_opcua_port: int = 4841
     mockplc_control: str = ""
     mockplc_seed: int = 1
@@ -42,6 +45,9 @@ class Settings:
     approval_expiry_s: int = 600
     # The `[alarms.overrides."<key>"]` tables of the config file, as JSON, for the alarms service.
     alarm_overrides_json: str = ""
+    # The `[mes.certificate_users]` table (SHA-256 thumbprint -> {name, role}), as JSON, for the
+    # MES gateway: which X.509 user certificates log in to OPC UA as whom.
+    mes_certificate_users_json: str = ""
 
     @property
     def state_path(self) -> Path:
@@ -81,6 +87,7 @@ _TOML_SECTIONS = {
         "unit": "plc_unit",
         "timeout_s": "plc_timeout_s",
         "poll_period_ms": "poll_period_ms",
+        "opcua_endpoint": "plc_opcua_endpoint",
     },
     "mockplc": {"opcua_port": "mockplc_opcua_port", "control": "mockplc_control"},
 }
@@ -129,6 +136,8 @@ def load_settings(path: Path | None, overrides: dict[str, Any]) -> Settings:
                         f'[alarms]: only [alarms.overrides."<key>"] tables, not {unknown}'
                     )
                 values["alarm_overrides_json"] = json.dumps(value.get("overrides", {}))
+            elif top == "mes" and isinstance(value, dict):
+                values["mes_certificate_users_json"] = _certificate_users(value)
             elif top in _TOML_SECTIONS and isinstance(value, dict):
                 for sub, sub_value in value.items():
                     if sub not in _TOML_SECTIONS[top]:
@@ -147,6 +156,34 @@ def load_settings(path: Path | None, overrides: dict[str, Any]) -> Settings:
     return settings
 
 
+_CERT_USER_ROLES = frozenset({"mes", "viewer"})
+
+
+def _certificate_users(section: dict[str, Any]) -> str:
+    """Check `[mes]` (only `[mes.certificate_users]`) and return the table as JSON."""
+    unknown = sorted(set(section) - {"certificate_users"})
+    table = section.get("certificate_users", {})
+    if unknown or not isinstance(table, dict):
+        raise ConfigError(f"[mes]: only a [mes.certificate_users] table, not {unknown}")
+    users: dict[str, dict[str, str]] = {}
+    for key, entry in table.items():
+        thumbprint = key.replace(":", "").lower()
+        where = f"[mes.certificate_users] {key!r}"
+        if len(thumbprint) != 64 or any(c not in "0123456789abcdef" for c in thumbprint):
+            raise ConfigError(f"{where}: the key must be a certificate's SHA-256 thumbprint")
+        if not isinstance(entry, dict) or set(entry) != {"name", "role"}:
+            raise ConfigError(f'{where}: expected {{ name = "...", role = "mes" or "viewer" }}')
+        name, role = entry["name"], entry["role"]
+        if not isinstance(name, str) or not name.strip() or len(name) > 64:
+            raise ConfigError(f"{where}: name must be 1 to 64 characters")
+        if role not in _CERT_USER_ROLES:
+            raise ConfigError(f"{where}: role {role!r}: a certificate may be mes or viewer only")
+        if thumbprint in users:
+            raise ConfigError(f"{where}: this thumbprint is listed twice")
+        users[thumbprint] = {"name": name.strip(), "role": role}
+    return json.dumps(users, sort_keys=True)
+
+
 def _check(settings: Settings) -> None:
     for name in ("web_port", "opcua_port", "plc_port", "mockplc_opcua_port"):
         port = getattr(settings, name)
@@ -157,6 +194,13 @@ def _check(settings: Settings) -> None:
             raise ConfigError(f"{name}: a bind or peer address must be given explicitly")
     if settings.plc_protocol not in {"modbus", "opcua"}:
         raise ConfigError(f"plc protocol {settings.plc_protocol!r}: expected modbus or opcua")
+    if settings.plc_protocol == "opcua" and not settings.sim:
+        # Never an unauthenticated, unencrypted session to a real PLC, and no silent fallback.
+        raise ConfigError(
+            "plc protocol opcua: outside --sim the PLC link needs OPC UA security "
+            "(Basic256Sha256 SignAndEncrypt with certificates), which is not available yet; "
+            'use protocol = "modbus" on an isolated cell network'
+        )
     if not 10 <= settings.web_seat_idle_s <= 86_400:
         raise ConfigError(f"web seat_idle_s: {settings.web_seat_idle_s} outside 10..86400")
     if not 5 <= settings.poll_period_ms <= 1000:

@@ -434,6 +434,12 @@ class Launcher:
                 f"cannot start the mock PLC: {self._settings.plc_host}:{self._settings.plc_port} "
                 "is already in use (another cell running? use --plc-port)"
             )
+        # The mock serves OPC UA only when the gateway uses it: asyncua costs ~0.7 s CPU to start.
+        ports = [self._settings.plc_port]
+        opcua_args: list[str] = []
+        if self._settings.plc_protocol == "opcua":
+            ports.append(self._settings.mockplc_opcua_port)
+            opcua_args = ["--opcua-port", str(self._settings.mockplc_opcua_port)]
         self._mock = await asyncio.create_subprocess_exec(
             self._python,
             "-m",
@@ -443,6 +449,7 @@ class Launcher:
             self._settings.plc_host,
             "--port",
             str(self._settings.plc_port),
+            *opcua_args,
             "--control",
             control,
             "--seed",
@@ -460,10 +467,10 @@ class Launcher:
                     f"the mock PLC exited with code {self._mock.returncode} "
                     f"(is port {self._settings.plc_port} already in use?)"
                 )
-            if _port_open(self._settings.plc_host, self._settings.plc_port):
+            if all(_port_open(self._settings.plc_host, port) for port in ports):
                 return
             await asyncio.sleep(0.05)
-        raise LaunchError("the mock PLC did not open its Modbus port within 15 s")
+        raise LaunchError(f"the mock PLC did not open its ports {ports} within 15 s")
 
     # ----------------------------------------------------------------- ledger
 

@@ -1,4 +1,4 @@
-"""Mock cell PLC: a real Modbus TCP server over a simulated robot cell, with fault injection.
+"""Mock cell PLC: real Modbus TCP and OPC UA servers over a simulated robot cell, with faults.
 
 Implements the register map and handshake of DESIGN §4.1. Imports nothing of the supervisor.
 """
@@ -22,6 +22,7 @@ from mockplc._control import (
 )
 from mockplc._docs import (
     render_fault_table,
+    render_opcua_table,
     render_program_table,
     render_reference,
     render_register_table,
@@ -88,6 +89,7 @@ __all__ = [
     "SupervisorRequests",
     "default_control_path",
     "render_fault_table",
+    "render_opcua_table",
     "render_program_table",
     "render_reference",
     "render_register_table",

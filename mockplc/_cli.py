@@ -51,6 +51,8 @@ def _configure_logging(level: str) -> None:
     root.setLevel(level.upper())
     # pymodbus logs every frame at debug; only its warnings matter to someone running the mock.
     logging.getLogger("pymodbus").setLevel(logging.WARNING)
+    # asyncua logs every request and publish at info; its warnings say what matters.
+    logging.getLogger("asyncua").setLevel(logging.WARNING)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -89,6 +91,12 @@ def _build_parser() -> _Parser:
     serve = commands.add_parser("serve", help="run the mock PLC (Modbus TCP + control socket)")
     serve.add_argument("--address", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     serve.add_argument("--port", type=_port, default=5020, help="Modbus TCP port (0: any free)")
+    serve.add_argument(
+        "--opcua-port",
+        type=_port,
+        default=None,
+        help="also serve the register map over OPC UA on this port (0: any free; default off)",
+    )
     serve.add_argument("--seed", type=int, default=0, help="seed of the part-yield generator")
     serve.add_argument("--scan-ms", type=int, default=10, help="PLC scan period in ms")
     serve.add_argument("--log-level", default="info", choices=("debug", "info", "warning"))
@@ -127,6 +135,8 @@ async def _serve(config: MockPlcConfig) -> None:
             "modbus_port": port,
             "control_path": str(plc.control_path),
         }
+        if plc.opcua_endpoint is not None:
+            ready["opcua_endpoint"] = plc.opcua_endpoint
         _log.info("ready", extra={"fields": ready})
         # The same line on stdout, for whoever started us and waits for it.
         print(json.dumps(ready), flush=True)
@@ -153,6 +163,7 @@ def _run_serve(ns: argparse.Namespace) -> int:
         scan_period_ms=ns.scan_ms,
         seed=ns.seed,
         control_path=ns.control,
+        opcua_port=ns.opcua_port,
     )
     try:
         asyncio.run(_serve(config))

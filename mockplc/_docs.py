@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from mockplc._cell import PROGRAMS
 from mockplc._faults import FAULT_SPECS, FaultParam, ParamType
+from mockplc._opcua import NAMESPACE_URI, OBJECT_NAME, OPCUA_VARIABLES
 from mockplc._registers import REGISTER_MAP
 
 
@@ -26,6 +27,23 @@ def render_register_table() -> str:
         lines.append(
             f"| {_address(point.address, point.words)} | {point.name} | {access} "
             f"| {point.value_type} | {_cell(point.doc)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def render_opcua_table() -> str:
+    """The OPC UA address space (Objects/MockPLC) as a markdown table."""
+    lines = [
+        f"Namespace `{NAMESPACE_URI}`; every node id is `ns=<index>;s=<name>` under "
+        f"`Objects/{OBJECT_NAME}`.\n",
+        "| variable | registers | type | access | meaning |",
+        "|---|---|---|---|---|",
+    ]
+    for variable in OPCUA_VARIABLES:
+        access = "read/write" if variable.writable else "read"
+        lines.append(
+            f"| {variable.name} | {_address(variable.first_register, variable.words)} "
+            f"| {variable.type_name} | {access} | {_cell(variable.doc)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -77,6 +95,8 @@ def render_reference() -> str:
         [
             "## Register map\n",
             render_register_table(),
+            "## OPC UA address space\n",
+            render_opcua_table(),
             "## Programs\n",
             render_program_table(),
             "## Fault kinds\n",

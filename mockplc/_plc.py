@@ -1,4 +1,4 @@
-"""The running mock PLC: scan task, Modbus server, fault proxy and control socket wired together."""
+"""The running mock PLC: scan task, Modbus and OPC UA servers, fault proxies and control socket."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from mockplc._faults import (
     fault_spec,
     parse_fault_args,
 )
+from mockplc._opcua import OpcUaFace
 from mockplc._proxy import FaultProxy
 from mockplc._registers import decode_points
 from mockplc._server import ModbusFace, bound_port, build_modbus_server
@@ -39,6 +40,8 @@ class MockPlcConfig:
     port: int = 5020
     scan_period_ms: int = 10
     seed: int = 0
+    # None: no OPC UA endpoint; 0: any free port. Served on `address`, behind its own fault proxy.
+    opcua_port: int | None = None
     # None: no control socket; in-process users call `MockPlc.inject` directly.
     control_path: Path | None = None
 
@@ -92,6 +95,8 @@ class MockPlc:
         self._cell = SimulatedCell(boot_s=monotonic(), seed=self._config.seed)
         self._face = ModbusFace(lambda: self._faults.link_faults().exception_code)
         self._proxy: FaultProxy | None = None
+        self._opcua: OpcUaFace | None = None
+        self._opcua_proxy: FaultProxy | None = None
         self._runner: asyncio.Task[None] | None = None
         self._ready: asyncio.Future[None] | None = None
         self._scans = 0
@@ -115,6 +120,19 @@ class MockPlc:
         if self._proxy is None:
             raise RuntimeError("the mock PLC is not running")
         return self._config.address, self._proxy.port
+
+    @property
+    def opcua_address(self) -> tuple[str, int] | None:
+        """The public OPC UA endpoint (host, bound port), None when not served."""
+        if self._opcua_proxy is None:
+            return None
+        return self._config.address, self._opcua_proxy.port
+
+    @property
+    def opcua_endpoint(self) -> str | None:
+        """The OPC UA endpoint URL, None when not served."""
+        address = self.opcua_address
+        return None if address is None else f"opc.tcp://{address[0]}:{address[1]}/"
 
     @property
     def control_path(self) -> Path | None:
@@ -171,6 +189,8 @@ class MockPlc:
             )
             resources.push_async_callback(self._proxy.aclose)
             await self._proxy.start()
+            if self._config.opcua_port is not None:
+                await self._start_opcua(resources, self._config.opcua_port)
             if self._config.control_path is not None:
                 control = ControlServer(self._config.control_path, self.handle_control)
                 resources.push_async_callback(control.aclose)
@@ -179,6 +199,30 @@ class MockPlc:
                 group.create_task(self._scan_forever(), name="mockplc-scan")
                 assert self._ready is not None
                 self._ready.set_result(None)
+
+    async def _start_opcua(self, resources: contextlib.AsyncExitStack, port: int) -> None:
+        # The same memory behind a second face, and the same link faults in front of it.
+        opcua = OpcUaFace(self._face)
+        resources.push_async_callback(opcua.aclose)
+        await opcua.start(_INTERNAL_HOST)
+        self._opcua = opcua
+        self._opcua_proxy = FaultProxy(
+            listen_host=self._config.address,
+            listen_port=port,
+            upstream_host=_INTERNAL_HOST,
+            upstream_port=opcua.port,
+            link_faults=self._faults.link_faults,
+        )
+        resources.push_async_callback(self._opcua_proxy.aclose)
+        await self._opcua_proxy.start()
+
+    def _proxies(self) -> tuple[FaultProxy, ...]:
+        return tuple(p for p in (self._proxy, self._opcua_proxy) if p is not None)
+
+    async def _show(self) -> None:
+        """Let the OPC UA face show what the last scan or write published."""
+        if self._opcua is not None:
+            await self._opcua.refresh()
 
     async def _scan_forever(self) -> None:
         loop = asyncio.get_running_loop()
@@ -194,6 +238,7 @@ class MockPlc:
                 delay_s = 0
             await asyncio.sleep(delay_s)
             self._scan_once()
+            await self._show()
 
     def _scan_once(self) -> None:
         now_s = self._monotonic()
@@ -240,8 +285,10 @@ class MockPlc:
     def status(self) -> dict[str, object]:
         """Faults, named registers, endpoint and counters, JSON-ready."""
         host, port = self.modbus_address
+        opcua = self.opcua_address
         return {
             "modbus": {"address": host, "port": port, "unit": 1},
+            "opcua": None if opcua is None else {"endpoint": self.opcua_endpoint},
             "faults": self.active_faults(),
             "registers": decode_points(self._face.snapshot()),
             "statistics": asdict(self.statistics()),
@@ -285,6 +332,7 @@ class MockPlc:
                 )
             _log.info("safety reset", extra={"fields": {"was_required": outcome.was_required}})
             self._sense(now_s)
+            await self._show()
             return ControlReply(True, detail={"was_required": outcome.was_required})
         _log.info("fault injected", extra={"fields": fields})
         if spec.kind is FaultKind.ROBOT_FAULT:
@@ -292,8 +340,10 @@ class MockPlc:
         else:
             self._faults.activate(spec, parsed, now_s)
         self._sense(now_s)
-        if spec.kind is FaultKind.DROP_LINK and self._proxy is not None:
-            await self._proxy.drop_link()
+        await self._show()
+        if spec.kind is FaultKind.DROP_LINK:
+            for proxy in self._proxies():
+                await proxy.drop_link()
         return ControlReply(True)
 
     def _sense(self, now_s: float) -> None:
@@ -332,8 +382,10 @@ class MockPlc:
 
     async def _after_clear(self) -> None:
         self._sense(self._monotonic())
-        if self._proxy is not None and not self._faults.link_faults().link_down:
-            await self._proxy.restore_link()
+        await self._show()
+        if not self._faults.link_faults().link_down:
+            for proxy in self._proxies():
+                await proxy.restore_link()
 
     # -- control protocol --------------------------------------------------------------------
 

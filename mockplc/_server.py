@@ -62,6 +62,24 @@ class ModbusFace:
         self._image[:STATUS_BLOCK_END] = status
         self._image[Reg.SPEED_OVERRIDE_PCT] = speed_override_pct
 
+    def write_registers(self, writes: Sequence[tuple[int, int]]) -> bool:
+        """Apply one client write request (address, value pairs) whole, or refuse it whole.
+
+        The one write hook of every client face (Modbus and OPC UA): a request touching any
+        address outside 100..104 writes nothing. CMD and PROG_REQ count as part of a CMD_SEQ
+        change only when they arrive in the same request, as the handshake requires.
+        """
+        written = {address for address, _ in writes}
+        if not writes or not written <= WRITABLE_ADDRESSES:
+            self.writes_refused += 1
+            return False
+        for address, value in writes:
+            self._image[address] = value
+        if Reg.CMD_SEQ in written:
+            self._command_in_seq_write = Reg.CMD in written
+            self._program_in_seq_write = Reg.PROG_REQ in written
+        return True
+
     async def on_request(
         self,
         function_code: int,
@@ -79,14 +97,9 @@ class ModbusFace:
         if function_code in _BIT_FUNCTIONS:
             return ExcCodes.ILLEGAL_FUNCTION
         if set_values is not None:
-            written = range(address, address + count)
-            if not all(a in WRITABLE_ADDRESSES for a in written):
-                self.writes_refused += 1
+            writes = [(address + offset, int(v)) for offset, v in enumerate(set_values)]
+            if not self.write_registers(writes):
                 return ExcCodes.ILLEGAL_ADDRESS
-            self._image[address : address + count] = [int(v) for v in set_values]
-            if Reg.CMD_SEQ in written:
-                self._command_in_seq_write = Reg.CMD in written
-                self._program_in_seq_write = Reg.PROG_REQ in written
         # pymodbus then serves (or writes into) this list; start_address is 0 for our block.
         registers[start_address : start_address + REGISTER_COUNT] = self._image
         return None

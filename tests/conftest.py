@@ -84,7 +84,7 @@ def wait_for(predicate, timeout_s: float, interval_s: float = 0.02, what: str = 
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}; last value: {last!r}")
 
 
-def make_sim_settings(state_dir: Path) -> Settings:
+def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings:
     """Settings for a simulated cell on free loopback ports, with its own state folder."""
     control_dir = Path(f"/tmp/cell-test-{os.getpid()}-{free_port()}")
     control_dir.mkdir(mode=0o700)
@@ -96,13 +96,20 @@ def make_sim_settings(state_dir: Path) -> Settings:
         plc_port=free_port(),
         mockplc_opcua_port=free_port(),
         mockplc_control=str(control_dir / "control.sock"),
+        plc_protocol=plc_protocol,
     )
 
 
 @pytest.fixture
-def sim_settings(tmp_path: Path) -> Settings:
+def plc_protocol() -> str:
+    """The PLC link of the test's cell; a module overrides it to run on OPC UA too."""
+    return "modbus"
+
+
+@pytest.fixture
+def sim_settings(tmp_path: Path, plc_protocol: str) -> Settings:
     """Settings for one test's simulated cell."""
-    return make_sim_settings(tmp_path / "state")
+    return make_sim_settings(tmp_path / "state", plc_protocol)
 
 
 @dataclass
@@ -172,6 +179,10 @@ def cell_run_command(settings: Settings) -> list[str]:
         str(settings.opcua_port),
         "--plc-port",
         str(settings.plc_port),
+        "--plc-protocol",
+        settings.plc_protocol,
+        "--mockplc-opcua-port",
+        str(settings.mockplc_opcua_port),
         "--mockplc-control",
         settings.mockplc_control,
     ]

@@ -1,7 +1,7 @@
 """The PLC gateway: the only holder of the PLC connection, producer of safety state.
 
-The Modbus driver lives in private modules; this package re-exports its public API. The process
-and capability wiring (`_service`, `__main__`) adapts these classes to Cap'n Proto.
+The Modbus and OPC UA drivers live in private modules; this package re-exports their public API.
+The process and capability wiring (`_service`, `__main__`) adapts these classes to Cap'n Proto.
 """
 
 from gateways.plc._commands import (
@@ -16,9 +16,11 @@ from gateways.plc._errors import (
     PlcExceptionResponse,
     PlcImageError,
     PlcLinkError,
+    PlcStatusRefusal,
     PlcTimeoutError,
 )
 from gateways.plc._link import LinkStatistics, ModbusPlcLink, PlcLink
+from gateways.plc._opcua_link import OpcUaPlcLink
 from gateways.plc._poller import PlcPoller, PlcView, PollerStatistics
 from gateways.plc._registers import (
     REGISTER_MAP,
@@ -60,12 +62,14 @@ __all__ = [
     "HeartbeatState",
     "LinkStatistics",
     "ModbusPlcLink",
+    "OpcUaPlcLink",
     "PlcError",
     "PlcExceptionResponse",
     "PlcImageError",
     "PlcLink",
     "PlcLinkError",
     "PlcPoller",
+    "PlcStatusRefusal",
     "PlcTimeoutError",
     "PlcView",
     "PollerStatistics",

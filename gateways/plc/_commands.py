@@ -371,8 +371,8 @@ class CommandExecutor:
             except PlcExceptionResponse as err:
                 return _Verdict(
                     CommandOutcome.REFUSED_BY_PLC,
-                    f"The PLC refused to read CMD_SEQ with Modbus exception "
-                    f"{err.exception_code} ({err.exception_text}); {name} was not written.",
+                    f"The PLC refused to read CMD_SEQ with {err.refusal_text}; "
+                    f"{name} was not written.",
                     modbus_exception_code=err.exception_code,
                 )
             except PlcError as err:
@@ -387,8 +387,7 @@ class CommandExecutor:
             except PlcExceptionResponse as err:
                 return _Verdict(
                     CommandOutcome.REFUSED_BY_PLC,
-                    f"The PLC refused the {name} write with Modbus exception "
-                    f"{err.exception_code} ({err.exception_text}).",
+                    f"The PLC refused the {name} write with {err.refusal_text}.",
                     cmd_seq=seq,
                     modbus_exception_code=err.exception_code,
                 )

@@ -1,4 +1,5 @@
-"""The PLC gateway's errors. pymodbus errors are translated into these in one place (`_link`)."""
+"""The PLC gateway's errors. pymodbus and asyncua errors are translated into these in one place
+per link (`_link`, `_opcua_link`)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ class PlcTimeoutError(PlcLinkError, TimeoutError):
 
 
 class PlcExceptionResponse(PlcError):
-    """The PLC answered a request with a Modbus exception response."""
+    """The PLC answered a request and refused it (a Modbus exception response)."""
 
     def __init__(self, message: str, *, function_code: int, exception_code: int) -> None:
         super().__init__(message)
@@ -40,6 +41,25 @@ class PlcExceptionResponse(PlcError):
     def exception_text(self) -> str:
         """The exception code in words."""
         return MODBUS_EXCEPTION_TEXT.get(self.exception_code, "unknown exception")
+
+    @property
+    def refusal_text(self) -> str:
+        """The refusal in words, as command results quote it."""
+        return f"Modbus exception {self.exception_code} ({self.exception_text})"
+
+
+class PlcStatusRefusal(PlcExceptionResponse):
+    """The PLC answered an OPC UA request with a Bad status code (no Modbus code: 0)."""
+
+    def __init__(self, message: str, *, status_code: int, status_name: str) -> None:
+        super().__init__(message, function_code=0, exception_code=0)
+        self.status_code = status_code
+        self.status_name = status_name
+
+    @property
+    def refusal_text(self) -> str:
+        """The refusal in words, as command results quote it."""
+        return f"OPC UA status {self.status_name}"
 
 
 class PlcImageError(PlcError):

@@ -21,10 +21,12 @@ from cell import (
     SafetySnapshot,
     SafetyStateServer,
     ServiceContext,
+    Settings,
     StopServer,
 )
 from gateways.plc._commands import CommandExecutor
 from gateways.plc._link import ModbusPlcLink
+from gateways.plc._opcua_link import OpcUaPlcLink
 from gateways.plc._poller import PlcPoller
 
 log = logging.getLogger(__name__)
@@ -34,21 +36,36 @@ log = logging.getLogger(__name__)
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Connect to the PLC, poll it, and serve its state and commands."""
     settings = context.settings
-    if settings.plc_protocol != "modbus":
-        raise ValueError(f"PLC protocol {settings.plc_protocol!r} is not supported yet")
-    # pymodbus logs every reconnect attempt and every timeout; the link logs an outage once.
+    # pymodbus and asyncua log every reconnect attempt and every timeout (asyncua even every
+    # publish); the link logs an outage once.
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
-    source = f"modbus://{settings.plc_host}:{settings.plc_port}/{settings.plc_unit}"
-    safety: Feed[SafetySnapshot] = Feed(SafetySnapshot.unknown(source))
-    status: Feed[CellStatus] = Feed(CellStatus.unknown())
-    async with (
-        ModbusPlcLink(
+    logging.getLogger("asyncua").setLevel(logging.CRITICAL)
+    link: ModbusPlcLink | OpcUaPlcLink
+    if settings.plc_protocol == "opcua":
+        source = opcua_endpoint(settings)
+        link = OpcUaPlcLink(
+            source,
+            clock=context.clock,
+            # Only the simulator's loopback endpoint; the config check refuses it elsewhere.
+            allow_no_security=settings.sim,
+            timeout_s=settings.plc_timeout_s,
+            publishing_interval_s=settings.poll_period_ms / 1000,
+        )
+    elif settings.plc_protocol == "modbus":
+        source = f"modbus://{settings.plc_host}:{settings.plc_port}/{settings.plc_unit}"
+        link = ModbusPlcLink(
             settings.plc_host,
             settings.plc_port,
             clock=context.clock,
             device_id=settings.plc_unit,
             timeout_s=settings.plc_timeout_s,
-        ) as link,
+        )
+    else:
+        raise ValueError(f"PLC protocol {settings.plc_protocol!r} is not supported")
+    safety: Feed[SafetySnapshot] = Feed(SafetySnapshot.unknown(source))
+    status: Feed[CellStatus] = Feed(CellStatus.unknown())
+    async with (
+        link,
         PlcPoller(
             link,
             context.clock,
@@ -59,7 +76,14 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         ) as poller,
     ):
         executor = CommandExecutor(link, context.clock, poller.view, context.recorder())
-        log.info("polling the PLC", extra={"plc": source, "poll_ms": settings.poll_period_ms})
+        log.info(
+            "polling the PLC",
+            extra={
+                "plc": source,
+                "protocol": settings.plc_protocol,
+                "poll_ms": settings.poll_period_ms,
+            },
+        )
         yield Exports(
             servers={
                 "safetyState": SafetyStateServer(safety, context.tasks),
@@ -68,3 +92,10 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                 "stop": StopServer(executor),
             }
         )
+
+
+def opcua_endpoint(settings: Settings) -> str:
+    """The PLC's OPC UA endpoint: `[plc] opcua_endpoint`, else the mock's on `plc_host`."""
+    if settings.plc_opcua_endpoint:
+        return settings.plc_opcua_endpoint
+    return f"opc.tcp://{settings.plc_host}:{settings.mockplc_opcua_port}/"

@@ -10,6 +10,7 @@ import pytest
 from mockplc import (
     REGISTER_MAP,
     render_fault_table,
+    render_opcua_table,
     render_program_table,
     render_reference,
     render_register_table,
@@ -19,7 +20,7 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "mockplc.md"
 
 
 @pytest.mark.parametrize(
-    "render", [render_register_table, render_program_table, render_fault_table]
+    "render", [render_register_table, render_opcua_table, render_program_table, render_fault_table]
 )
 def test_doc_contains_the_generated_table(render: Callable[[], str]) -> None:
     assert render() in DOC.read_text(), (
@@ -36,7 +37,7 @@ def test_register_table_lists_every_point_once() -> None:
     assert "| 103 | CMD_SEQ | read/write | u16 |" in table
 
 
-def test_reference_has_all_three_sections() -> None:
+def test_reference_has_every_section() -> None:
     reference = render_reference()
-    for section in ("## Register map", "## Programs", "## Fault kinds"):
+    for section in ("## Register map", "## OPC UA address space", "## Programs", "## Fault kinds"):
         assert section in reference

@@ -19,6 +19,12 @@ from tests.mockplc_client import MockPlc
 pytestmark = pytest.mark.timeout(180)
 
 
+@pytest.fixture(params=["modbus", "opcua"])
+def plc_protocol(request: pytest.FixtureRequest) -> str:
+    """Every test here runs on both PLC links (the OPC UA one is the issue's must-hold)."""
+    return str(request.param)
+
+
 def _job(client: httpx.Client, job_id: str) -> dict[str, Any]:
     response = client.get(f"/api/jobs/{job_id}")
     assert response.status_code == 200, response.text

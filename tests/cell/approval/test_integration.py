@@ -36,6 +36,13 @@ from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(120)
 
+
+@pytest.fixture(params=["modbus", "opcua"])
+def plc_protocol(request: pytest.FixtureRequest) -> str:
+    """Every test here runs on both PLC links (the OPC UA one is the issue's must-hold)."""
+    return str(request.param)
+
+
 T = TypeVar("T")
 ROBOT_MODE, ACTIVE_PROGRAM, CMD_SEQ, CYCLE_COUNT = 20, 22, 103, 27
 RUNNING, IDLE = 3, 2

@@ -59,6 +59,8 @@ class MockPlcProcess:
     host: str
     port: int
     control_path: Path
+    # The OPC UA endpoint when the mock serves one, else "".
+    opcua_endpoint: str = ""
 
     async def cli(self, *args: str) -> str:
         """Run `python -m mockplc ARGS --control SOCK`; fail the test if it fails."""
@@ -115,8 +117,14 @@ def _tail(path: Path) -> str:
 
 
 @contextlib.asynccontextmanager
-async def launch_mock_plc(log_path: Path, port: int = 0) -> AsyncIterator[MockPlcProcess]:
-    """`python -m mockplc serve` on 127.0.0.1 (`port` 0: it picks a free one), until exit."""
+async def launch_mock_plc(
+    log_path: Path, port: int = 0, *, opcua_port: int | None = None
+) -> AsyncIterator[MockPlcProcess]:
+    """`python -m mockplc serve` on 127.0.0.1 (`port` 0: it picks a free one), until exit.
+
+    With `opcua_port` (0: any free) it serves the register map over OPC UA too.
+    """
+    opcua_args = [] if opcua_port is None else ["--opcua-port", str(opcua_port)]
     control_dir = Path(tempfile.mkdtemp(prefix="plcgw-"))
     control = control_dir / "control.sock"
     log = log_path.open("ab")
@@ -129,6 +137,7 @@ async def launch_mock_plc(log_path: Path, port: int = 0) -> AsyncIterator[MockPl
         "127.0.0.1",
         "--port",
         str(port),
+        *opcua_args,
         "--control",
         str(control),
         cwd=ROOT,
@@ -140,7 +149,13 @@ async def launch_mock_plc(log_path: Path, port: int = 0) -> AsyncIterator[MockPl
         line = await asyncio.wait_for(process.stdout.readline(), START_TIMEOUT_S)
         assert line, f"mockplc exited: {_tail(log_path)}"
         ready = json.loads(line)
-        yield MockPlcProcess(process, ready["modbus_address"], int(ready["modbus_port"]), control)
+        yield MockPlcProcess(
+            process,
+            ready["modbus_address"],
+            int(ready["modbus_port"]),
+            control,
+            ready.get("opcua_endpoint", ""),
+        )
     finally:
         if process.returncode is None:
             process.terminate()

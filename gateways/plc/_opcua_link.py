@@ -1,0 +1,462 @@
+"""The OPC UA link to the cell PLC: a subscription keeps the status image current, with its own
+staleness check and reconnect; reads back and writes go as OPC UA Read and Write.
+
+The PLC serves the register map of DESIGN §4.1 as variables of namespace
+`urn:cell-supervisor:mockplc`: `Status` (UInt16[40], registers 0..39, updated whole once per
+scan) and one variable per point, named as in the map. This is the only module that imports
+asyncua for the PLC, and `_request` is the only place its errors become gateway errors.
+
+Staleness: the subscription publishes at the poll period and sends a keep-alive after
+`KEEPALIVE_COUNT` empty intervals, so a live PLC is heard from at least that often. A status
+read returns the image at once while the last publish is recent; otherwise it waits for the
+next one (the poller's data-age watch reports DATA_STALE meanwhile, as for a Modbus read that
+hangs), and when nothing at all arrives within `stale_after_s` the link counts as broken
+(LINK_DOWN) and reconnects with back-off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import types
+from collections.abc import Sequence
+from typing import Any, Self
+
+from asyncua import Client, ua
+from asyncua.ua.uaerrors import UaError, UaStatusCodeError
+
+from cell import Clock
+from gateways.plc._errors import PlcImageError, PlcLinkError, PlcStatusRefusal, PlcTimeoutError
+from gateways.plc._link import LinkStatistics
+from gateways.plc._registers import REGISTER_MAP, STATUS_BLOCK, U16_MASK
+
+_log = logging.getLogger(__name__)
+
+NAMESPACE_URI = "urn:cell-supervisor:mockplc"
+STATUS_VARIABLE = "Status"
+DEFAULT_TIMEOUT_S = 0.3
+DEFAULT_PUBLISHING_INTERVAL_S = 0.02
+# A keep-alive after this many empty publishing intervals (100 ms at 20 ms).
+KEEPALIVE_COUNT = 5
+# Longer than a keep-alive period and the poller's 200 ms data age limit, so a silent PLC
+# reads as DATA_STALE first and LINK_DOWN after, as a Modbus PLC that stops answering does.
+DEFAULT_STALE_AFTER_S = 0.5
+DEFAULT_RECONNECT_DELAY_S = 0.1
+DEFAULT_RECONNECT_DELAY_MAX_S = 2.0
+_WAIT_STEP_S = 0.002
+# Service faults that mean the session is gone rather than the request refused.
+_SESSION_LOST = frozenset(
+    {
+        ua.StatusCodes.BadSessionIdInvalid,
+        ua.StatusCodes.BadSessionClosed,
+        ua.StatusCodes.BadSessionNotActivated,
+        ua.StatusCodes.BadSecureChannelIdInvalid,
+        ua.StatusCodes.BadSecureChannelClosed,
+        ua.StatusCodes.BadConnectionClosed,
+        ua.StatusCodes.BadServerHalted,
+        ua.StatusCodes.BadShutdown,
+    }
+)
+# Single-word points by register address: what read_back and write_block address.
+_VARIABLE_AT: dict[int, str] = {p.address: p.name for p in REGISTER_MAP if p.words == 1}
+
+
+class OpcUaPlcLink:
+    """An async context manager owning the one OPC UA session to the PLC (a `PlcLink`).
+
+    Like the Modbus link, a request never waits for a reconnect: while the link is down every
+    call raises `PlcLinkError` at once, a background task reconnects with exponential
+    back-off, and the break and the recovery are each logged once.
+    """
+
+    def __init__(
+        self,
+        endpoint: str,
+        *,
+        clock: Clock,
+        allow_no_security: bool,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        publishing_interval_s: float = DEFAULT_PUBLISHING_INTERVAL_S,
+        stale_after_s: float = DEFAULT_STALE_AFTER_S,
+        reconnect_delay_s: float = DEFAULT_RECONNECT_DELAY_S,
+        reconnect_delay_max_s: float = DEFAULT_RECONNECT_DELAY_MAX_S,
+    ) -> None:
+        if not allow_no_security:
+            # Never fall back to an unauthenticated, unencrypted session on a real cell.
+            raise ValueError(
+                "the OPC UA PLC link supports only the simulator's NoSecurity endpoint so far; "
+                "a real PLC needs Basic256Sha256 SignAndEncrypt with certificates (use Modbus "
+                "on an isolated cell network until then)"
+            )
+        keepalive_s = publishing_interval_s * KEEPALIVE_COUNT
+        if timeout_s <= 0 or publishing_interval_s <= 0 or stale_after_s <= keepalive_s:
+            raise ValueError("timeouts must be positive and stale_after_s above a keep-alive")
+        if reconnect_delay_s <= 0 or reconnect_delay_max_s < reconnect_delay_s:
+            raise ValueError("reconnect delays must be positive, max >= min")
+        self._endpoint = endpoint
+        self._clock = clock
+        self._timeout_s = timeout_s
+        self._publishing_interval_s = publishing_interval_s
+        # A read is answered from the image while the last publish is this recent: three
+        # intervals, well inside the 100 ms heartbeat staleness, so a live PLC always is.
+        self._fresh_ns = round(3 * publishing_interval_s * 1e9)
+        self._stale_after_ns = round(stale_after_s * 1e9)
+        self._reconnect_delay_s = reconnect_delay_s
+        self._reconnect_delay_max_s = reconnect_delay_max_s
+        self._client: Any = None
+        self._namespace = 0
+        self._image: tuple[int, ...] | None = None
+        self._first_image = asyncio.Event()
+        self._subscription_id = -1
+        self._last_publish_ns = 0
+        self._publishes = 0
+        self._up = False
+        self._broken = asyncio.Event()
+        self._down_since_ns = 0
+        self._cause = ""
+        self._requests = 0
+        self._failures = 0
+        self._connects = 0
+        self._reconnects = 0
+        self._last_outage_ms = 0
+        self._tasks: asyncio.TaskGroup | None = None
+        self._workers: list[asyncio.Task[None]] = []
+        self._closed = False
+
+    @property
+    def address(self) -> str:
+        """The endpoint URL, for logs and the snapshot's `source`."""
+        return self._endpoint
+
+    @property
+    def is_up(self) -> bool:
+        """Whether the session works and the subscription is alive."""
+        return self._up
+
+    @property
+    def reconnects(self) -> int:
+        """How many times the session has been re-established after a break."""
+        return self._reconnects
+
+    @property
+    def publishes(self) -> int:
+        """Publish responses (data changes and keep-alives) received so far."""
+        return self._publishes
+
+    def statistics(self) -> LinkStatistics:
+        """Counters for the console and /metrics."""
+        return LinkStatistics(
+            up=self._up,
+            requests=self._requests,
+            failures=self._failures,
+            connects=self._connects,
+            reconnects=self._reconnects,
+            down_since_ns=0 if self._up else self._down_since_ns,
+            last_outage_ms=self._last_outage_ms,
+            last_cause=self._cause,
+        )
+
+    async def __aenter__(self) -> Self:
+        if self._tasks is not None:
+            raise RuntimeError("an OpcUaPlcLink can be entered only once")
+        self._tasks = asyncio.TaskGroup()
+        await self._tasks.__aenter__()
+        self._down_since_ns = self._clock.monotonic_ns()
+        try:
+            connected = await self._connect()
+        except BaseException:
+            self._closed = True
+            await self._drop_client()
+            await self._tasks.__aexit__(None, None, None)
+            raise
+        if connected:
+            _log.info("PLC link %s connected", self.address, extra={"plc": self.address})
+        else:
+            _log.warning(
+                "PLC link %s down: %s", self.address, self._cause, extra={"plc": self.address}
+            )
+            self._broken.set()
+        self._workers = [
+            self._tasks.create_task(self._keep_connected(), name="plc-opcua-reconnect"),
+            self._tasks.create_task(self._watch_publishes(), name="plc-opcua-staleness"),
+        ]
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: types.TracebackType | None,
+    ) -> None:
+        await self._close(exc_type, exc, tb)
+
+    async def aclose(self) -> None:
+        """Stop reconnecting and close the session; safe to call twice."""
+        await self._close(None, None, None)
+
+    async def _close(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: types.TracebackType | None,
+    ) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._up = False
+        try:
+            for worker in self._workers:
+                worker.cancel()
+            if self._tasks is not None:
+                await self._tasks.__aexit__(exc_type, exc, tb)
+        finally:
+            await self._drop_client()
+
+    # -- the PlcLink protocol ----------------------------------------------------------------
+
+    async def read_status_block(self) -> tuple[int, ...]:
+        """The status block (registers 0..39) as the subscription last delivered it.
+
+        At once while the subscription is fresh; otherwise wait for its next publish, and
+        declare the link broken when none comes within the staleness bound.
+        """
+        seen = self._publishes
+        while True:
+            if not self._up or self._image is None:
+                raise PlcLinkError(self._down_text())
+            now_ns = self._clock.monotonic_ns()
+            silent_ns = now_ns - self._last_publish_ns
+            if silent_ns <= self._fresh_ns or self._publishes != seen:
+                return self._image
+            if silent_ns > self._stale_after_ns:
+                error = PlcTimeoutError(self._silence_text(silent_ns))
+                await self._mark_broken(str(error))
+                raise error
+            await self._clock.sleep(_WAIT_STEP_S)
+
+    async def read_back(self, address: int, count: int) -> tuple[int, ...]:
+        """Read `count` registers from `address` in one OPC UA Read."""
+        if count <= 0 or address < 0 or address + count > U16_MASK + 1:
+            raise ValueError(f"cannot read {count} registers at {address}")
+        if address + count <= STATUS_BLOCK.count:
+            node_ids = [ua.NodeId(STATUS_VARIABLE, self._namespace)]
+        else:
+            node_ids = [self._node(a) for a in range(address, address + count)]
+        reads = [ua.ReadValueId(NodeId=n, AttributeId=ua.AttributeIds.Value) for n in node_ids]
+        what = f"read of {count} registers at {address}"
+        values = await self._request(what, "read", ua.ReadParameters(NodesToRead=reads))
+        words: list[Any] = []
+        for value in values:
+            if value.StatusCode is not None and not value.StatusCode.is_good():
+                raise PlcStatusRefusal(
+                    f"{what}: the PLC answered {value.StatusCode.name}",
+                    status_code=value.StatusCode.value,
+                    status_name=value.StatusCode.name,
+                )
+            data = value.Value.Value if value.Value is not None else None
+            words.extend(data if isinstance(data, list) else [data])
+        if len(node_ids) == 1 and address + count <= STATUS_BLOCK.count:
+            words = words[address : address + count]
+        if len(words) != count or any(not isinstance(w, int) for w in words):
+            raise PlcImageError(f"{what}: the PLC returned {words!r}")
+        return tuple(int(w) for w in words)
+
+    async def write_block(self, address: int, values: Sequence[int]) -> None:
+        """Write `values` from `address` in one OPC UA Write (one request, like FC16)."""
+        words = [int(value) for value in values]
+        if not words or any(not 0 <= word <= U16_MASK for word in words):
+            raise ValueError(f"cannot write {words} at {address}")
+        nodes = [
+            ua.WriteValue(
+                NodeId=self._node(address + offset),
+                AttributeId=ua.AttributeIds.Value,
+                Value=ua.DataValue(ua.Variant(word, ua.VariantType.UInt16)),
+            )
+            for offset, word in enumerate(words)
+        ]
+        what = f"write of {len(words)} registers at {address}"
+        codes = await self._request(what, "write", ua.WriteParameters(NodesToWrite=nodes))
+        refused = [code for code in codes if not code.is_good()]
+        if refused:
+            raise PlcStatusRefusal(
+                f"{what}: the PLC answered {refused[-1].name}",
+                status_code=refused[-1].value,
+                status_name=refused[-1].name,
+            )
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _node(self, address: int) -> ua.NodeId:
+        name = _VARIABLE_AT.get(address)
+        if name is None:
+            raise ValueError(f"register {address} has no OPC UA variable")
+        return ua.NodeId(name, self._namespace)
+
+    async def _request(self, what: str, service: str, params: Any) -> Any:
+        """Run one Read or Write; the one place asyncua errors become gateway errors."""
+        client = self._client
+        if not self._up or client is None:
+            raise PlcLinkError(self._down_text())
+        self._requests += 1
+        try:
+            call = client.uaclient.read if service == "read" else client.uaclient.write
+            return await asyncio.wait_for(call(params), self._timeout_s)
+        except UaStatusCodeError as err:
+            code = ua.StatusCode(err.code)
+            if code.value in _SESSION_LOST:
+                # The session itself is gone (PLC restarted): only a new one helps.
+                lost = PlcLinkError(f"{what}: the PLC answered {code.name}")
+                await self._mark_broken(str(lost))
+                raise lost from err
+            # A service fault: the PLC answered and refused the whole request.
+            self._failures += 1
+            raise PlcStatusRefusal(
+                f"{what}: the PLC answered {code.name}",
+                status_code=code.value,
+                status_name=code.name,
+            ) from err
+        except TimeoutError as err:
+            error: PlcLinkError = PlcTimeoutError(f"{what}: timed out")
+            await self._mark_broken(str(error))
+            raise error from err
+        except (UaError, OSError, ConnectionError) as err:
+            error = PlcLinkError(f"{what}: {err!r}")
+            await self._mark_broken(str(error))
+            raise error from err
+
+    def _on_publish(self, result: ua.PublishResult) -> None:
+        """Every publish response: a data change carries the new image, a keep-alive none."""
+        if result.SubscriptionId != self._subscription_id:
+            return
+        image: tuple[int, ...] | None = None
+        for notification in result.NotificationMessage.NotificationData or ():
+            if isinstance(notification, ua.DataChangeNotification):
+                for item in notification.MonitoredItems:
+                    value = item.Value
+                    data = value.Value.Value if value is not None and value.Value else None
+                    if isinstance(data, list):
+                        image = tuple(int(word) for word in data)
+        self._last_publish_ns = self._clock.monotonic_ns()
+        self._publishes += 1
+        if image is not None:
+            # The poller judges size and content, as it does for a Modbus reply.
+            self._image = image
+            self._first_image.set()
+
+    async def _on_connection_lost(self, exc: Exception) -> None:
+        await self._mark_broken(f"the PLC closed the session ({exc!r})")
+
+    def _down_text(self) -> str:
+        down_ms = (self._clock.monotonic_ns() - self._down_since_ns) // 1_000_000
+        cause = self._cause or "not connected yet"
+        return f"PLC link {self.address} down for {down_ms} ms: {cause}"
+
+    def _silence_text(self, silent_ns: int) -> str:
+        return f"no data change or keep-alive from the PLC for {silent_ns // 1_000_000} ms"
+
+    async def _mark_broken(self, cause: str) -> None:
+        self._failures += 1
+        if not self._up:
+            return
+        self._up = False
+        self._cause = cause
+        self._down_since_ns = self._clock.monotonic_ns()
+        self._broken.set()
+        _log.warning("PLC link %s down: %s", self.address, cause, extra={"plc": self.address})
+        await self._drop_client()
+
+    async def _drop_client(self) -> None:
+        client, self._client = self._client, None
+        self._image = None
+        if client is None:
+            return
+        client.connection_lost_callback = None
+        # A polite close when the PLC still answers; a silent one must not hold us up.
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(client.disconnect(), self._timeout_s)
+        with contextlib.suppress(Exception):
+            client.disconnect_socket()
+
+    async def _connect(self) -> bool:
+        """One connection attempt, proven by the first published image; True when up."""
+        await self._drop_client()
+        client = Client(self._endpoint, timeout=self._timeout_s)
+        client.session_timeout = 10_000
+        self._client = client
+        try:
+            await asyncio.wait_for(client.connect(), 4 * self._timeout_s)
+            self._namespace = await asyncio.wait_for(
+                client.get_namespace_index(NAMESPACE_URI), self._timeout_s
+            )
+            self._first_image.clear()
+            await asyncio.wait_for(self._subscribe(client), 2 * self._timeout_s)
+            # Network time, not the injected clock: this waits for bytes, like a timeout.
+            await asyncio.wait_for(self._first_image.wait(), self._stale_after_ns / 1e9)
+        except (TimeoutError, UaError, OSError, ConnectionError, ValueError) as err:
+            self._failures += 1
+            self._cause = f"cannot connect: {err!r}"
+            await self._drop_client()
+            return False
+        client.connection_lost_callback = self._on_connection_lost
+        self._up = True
+        self._connects += 1
+        self._broken.clear()
+        return True
+
+    async def _subscribe(self, client: Any) -> None:
+        params = ua.CreateSubscriptionParameters(
+            RequestedPublishingInterval=self._publishing_interval_s * 1000,
+            RequestedLifetimeCount=KEEPALIVE_COUNT * 30,
+            RequestedMaxKeepAliveCount=KEEPALIVE_COUNT,
+            MaxNotificationsPerPublish=0,
+            PublishingEnabled=True,
+            Priority=0,
+        )
+        self._last_publish_ns = self._clock.monotonic_ns()
+        created = await client.uaclient.create_subscription(params, self._on_publish)
+        self._subscription_id = created.SubscriptionId
+        item = ua.MonitoredItemCreateRequest(
+            ItemToMonitor=ua.ReadValueId(
+                NodeId=ua.NodeId(STATUS_VARIABLE, self._namespace),
+                AttributeId=ua.AttributeIds.Value,
+            ),
+            MonitoringMode=ua.MonitoringMode.Reporting,
+            RequestedParameters=ua.MonitoringParameters(
+                ClientHandle=1, SamplingInterval=0, QueueSize=1, DiscardOldest=True
+            ),
+        )
+        results = await client.uaclient.create_monitored_items(
+            ua.CreateMonitoredItemsParameters(
+                SubscriptionId=created.SubscriptionId,
+                TimestampsToReturn=ua.TimestampsToReturn.Neither,
+                ItemsToCreate=[item],
+            )
+        )
+        results[0].StatusCode.check()
+
+    async def _watch_publishes(self) -> None:
+        """Declare the link broken when the subscription falls silent, read or no read."""
+        while True:
+            await self._clock.sleep(self._publishing_interval_s)
+            silent_ns = self._clock.monotonic_ns() - self._last_publish_ns
+            if self._up and silent_ns > self._stale_after_ns:
+                await self._mark_broken(self._silence_text(silent_ns))
+
+    async def _keep_connected(self) -> None:
+        while True:
+            await self._broken.wait()
+            delay_s = self._reconnect_delay_s
+            while True:
+                await self._clock.sleep(delay_s)
+                if await self._connect():
+                    break
+                delay_s = min(2 * delay_s, self._reconnect_delay_max_s)
+            self._reconnects += 1
+            self._last_outage_ms = (self._clock.monotonic_ns() - self._down_since_ns) // 1_000_000
+            _log.info(
+                "PLC link %s recovered after %d ms",
+                self.address,
+                self._last_outage_ms,
+                extra={"plc": self.address, "outage_ms": self._last_outage_ms},
+            )

@@ -119,6 +119,8 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("cellStatus", PLC),
             _g("safetyState", PLC),
             _g("alarmView", ALARMS),
+            # An OPC UA Acknowledge, relayed with the caller's identity session (alarms checks it).
+            _g("alarmActions", ALARMS),
             _g("stop", PLC),
             # OPC UA user names and passwords are checked by the identity service, never here.
             _g("identity", APPROVAL),

@@ -12,6 +12,11 @@ Everything lives under `<state_dir>/opcua/pki/` (folders 0700):
   `cell certs trust|reject` writes each change here as a JSON file; the MES gateway copies them
   into the audit ledger (at start and every few seconds) and deletes each one it has copied.
 
+The OPC UA PLC link has a store of its own under `<state_dir>/opcua/plc-pki/`
+(`PlcCertificateStore`, the `--plc` flag of every `cell certs` command): its client certificate,
+made by `cell certs init --plc-client` (apart from the MES server's, so each is renewed and
+trusted on its own), and the PLC server certificates it pins; its changes share the outbox.
+
 Only the `cryptography` package is used here: protocol libraries stay inside `gateways/`.
 A certificate is named by the SHA-256 of its DER bytes, in lower-case hex ("thumbprint").
 """
@@ -27,6 +32,7 @@ import json
 import os
 import re
 import socket
+import stat
 import sys
 import time
 from collections.abc import Iterable
@@ -152,8 +158,105 @@ def _write_private(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def create_application_certificate(
+    cert_path: Path,
+    key_path: Path,
+    *,
+    common_name: str,
+    application_uri: str,
+    hostnames: Iterable[str] = (),
+    usages: Iterable[x509.ObjectIdentifier] = (ExtendedKeyUsageOID.SERVER_AUTH,),
+    now: datetime.datetime | None = None,
+    days: int = SERVER_CERT_DAYS,
+) -> CertificateInfo:
+    """Make a new RSA 2048 key (0600) and a self-signed OPC UA application certificate.
+
+    The subject alternative names carry the application URI, this host's names, `hostnames`
+    and 127.0.0.1; `usages` are the extended key usages (server and/or client auth).
+    """
+    start = now or datetime.datetime.now(datetime.UTC)
+    key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
+    names = _dedupe([socket.gethostname(), "localhost", *hostnames])
+    alt_names: list[x509.GeneralName] = [x509.UniformResourceIdentifier(application_uri)]
+    for name in names:
+        try:
+            alt_names.append(x509.IPAddress(ipaddress.ip_address(name)))
+        except ValueError:
+            alt_names.append(x509.DNSName(name))
+    if "127.0.0.1" not in names:
+        alt_names.append(x509.IPAddress(ipaddress.ip_address("127.0.0.1")))
+    subject = x509.Name(
+        [
+            x509.NameAttribute(NameOID.COMMON_NAME, common_name),
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "cell supervisor"),
+        ]
+    )
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(subject)
+        .issuer_name(subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        # A little slack before now, so a peer whose clock lags a minute accepts it.
+        .not_valid_before(start - datetime.timedelta(minutes=5))
+        .not_valid_after(start + datetime.timedelta(days=days))
+        .add_extension(x509.SubjectAlternativeName(alt_names), critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                content_commitment=True,
+                key_encipherment=True,
+                data_encipherment=True,
+                key_agreement=False,
+                key_cert_sign=False,
+                crl_sign=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.ExtendedKeyUsage(list(usages)), critical=False)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), False)
+    )
+    cert = builder.sign(key, hashes.SHA256())
+    key_pem = key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
+    )
+    _write_private(key_path, key_pem)
+    _write_private(cert_path, cert.public_bytes(serialization.Encoding.DER))
+    return describe(cert, "own")
+
+
+def read_private_text(path: Path, what: str) -> str:
+    """The text of a secret file that only its owner may read (mode 0600 or stricter).
+
+    CertificateError, naming `what` and the fix, when it is missing, not a regular file, or
+    readable or writable by group or others. The content is never part of a message.
+    """
+    try:
+        info = path.stat()
+    except FileNotFoundError as err:
+        raise CertificateError(f"{what} {path} does not exist") from err
+    if not stat.S_ISREG(info.st_mode):
+        raise CertificateError(f"{what} {path} is not a regular file")
+    if info.st_mode & 0o077:
+        raise CertificateError(
+            f"{what} {path} has mode {stat.S_IMODE(info.st_mode):04o}: it must be readable by "
+            f"its owner only (chmod 600 {path})"
+        )
+    if info.st_size > _MAX_CERT_BYTES:
+        raise CertificateError(f"{what} {path} is too big")
+    return path.read_text()
+
+
 class CertificateStore:
     """The files of the trust store of one state folder. Synchronous: the CLI uses it directly."""
+
+    # The ledger actions of `trust` and `reject`: "<prefix>_trusted", "<prefix>_rejected".
+    action_prefix = "opcua.cert"
 
     def __init__(self, state_dir: Path) -> None:
         self.root = Path(state_dir) / "opcua" / "pki"
@@ -192,65 +295,16 @@ class CertificateStore:
                 "use --force to replace it (clients that trusted it must trust the new one)"
             )
         self.ensure_folders()
-        start = now or datetime.datetime.now(datetime.UTC)
-        key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
-        names = _dedupe([socket.gethostname(), "localhost", *hostnames])
-        alt_names: list[x509.GeneralName] = [x509.UniformResourceIdentifier(application_uri)]
-        for name in names:
-            try:
-                alt_names.append(x509.IPAddress(ipaddress.ip_address(name)))
-            except ValueError:
-                alt_names.append(x509.DNSName(name))
-        if "127.0.0.1" not in names:
-            alt_names.append(x509.IPAddress(ipaddress.ip_address("127.0.0.1")))
-        subject = x509.Name(
-            [
-                x509.NameAttribute(NameOID.COMMON_NAME, "cell supervisor MES server"),
-                x509.NameAttribute(NameOID.ORGANIZATION_NAME, "cell supervisor"),
-            ]
+        return create_application_certificate(
+            self.server_cert_path,
+            self.server_key_path,
+            common_name="cell supervisor MES server",
+            application_uri=application_uri,
+            hostnames=hostnames,
+            usages=(ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH),
+            now=now,
+            days=days,
         )
-        builder = (
-            x509.CertificateBuilder()
-            .subject_name(subject)
-            .issuer_name(subject)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            # A little slack before now, so a client whose clock lags a minute accepts it.
-            .not_valid_before(start - datetime.timedelta(minutes=5))
-            .not_valid_after(start + datetime.timedelta(days=days))
-            .add_extension(x509.SubjectAlternativeName(alt_names), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(
-                x509.KeyUsage(
-                    digital_signature=True,
-                    content_commitment=True,
-                    key_encipherment=True,
-                    data_encipherment=True,
-                    key_agreement=False,
-                    key_cert_sign=False,
-                    crl_sign=False,
-                    encipher_only=False,
-                    decipher_only=False,
-                ),
-                critical=True,
-            )
-            .add_extension(
-                x509.ExtendedKeyUsage(
-                    [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-                ),
-                critical=False,
-            )
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), False)
-        )
-        cert = builder.sign(key, hashes.SHA256())
-        key_pem = key.private_bytes(
-            serialization.Encoding.PEM,
-            serialization.PrivateFormat.PKCS8,
-            serialization.NoEncryption(),
-        )
-        _write_private(self.server_key_path, key_pem)
-        _write_private(self.server_cert_path, cert.public_bytes(serialization.Encoding.DER))
-        return describe(cert, "own")
 
     def server_certificate(self) -> CertificateInfo:
         """The server's own certificate; CertificateError when there is none."""
@@ -338,7 +392,7 @@ class CertificateStore:
         _write_private(self.trusted_dir / f"{thumbprint}.der", der)
         (self.rejected_dir / f"{thumbprint}.der").unlink(missing_ok=True)
         info = describe(cert, "trusted")
-        self._note_change("opcua.cert_trusted", info, by, now_ns)
+        self._note_change(f"{self.action_prefix}_trusted", info, by, now_ns)
         return info
 
     def reject(self, thumbprint: str, *, by: str = "", now_ns: int = 0) -> CertificateInfo:
@@ -351,7 +405,7 @@ class CertificateStore:
             return info
         _write_private(self.rejected_dir / source.name, der)
         source.unlink()
-        self._note_change("opcua.cert_rejected", info, by, now_ns)
+        self._note_change(f"{self.action_prefix}_rejected", info, by, now_ns)
         return info
 
     # -- the outbox of command-line changes ---------------------------------------------
@@ -396,6 +450,75 @@ class CertificateStore:
         change.path.unlink(missing_ok=True)
 
 
+class PlcCertificateStore(CertificateStore):
+    """The PLC link's own certificate and the PLC server certificates it trusts.
+
+    Under `<state_dir>/opcua/plc-pki/`: `own/client_cert.der` and `own/client_key.pem` (0600),
+    the supervisor's OPC UA client certificate for the PLC session (`cell certs init
+    --plc-client`); `trusted/<sha256>.der`, the PLC certificates the link accepts (pinned by
+    their exact bytes); `rejected/`, ones it refused, to trust with `cell certs trust --plc`.
+    Trust changes go to the MES store's outbox, so one service ledgers them all.
+    """
+
+    action_prefix = "opcua.plc_cert"
+
+    def __init__(self, state_dir: Path) -> None:
+        super().__init__(state_dir)
+        self.changes_dir = self.root / "changes"  # the MES store's outbox, before re-rooting
+        self.root = Path(state_dir) / "opcua" / "plc-pki"
+        self.own_dir = self.root / "own"
+        self.trusted_dir = self.root / "trusted"
+        self.rejected_dir = self.root / "rejected"
+        self.client_cert_path = self.own_dir / "client_cert.der"
+        self.client_key_path = self.own_dir / "client_key.pem"
+
+    def has_client_certificate(self) -> bool:
+        """Whether both the client certificate and its key exist."""
+        return self.client_cert_path.is_file() and self.client_key_path.is_file()
+
+    def create_client_certificate(
+        self,
+        *,
+        application_uri: str,
+        force: bool = False,
+        now: datetime.datetime | None = None,
+        days: int = SERVER_CERT_DAYS,
+    ) -> CertificateInfo:
+        """Make the PLC client's key and self-signed certificate; refuse to replace one."""
+        if not force and (self.client_cert_path.exists() or self.client_key_path.exists()):
+            raise CertificateError(
+                f"a PLC client certificate already exists in {self.own_dir}; use --force to "
+                "replace it (the PLC must then trust the new one)"
+            )
+        self.ensure_folders()
+        return create_application_certificate(
+            self.client_cert_path,
+            self.client_key_path,
+            common_name="cell supervisor PLC client",
+            application_uri=application_uri,
+            usages=(ExtendedKeyUsageOID.CLIENT_AUTH,),
+            now=now,
+            days=days,
+        )
+
+    def client_certificate(self) -> CertificateInfo:
+        """The PLC client's own certificate; CertificateError when there is none."""
+        if not self.client_cert_path.is_file():
+            raise CertificateError(
+                f"no PLC client certificate in {self.own_dir}: run `cell certs init --plc-client`"
+            )
+        return describe(load_certificate_bytes(self.client_cert_path.read_bytes()), "own")
+
+    def trusted_count(self) -> int:
+        """How many PLC certificates are trusted."""
+        return sum(1 for info in self.listing() if info.state == "trusted")
+
+
+def default_plc_client_uri() -> str:
+    """The PLC client's application URI for a new certificate: unique per host."""
+    return f"urn:{socket.gethostname()}:cell-supervisor:plc-client"
+
+
 def _dedupe(names: Iterable[str]) -> list[str]:
     seen: list[str] = []
     for name in names:
@@ -431,7 +554,9 @@ def add_certs_commands(
         help="a host name or address clients use to reach the server; repeat for several",
     )
     init.add_argument(
-        "--application-uri", default="", help="default urn:<host>:cell-supervisor:mes"
+        "--application-uri",
+        default="",
+        help="default urn:<host>:cell-supervisor:mes (with --plc-client: ...:plc-client)",
     )
     commands.add_parser("list", help="the trusted and rejected client certificates")
     trust = commands.add_parser("trust", help="trust a rejected certificate or a certificate file")
@@ -440,6 +565,15 @@ def add_certs_commands(
     )
     reject = commands.add_parser("reject", help="stop trusting a certificate")
     reject.add_argument("thumbprint")
+    for parser in commands.choices.values():
+        parser.add_argument(
+            "--plc-client",
+            "--plc",
+            dest="plc",
+            action="store_true",
+            help="the OPC UA PLC link's store (<state-dir>/opcua/plc-pki): its client "
+            "certificate (init) and the PLC server certificates it trusts",
+        )
     for parser in (certs, *commands.choices.values()):
         parser.add_argument(
             "--state-dir",
@@ -456,7 +590,10 @@ def _when(moment: datetime.datetime) -> str:
 
 def run_certs_command(args: argparse.Namespace) -> int:
     """Run a parsed `certs` command; 0 done, 1 refused, 2 usage error; never a traceback."""
-    store = CertificateStore(Path(getattr(args, "state_dir", None) or DEFAULT_STATE_DIR))
+    state_dir = Path(getattr(args, "state_dir", None) or DEFAULT_STATE_DIR)
+    if getattr(args, "plc", False):
+        return _run_plc_command(args, PlcCertificateStore(state_dir))
+    store = CertificateStore(state_dir)
     try:
         if args.certs_command == "init":
             info = store.create_server_certificate(
@@ -508,3 +645,50 @@ def _print_listing(store: CertificateStore) -> int:
             f"  uri={info.application_uri or '-'}{expired}"
         )
     return EXIT_OK
+
+
+def _run_plc_command(args: argparse.Namespace, store: PlcCertificateStore) -> int:
+    """`cell certs ... --plc`: the PLC link's client certificate and trusted PLC certificates."""
+    try:
+        if args.certs_command == "init":
+            if args.hosts:
+                print("cell certs: --host is for the MES server certificate", file=sys.stderr)
+                return EXIT_USAGE
+            info = store.create_client_certificate(
+                application_uri=args.application_uri or default_plc_client_uri(),
+                force=args.force,
+            )
+            print(f"PLC client certificate created in {store.own_dir} (key file mode 0600)")
+            print(f"  thumbprint (SHA-256): {info.thumbprint}")
+            print(f"  application URI: {info.application_uri}")
+            print(f"  valid until: {_when(info.not_after)}")
+            print(f"  make the PLC trust {store.client_cert_path}")
+            return EXIT_OK
+        if args.certs_command == "list":
+            if store.has_client_certificate():
+                own = store.client_certificate()
+                print(f"{'client':<9}{own.thumbprint}  {own.subject}  until {_when(own.not_after)}")
+            else:
+                print(f"{'client':<9}(none: run `cell certs init --plc-client`)")
+            listing = store.listing()
+            if not listing:
+                print("no PLC certificates trusted or rejected yet")
+            for info in listing:
+                print(
+                    f"{info.state:<9}{info.thumbprint}  {info.subject}  "
+                    f"until {_when(info.not_after)}  uri={info.application_uri or '-'}"
+                )
+            return EXIT_OK
+        if args.certs_command == "trust":
+            info = store.trust(args.certificate)
+            print(f"trusted PLC certificate {info.thumbprint} ({info.subject})")
+            return EXIT_OK
+        if args.certs_command == "reject":
+            info = store.reject(args.thumbprint)
+            print(f"rejected PLC certificate {info.thumbprint} ({info.subject})")
+            return EXIT_OK
+    except (CertificateError, OSError) as err:
+        print(f"cell certs: {err}", file=sys.stderr)
+        return EXIT_REFUSED
+    print(f"cell certs: unknown command {args.certs_command}", file=sys.stderr)
+    return EXIT_USAGE

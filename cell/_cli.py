@@ -18,7 +18,7 @@ _RUN_FLAGS = {
     "opcua_port": ("--opcua-port", int, "OPC UA port (default 4840)"),
     "plc_host": ("--plc-host", str, "PLC address (sim: the mock binds here; default 127.0.0.1)"),
     "plc_port": ("--plc-port", int, "PLC Modbus TCP port (sim default 5020)"),
-    "plc_protocol": ("--plc-protocol", str, "PLC link: modbus (default) or opcua (sim only)"),
+    "plc_protocol": ("--plc-protocol", str, "PLC link: modbus (default) or opcua"),
     "poll_period_ms": ("--poll-ms", int, "PLC poll period in ms (default 20)"),
     "mockplc_control": ("--mockplc-control", str, "control socket of the mock PLC (sim)"),
     "mockplc_opcua_port": ("--mockplc-opcua-port", int, "mock PLC OPC UA port (sim default 4841)"),

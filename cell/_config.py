@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cell._certs import CertificateError, PlcCertificateStore, read_private_text
+
 
 class ConfigError(Exception):
     """The configuration cannot be used; the message says which key and why."""
@@ -29,6 +31,9 @@ class Settings:
     web_seat_idle_s: int = 300
     opcua_host: str = "127.0.0.1"
     opcua_port: int = 4840
+    # The longest OPC UA session the MES server grants: an abandoned client's session and its
+    # subscriptions are dropped after this long.
+    opcua_session_timeout_s: int = 60
     plc_protocol: str = "modbus"
     plc_host: str = "127.0.0.1"
     plc_port: int = 5020
@@ -38,6 +43,19 @@ class Settings:
     # `[plc] opcua_endpoint` for protocol "opcua"; "" means the mock's, on plc_host at
     # mockplc_opcua_port (sim only: a real PLC link over OPC UA needs security, not there yet).
     plc_opcua_endpoint: str = ""
+    # `[plc] opcua_security`: "none" (the sim's loopback mock only) or "sign_and_encrypt"
+    # (required outside --sim: the client certificate of `cell certs init --plc-client` and a
+    # PLC certificate trusted in <state_dir>/opcua/plc-pki/trusted).
+    plc_opcua_security: str = "none"
+    # `[plc] opcua_policy`: "auto" (Aes256_Sha256_RsaPss when the PLC offers it, else
+    # Basic256Sha256), "Basic256Sha256" or "Aes256_Sha256_RsaPss"; SignAndEncrypt always.
+    plc_opcua_policy: str = "auto"
+    # `[plc] opcua_user_file`: a file (mode 0600) with the PLC session's user name on its first
+    # line and password on its second; "" for an anonymous session. Only its path is here.
+    plc_opcua_user_file: str = ""
+    # `[mockplc] opcua_security` (sim): the mock PLC's endpoint offers "none" or only
+    # Basic256Sha256 "sign_and_encrypt" with its own certificate.
+    mockplc_opcua_security: str = "none"
     mockplc_opcua_port: int = 4841
     mockplc_control: str = ""
     mockplc_seed: int = 1
@@ -79,7 +97,11 @@ _TOML_SECTIONS = {
         "tls_in_front": "web_tls_in_front",
         "seat_idle_s": "web_seat_idle_s",
     },
-    "opcua": {"host": "opcua_host", "port": "opcua_port"},
+    "opcua": {
+        "host": "opcua_host",
+        "port": "opcua_port",
+        "session_timeout_s": "opcua_session_timeout_s",
+    },
     "plc": {
         "protocol": "plc_protocol",
         "host": "plc_host",
@@ -88,8 +110,15 @@ _TOML_SECTIONS = {
         "timeout_s": "plc_timeout_s",
         "poll_period_ms": "poll_period_ms",
         "opcua_endpoint": "plc_opcua_endpoint",
+        "opcua_security": "plc_opcua_security",
+        "opcua_policy": "plc_opcua_policy",
+        "opcua_user_file": "plc_opcua_user_file",
     },
-    "mockplc": {"opcua_port": "mockplc_opcua_port", "control": "mockplc_control"},
+    "mockplc": {
+        "opcua_port": "mockplc_opcua_port",
+        "control": "mockplc_control",
+        "opcua_security": "mockplc_opcua_security",
+    },
 }
 
 
@@ -194,17 +223,64 @@ def _check(settings: Settings) -> None:
             raise ConfigError(f"{name}: a bind or peer address must be given explicitly")
     if settings.plc_protocol not in {"modbus", "opcua"}:
         raise ConfigError(f"plc protocol {settings.plc_protocol!r}: expected modbus or opcua")
-    if settings.plc_protocol == "opcua" and not settings.sim:
-        # Never an unauthenticated, unencrypted session to a real PLC, and no silent fallback.
+    _check_plc_opcua(settings)
+    if not 5 <= settings.opcua_session_timeout_s <= 3600:
         raise ConfigError(
-            "plc protocol opcua: outside --sim the PLC link needs OPC UA security "
-            "(Basic256Sha256 SignAndEncrypt with certificates), which is not available yet; "
-            'use protocol = "modbus" on an isolated cell network'
+            f"opcua session_timeout_s: {settings.opcua_session_timeout_s} outside 5..3600"
         )
     if not 10 <= settings.web_seat_idle_s <= 86_400:
         raise ConfigError(f"web seat_idle_s: {settings.web_seat_idle_s} outside 10..86400")
     if not 5 <= settings.poll_period_ms <= 1000:
         raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
+
+
+OPCUA_SECURITY_MODES = frozenset({"none", "sign_and_encrypt"})
+PLC_OPCUA_POLICIES = frozenset({"auto", "Basic256Sha256", "Aes256_Sha256_RsaPss"})
+
+
+def _check_plc_opcua(settings: Settings) -> None:
+    """The OPC UA PLC link's security: required outside --sim, with what it needs in place."""
+    for key in ("plc_opcua_security", "mockplc_opcua_security"):
+        mode = getattr(settings, key)
+        if mode not in OPCUA_SECURITY_MODES:
+            raise ConfigError(f"{key}: {mode!r}: expected none or sign_and_encrypt")
+    if settings.plc_opcua_policy not in PLC_OPCUA_POLICIES:
+        raise ConfigError(
+            f"plc opcua_policy {settings.plc_opcua_policy!r}: expected one of "
+            f"{', '.join(sorted(PLC_OPCUA_POLICIES))}"
+        )
+    if settings.plc_opcua_user_file:
+        if settings.plc_opcua_security != "sign_and_encrypt":
+            raise ConfigError(
+                "plc opcua_user_file: a password is sent only over an encrypted session; "
+                'set [plc] opcua_security = "sign_and_encrypt"'
+            )
+        try:
+            read_private_text(Path(settings.plc_opcua_user_file), "plc opcua_user_file")
+        except CertificateError as err:
+            raise ConfigError(str(err)) from err
+    if settings.plc_protocol != "opcua" or settings.sim:
+        return
+    if settings.plc_opcua_security != "sign_and_encrypt":
+        # Never an unauthenticated, unencrypted session to a real PLC, and no silent fallback.
+        raise ConfigError(
+            "plc protocol opcua: outside --sim the PLC link needs OPC UA security: set "
+            '[plc] opcua_security = "sign_and_encrypt" (Basic256Sha256 or Aes256_Sha256_RsaPss '
+            "SignAndEncrypt with certificates)"
+        )
+    store = PlcCertificateStore(settings.state_path)
+    if not store.has_client_certificate():
+        raise ConfigError(
+            f"plc opcua_security: no PLC client certificate in {store.own_dir}: run "
+            f"`cell certs init --plc-client --state-dir {settings.state_dir}` and make the PLC "
+            "trust it"
+        )
+    if store.trusted_count() == 0:
+        raise ConfigError(
+            f"plc opcua_security: no trusted PLC certificate in {store.trusted_dir}: get the "
+            "PLC's server certificate from its integrator and run `cell certs trust --plc FILE "
+            f"--state-dir {settings.state_dir}`"
+        )
 
 
 def default_mockplc_control() -> str:

@@ -440,6 +440,7 @@ class Launcher:
         if self._settings.plc_protocol == "opcua":
             ports.append(self._settings.mockplc_opcua_port)
             opcua_args = ["--opcua-port", str(self._settings.mockplc_opcua_port)]
+            opcua_args += _mock_opcua_security_args(self._settings)
         self._mock = await asyncio.create_subprocess_exec(
             self._python,
             "-m",
@@ -590,3 +591,19 @@ async def run_until_signalled(settings: Settings) -> int:
 def run_cell(settings: Settings) -> int:
     """Run the cell in this process until signalled; returns the exit status."""
     return int(asyncio.run(capnp.run(run_until_signalled(settings))))
+
+
+def _mock_opcua_security_args(settings: Settings) -> list[str]:
+    """`[mockplc] opcua_security` as the mock's flags: its own pki folder under the state dir.
+
+    The mock trusts the first client certificate it meets (the gateway's; sim only) and, when
+    `[plc] opcua_user_file` is set, that user. Only paths travel in argv, never a secret.
+    """
+    if settings.mockplc_opcua_security != "sign_and_encrypt":
+        return []
+    pki = settings.state_path / "mockplc" / "opcua-pki"
+    args = ["--opcua-security", "sign_and_encrypt", "--opcua-pki", str(pki)]
+    args.append("--opcua-trust-on-first-use")
+    if settings.plc_opcua_user_file:
+        args += ["--opcua-user-file", settings.plc_opcua_user_file]
+    return args

@@ -16,6 +16,7 @@ from typing import NoReturn
 from mockplc._control import ControlUnavailableError, default_control_path, request_control
 from mockplc._docs import render_reference
 from mockplc._faults import FAULT_SPECS, FaultError, args_from_words, fault_spec
+from mockplc._opcua_security import MockOpcUaSecurity, MockSecurityError, read_user_file
 from mockplc._plc import MockPlc, MockPlcConfig
 
 _log = logging.getLogger("mockplc")
@@ -97,6 +98,32 @@ def _build_parser() -> _Parser:
         default=None,
         help="also serve the register map over OPC UA on this port (0: any free; default off)",
     )
+    serve.add_argument(
+        "--opcua-security",
+        choices=("none", "sign_and_encrypt"),
+        default="none",
+        help="none (default) or Basic256Sha256 SignAndEncrypt only, with --opcua-pki",
+    )
+    serve.add_argument(
+        "--opcua-pki",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the secured endpoint's folder: own/ (its certificate, made when missing) and "
+        "trusted/ (the client certificates it accepts)",
+    )
+    serve.add_argument(
+        "--opcua-trust-on-first-use",
+        action="store_true",
+        help="file an unknown client certificate under trusted/ instead of refusing it (sim)",
+    )
+    serve.add_argument(
+        "--opcua-user-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="accept only this user (file mode 0600: name on line 1, password on line 2)",
+    )
     serve.add_argument("--seed", type=int, default=0, help="seed of the part-yield generator")
     serve.add_argument("--scan-ms", type=int, default=10, help="PLC scan period in ms")
     serve.add_argument("--log-level", default="info", choices=("debug", "info", "warning"))
@@ -137,6 +164,8 @@ async def _serve(config: MockPlcConfig) -> None:
         }
         if plc.opcua_endpoint is not None:
             ready["opcua_endpoint"] = plc.opcua_endpoint
+        if plc.opcua_certificate is not None:
+            ready["opcua_certificate"] = str(plc.opcua_certificate)
         _log.info("ready", extra={"fields": ready})
         # The same line on stdout, for whoever started us and waits for it.
         print(json.dumps(ready), flush=True)
@@ -157,6 +186,12 @@ def _run_serve(ns: argparse.Namespace) -> int:
         return _fail("--address must name an interface (127.0.0.1 unless you mean otherwise)")
     if ns.scan_ms < 1:
         return _fail("--scan-ms must be at least 1")
+    try:
+        security = _opcua_security(ns)
+    except (MockSecurityError, OSError) as err:
+        return _fail(f"--opcua-user-file: {err}")
+    if isinstance(security, str):
+        return _fail(security)
     config = MockPlcConfig(
         address=ns.address,
         port=ns.port,
@@ -164,6 +199,7 @@ def _run_serve(ns: argparse.Namespace) -> int:
         seed=ns.seed,
         control_path=ns.control,
         opcua_port=ns.opcua_port,
+        opcua_security=security,
     )
     try:
         asyncio.run(_serve(config))
@@ -174,6 +210,30 @@ def _run_serve(ns: argparse.Namespace) -> int:
         _log.exception("stopped on an internal error")
         return 1
     return 0
+
+
+def _opcua_security(ns: argparse.Namespace) -> MockOpcUaSecurity | str | None:
+    """The secured endpoint's settings from the flags; a usage error as text."""
+    if ns.opcua_security == "none":
+        if ns.opcua_pki or ns.opcua_trust_on_first_use or ns.opcua_user_file:
+            return (
+                "--opcua-pki, --opcua-trust-on-first-use and --opcua-user-file need "
+                "--opcua-security sign_and_encrypt"
+            )
+        return None
+    if ns.opcua_port is None:
+        return "--opcua-security needs --opcua-port"
+    if ns.opcua_pki is None:
+        return "--opcua-security sign_and_encrypt needs --opcua-pki DIR"
+    username, password = ("", "")
+    if ns.opcua_user_file is not None:
+        username, password = read_user_file(ns.opcua_user_file)
+    return MockOpcUaSecurity(
+        ns.opcua_pki.resolve(),
+        trust_on_first_use=ns.opcua_trust_on_first_use,
+        username=username,
+        password=password,
+    )
 
 
 class _Refused(Exception):

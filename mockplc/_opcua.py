@@ -5,8 +5,9 @@ scan, every injection and every write; it is never a second copy that could drif
 taken out of asyncua's attribute service and handed to the same write hook as Modbus writes,
 so the map's write rules, the handshake and the interlocks behave identically on both faces.
 
-This is a simulator endpoint: NoSecurity and anonymous only, internal loopback only (the public
-port is the fault proxy in front of it). A real PLC link needs SignAndEncrypt and certificates.
+This is a simulator endpoint on internal loopback only (the public port is the fault proxy in
+front of it): NoSecurity and anonymous by default, or, with a `MockOpcUaSecurity`, Basic256Sha256
+SignAndEncrypt only with its own certificate and trusted client certificates (`_opcua_security`).
 """
 
 from __future__ import annotations
@@ -14,12 +15,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from asyncua import Server, ua
 from asyncua.crypto.permission_rules import User, UserRole
 from asyncua.server.address_space import AttributeService
 
+from mockplc._opcua_security import MockOpcUaSecurity, secure_server
 from mockplc._registers import REGISTER_MAP, STATUS_BLOCK_END, RegisterPoint
 from mockplc._server import ModbusFace
 
@@ -123,8 +126,9 @@ def _status(code: int) -> ua.StatusCode:
 class OpcUaFace:
     """The register image served as OPC UA variables under Objects/MockPLC."""
 
-    def __init__(self, memory: ModbusFace) -> None:
+    def __init__(self, memory: ModbusFace, security: MockOpcUaSecurity | None = None) -> None:
         self._memory = memory
+        self._security = security
         self._server: Server | None = None
         self._namespace = 0
         self._nodes: dict[str, ua.NodeId] = {}
@@ -132,6 +136,11 @@ class OpcUaFace:
         self._shown: dict[str, int | list[int]] = {}
         self._port = 0
         self.writes_served = 0
+
+    @property
+    def certificate_path(self) -> Path | None:
+        """The secured endpoint's certificate file, for a client to trust; None without."""
+        return None if self._security is None else self._security.certificate_path
 
     @property
     def port(self) -> int:
@@ -147,10 +156,14 @@ class OpcUaFace:
         server = Server(user_manager=_AnonymousUsers())
         await server.init()
         server.iserver.max_session_timeout_ms = _MAX_SESSION_TIMEOUT_MS
-        server.set_server_name("Mock cell PLC (simulator, NoSecurity)")
         server.set_endpoint(f"opc.tcp://{host}:0/")
-        server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
-        server.set_identity_tokens([ua.AnonymousIdentityToken])
+        if self._security is None:
+            server.set_server_name("Mock cell PLC (simulator, NoSecurity)")
+            server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+            server.set_identity_tokens([ua.AnonymousIdentityToken])
+        else:
+            server.set_server_name("Mock cell PLC (simulator, Basic256Sha256 SignAndEncrypt)")
+            await secure_server(server, self._security, host)
         self._namespace = await server.register_namespace(NAMESPACE_URI)
         ns = self._namespace
         plc = await server.nodes.objects.add_object(

@@ -23,6 +23,7 @@ from mockplc._faults import (
     parse_fault_args,
 )
 from mockplc._opcua import OpcUaFace
+from mockplc._opcua_security import MockOpcUaSecurity
 from mockplc._proxy import FaultProxy
 from mockplc._registers import decode_points
 from mockplc._server import ModbusFace, bound_port, build_modbus_server
@@ -44,6 +45,8 @@ class MockPlcConfig:
     opcua_port: int | None = None
     # None: no control socket; in-process users call `MockPlc.inject` directly.
     control_path: Path | None = None
+    # None: the OPC UA endpoint is NoSecurity; else SignAndEncrypt only (`_opcua_security`).
+    opcua_security: MockOpcUaSecurity | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,7 +205,7 @@ class MockPlc:
 
     async def _start_opcua(self, resources: contextlib.AsyncExitStack, port: int) -> None:
         # The same memory behind a second face, and the same link faults in front of it.
-        opcua = OpcUaFace(self._face)
+        opcua = OpcUaFace(self._face, self._config.opcua_security)
         resources.push_async_callback(opcua.aclose)
         await opcua.start(_INTERNAL_HOST)
         self._opcua = opcua
@@ -215,6 +218,11 @@ class MockPlc:
         )
         resources.push_async_callback(self._opcua_proxy.aclose)
         await self._opcua_proxy.start()
+
+    @property
+    def opcua_certificate(self) -> Path | None:
+        """The secured OPC UA endpoint's certificate file; None when NoSecurity or off."""
+        return None if self._opcua is None else self._opcua.certificate_path
 
     def _proxies(self) -> tuple[FaultProxy, ...]:
         return tuple(p for p in (self._proxy, self._opcua_proxy) if p is not None)

@@ -15,7 +15,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -189,11 +189,14 @@ def cell_run_command(settings: Settings) -> list[str]:
 
 
 @contextlib.contextmanager
-def start_cell(settings: Settings, log_path: Path) -> Iterator[RunningCell]:
-    """Start `cell run --sim`, wait until it is ready, and SIGTERM it on the way out."""
+def start_cell(
+    settings: Settings, log_path: Path, extra_args: Sequence[str] = ()
+) -> Iterator[RunningCell]:
+    """Start `cell run --sim` (with `extra_args`, e.g. `--config FILE`), wait until it is
+    ready, and SIGTERM it on the way out."""
     with log_path.open("w") as log:
         process = subprocess.Popen(
-            cell_run_command(settings),
+            [*cell_run_command(settings), *extra_args],
             stdout=log,
             stderr=subprocess.STDOUT,
             text=True,

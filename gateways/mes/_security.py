@@ -20,8 +20,9 @@ The contract the server module codes against:
       unknown certificate is refused (BadCertificateUntrusted) and filed under `rejected/` until
       `cell certs trust` moves it to `trusted/`; in `--sim` it is trusted on first use. A
       certificate an administrator rejected stays rejected, in `--sim` too;
-    - session timeout at most 60 s (`iserver.max_session_timeout_ms`) and lowered message, chunk,
-      connection, subscription and monitored-item limits (notes/opcua-asyncua.md §6);
+    - session timeout at most `[opcua] session_timeout_s`, 60 s by default
+      (`iserver.max_session_timeout_ms`), and lowered message, chunk, connection, subscription
+      and monitored-item limits (notes/opcua-asyncua.md §6);
     - a permission ruleset: Read, Browse, subscriptions and monitored items for every logged-in
       user; Call only as `may_call` allows; Write, HistoryUpdate, AddNodes, DeleteNodes,
       AddReferences, DeleteReferences and TransferSubscriptions refused for everyone. A refusal
@@ -45,7 +46,20 @@ The contract the server module codes against:
     job order methods, both JobOrderResults request methods and the vendor `Stop`; `viewer`
     and anonymous users may call none. Methods in namespace 0 (the standard ones) are never job
     methods; of them only ConditionRefresh, ConditionRefresh2 and GetMonitoredItems (part of
-    subscribing) are open to every logged-in user.
+    subscribing) are open to every logged-in user, and Acknowledge (the condition type's i=9111
+    and every condition's own, BrowseName `0:Acknowledge`) to users for whom
+    `may_acknowledge(user)` holds.
+
+`may_acknowledge(user) -> bool`
+    Whether the user's roles may acknowledge alarms: operators and above (ISA-18.2, as the
+    alarm service ranks them; it checks again itself). Over OPC UA that is `admin` alone.
+
+`MesUser.identity_token`
+    The identity service's session token of a password user who may acknowledge alarms, kept
+    for the OPC UA session's life so the alarm service can verify the person and roles itself;
+    "" for every other user (their identity session is closed at once, as before). It is logged
+    out when the OPC UA session closes (by the client or by the session timeout), when the
+    session is activated for another user, and at once when the activation fails.
 
 Why the login is checked before asyncua asks for it: asyncua 2.1.0's `UserManager.get_user` is
 synchronous (`InternalSession.activate_session` calls it, and `UaProcessor` calls that without
@@ -69,8 +83,12 @@ Rejected) by the server, not only by a well-behaved client.
 
 Roles over OPC UA: only `mes`, `viewer` and `admin` accounts may log in; operators and
 supervisors are console people and are refused here, as the console refuses MES-only accounts.
-The identity session opened to check the password is closed at once: the OPC UA session is this
-gateway's, and the identity service keeps the login in the ledger.
+The identity session opened to check the password is closed at once (the OPC UA session is this
+gateway's, and the identity service keeps the login in the ledger), except for users who may
+acknowledge alarms: theirs is kept as `MesUser.identity_token` (above). An OPC UA session idle
+longer than the identity service's inactivity limit (15 min) outlives that token; an alarm
+action is then refused until the client logs in again. Sessions still open when the server
+stops are not logged out; the identity service expires them.
 """
 
 from __future__ import annotations
@@ -112,9 +130,10 @@ Via = Literal["password", "certificate", "anonymous"]
 LOGIN_TIMEOUT_S = 3.0  # below the asyncua client's 4 s request timeout
 LEDGER_TIMEOUT_S = 2.0
 TRUST_STORE_PERIOD_S = 5.0
-SESSION_TIMEOUT_MS = 60_000
 OPCUA_ROLES = frozenset({Role.MES, Role.VIEWER, Role.ADMIN})
 JOB_ROLES = frozenset({Role.MES, Role.ADMIN})
+# Operators and above acknowledge alarms (ISA-18.2); the alarm service checks again itself.
+ALARM_ACK_ROLES = frozenset({Role.OPERATOR, Role.SUPERVISOR, Role.ADMIN})
 JOB_METHODS = frozenset(
     {
         "Store",
@@ -164,6 +183,8 @@ _READ_REQUESTS = frozenset(
         "CloseSecureChannel",
     )
 )
+_ACKNOWLEDGE = ua.NodeId(ua.ObjectIds.AcknowledgeableConditionType_Acknowledge)
+_ACKNOWLEDGE_NAME = ua.QualifiedName("Acknowledge", 0)
 _CALL_REQUEST = ua.NodeId(ua.ObjectIds.CallRequest_Encoding_DefaultBinary)
 _CREATE_SESSION = ua.NodeId(ua.ObjectIds.CreateSessionRequest_Encoding_DefaultBinary)
 _ACTIVATE_SESSION = ua.NodeId(ua.ObjectIds.ActivateSessionRequest_Encoding_DefaultBinary)
@@ -197,6 +218,8 @@ class MesUser:
     roles: frozenset[Role]
     via: Via
     terminal: str = ""  # "opcua:<client address>", for the records of what this user asks
+    # The identity session kept for alarm actions (module docstring); never logged or compared.
+    identity_token: str = field(default="", repr=False, compare=False)
 
     @property
     def may_change_jobs(self) -> bool:
@@ -219,6 +242,11 @@ def current_user() -> MesUser | None:
 def may_call(user: MesUser | None, method: str) -> bool:
     """Whether `user` may call the method with this BrowseName; deny by default."""
     return user is not None and user.may_change_jobs and method in JOB_METHODS
+
+
+def may_acknowledge(user: MesUser | None) -> bool:
+    """Whether `user`'s roles may acknowledge alarms (operators and above)."""
+    return user is not None and bool(user.roles & ALARM_ACK_ROLES)
 
 
 @dataclass(frozen=True, slots=True)
@@ -327,6 +355,14 @@ class _MesSession(InternalSession):  # type: ignore[misc]
     channel_certificate: bytes = b""
     # The rules of `configure_security`; a session without them may call nothing.
     rules: _MesRuleset | None = None
+    # Logs out the user's kept identity session when this session closes.
+    end_identity: _EndIdentity | None = None
+
+    async def close_session(self, delete_subs: bool = True) -> None:
+        await super().close_session(delete_subs)
+        end, self.end_identity = self.end_identity, None  # once: a closed session stays closed
+        if end is not None:
+            await end(_mes_user_of(self.user))
 
     async def call(self, params: list[Any]) -> list[Any]:
         user = _mes_user_of(self.user)
@@ -345,6 +381,22 @@ class _MesSession(InternalSession):  # type: ignore[misc]
 
     async def write(self, params: Any) -> list[Any]:
         return [ua.StatusCode(ua.StatusCodes.BadUserAccessDenied) for _ in params.NodesToWrite]
+
+
+@dataclass(frozen=True, slots=True)
+class _EndIdentity:
+    """Logs a kept identity session out (bounded in time); a failure is logged."""
+
+    identity: IdentityPort
+    clock: Clock
+
+    async def __call__(self, user: MesUser | None) -> None:
+        if user is None or not user.identity_token:
+            return
+        try:
+            await _within(self.clock, LOGIN_TIMEOUT_S, self.identity.logout(user.identity_token))
+        except Exception as err:
+            log.warning("could not close the identity session of %r: %s", user.name, err)
 
 
 class _MesRuleset(PermissionRuleset):  # type: ignore[misc]
@@ -375,6 +427,8 @@ class _MesRuleset(PermissionRuleset):  # type: ignore[misc]
             return True
         value = self._aspace.read_attribute_value(method_id, ua.AttributeIds.BrowseName)
         name = getattr(getattr(value, "Value", None), "Value", None)
+        if method_id == _ACKNOWLEDGE or name == _ACKNOWLEDGE_NAME:
+            return may_acknowledge(user)
         if not isinstance(name, ua.QualifiedName) or name.NamespaceIndex == 0:
             return False
         return may_call(user, name.Name)
@@ -586,14 +640,29 @@ class _Activation:
         refusal = self._activation_refusal(processor, header)
         if refusal is not None:
             return _fault(processor, header, seqhdr, refusal)
+        session = processor.session or self._iserver.lookup_external_session(
+            header.AuthenticationToken
+        )
+        before = _mes_user_of(getattr(session, "user", None))
         verdict = await self._verdict(processor, header, peek, peer)
         token = _VERDICT.set(verdict)
         try:
             result = await original(seqhdr, body)
         finally:
             _VERDICT.reset(token)
+            await self._end_unused(processor.session or session, before, verdict)
         await self._note_outcome(processor, verdict, peer)
         return result
+
+    async def _end_unused(self, session: Any, before: MesUser | None, verdict: _Verdict) -> None:
+        """Log out the kept identity sessions an activation left without an OPC UA session:
+        the verdict's when it was not taken, the previous user's when another one was."""
+        now = _mes_user_of(getattr(session, "user", None))
+        end = _EndIdentity(self._identity, self._clock)
+        if verdict.user is not None and verdict.user is not now:
+            await end(verdict.user)
+        if before is not None and before is not now:
+            await end(before)
 
     def _activation_refusal(self, processor: Any, header: Any) -> int | None:
         """Why an ActivateSession must not even be looked at, or None."""
@@ -722,14 +791,18 @@ class _Activation:
         if not result.ok or result.session is None:
             return None, result.reason or "refused by the identity service"
         session = result.session
-        try:
-            await _within(self._clock, LOGIN_TIMEOUT_S, self._identity.logout(session.token))
-        except Exception as err:
-            log.warning("could not close the identity session of %r: %s", session.username, err)
         roles = session.roles & OPCUA_ROLES
+        # Kept only for users who may act on alarms: the alarm service verifies it itself.
+        keep = bool(roles & ALARM_ACK_ROLES)
+        if not keep:
+            try:
+                await _within(self._clock, LOGIN_TIMEOUT_S, self._identity.logout(session.token))
+            except Exception as err:
+                log.warning("could not close the identity session of %r: %s", session.username, err)
         if not roles:
             return None, "the account has no OPC UA role (mes, viewer or admin)"
-        return MesUser(session.username, roles, "password", f"opcua:{peer}"), ""
+        token = session.token if keep else ""
+        return MesUser(session.username, roles, "password", f"opcua:{peer}", token), ""
 
     async def _note_outcome(self, processor: Any, verdict: _Verdict, peer: str) -> None:
         session = processor.session
@@ -836,9 +909,9 @@ def _server_certificate(store: CertificateStore, settings: Settings, clock: Cloc
     return store.server_cert_path
 
 
-def _lower_limits(server: Server) -> None:
+def _lower_limits(server: Server, session_timeout_s: int) -> None:
     iserver = server.iserver
-    iserver.max_session_timeout_ms = SESSION_TIMEOUT_MS
+    iserver.max_session_timeout_ms = session_timeout_s * 1000
     iserver.min_session_timeout_ms = 5_000
     iserver.max_connections = 32
     iserver.max_pending_activation_seconds = 10.0
@@ -901,7 +974,9 @@ async def configure_security(
     server.allow_remote_admin(False)
     iserver.certificate_validator = certificates.recheck
     ruleset = _MesRuleset(iserver.aspace)
-    iserver.create_session = functools.partial(_create_session, iserver, ruleset)
+    iserver.create_session = functools.partial(
+        _create_session, iserver, ruleset, _EndIdentity(identity, clock)
+    )
     iserver.add_endpoint = _endpoint_filter(iserver.add_endpoint)
     activation = _Activation(
         iserver, identity, certificates, cert_users, store, settings.sim, clock, ledger
@@ -917,7 +992,7 @@ async def configure_security(
         tokens.append(ua.AnonymousIdentityToken)
     server.set_security_policy(policies, permission_ruleset=ruleset)
     server.set_identity_tokens(tokens)
-    _lower_limits(server)
+    _lower_limits(server, settings.opcua_session_timeout_s)
 
     if record is not None:
         try:
@@ -936,7 +1011,12 @@ async def configure_security(
 
 
 def _create_session(
-    iserver: Any, rules: _MesRuleset, name: str, user: Any = None, external: bool = False
+    iserver: Any,
+    rules: _MesRuleset,
+    end_identity: _EndIdentity,
+    name: str,
+    user: Any = None,
+    external: bool = False,
 ) -> InternalSession:
     """`InternalServer.create_session`, making sessions of our own class."""
     session = _MesSession(
@@ -948,4 +1028,5 @@ def _create_session(
         external=external,
     )
     session.rules = rules
+    session.end_identity = end_identity
     return session

@@ -14,6 +14,8 @@ talks to the PLC: the vendor Stop goes through the `stop` capability.
 JobOrderList and JobOrderResponseList follow the job store by polling it; every new entry of a
 job's history becomes an ISA95JobOrderStatusEventType, emitted from the Server object (asyncua
 does not propagate events to it: notes §3.3), and so does a job's removal (Cancel, Clear).
+Alarm conditions (events from the Server object too, Acknowledge, ConditionRefresh) are
+gateways/mes/_conditions.py's, given the `alarms` port.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from gateways.mes._addressspace import (
     build_address_space,
     set_state,
 )
+from gateways.mes._conditions import AlarmsPort, ConditionManager
 from gateways.mes._nodesets import import_nodesets
 from gateways.mes._security import (
     IdentityPort,
@@ -76,7 +79,6 @@ LATE_CALLS_MAX = 32
 POLL_PERIOD_S = 0.25
 POLL_TIMEOUT_S = 1.0
 STOP_TIMEOUT_S = 0.08
-SESSION_TIMEOUT_MS = 60_000
 
 _TRANSITIONS = {
     "Start": Transition.START,
@@ -222,6 +224,7 @@ class MesServer:
         nodeset_folder: Path,
         identity: IdentityPort,
         record: Recorder | None = None,
+        alarms: AlarmsPort | None = None,
     ) -> None:
         self._settings = settings
         self._jobs = jobs
@@ -235,7 +238,14 @@ class MesServer:
         self._late: set[asyncio.Task[Any]] = set()
         self._known: dict[str, JobStatus] | None = None
         self._event: Any = None
+        self._alarms = alarms
+        self._conditions: ConditionManager | None = None
         self.endpoint = f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}/"
+
+    @property
+    def opcua(self) -> Server:
+        """The asyncua server underneath, for the diagnostics that read its sessions."""
+        return self._server
 
     @property
     def nodes(self) -> MesNodes:
@@ -247,7 +257,8 @@ class MesServer:
     async def start(self) -> None:
         """Build the address space and listen on the configured address."""
         server = self._server
-        server.iserver.max_session_timeout_ms = SESSION_TIMEOUT_MS
+        server.iserver.max_session_timeout_ms = self._settings.opcua_session_timeout_s * 1000
+        server.iserver.bind_condition_methods = True  # before init(): ConditionRefresh
         await server.init()
         server.set_server_name(f"{self._settings.cell_name} cell supervisor")
         server.set_endpoint(self.endpoint)
@@ -262,6 +273,16 @@ class MesServer:
         self._event.event.SourceNode = self._nodes.job_order_control.nodeid
         self._event.event.SourceName = "JobOrderControl"
         self._event.event.Severity = 100
+        if self._alarms is not None:
+            self._conditions = ConditionManager(
+                server,
+                self._nodes.cell,
+                self._nodes.ns.vendor,
+                self._settings.cell_name,
+                self._alarms,
+                self._clock,
+            )
+            await self._conditions.start()
         await configure_security(
             server, self._settings, self._identity, record=self._record, clock=self._clock
         )
@@ -271,8 +292,15 @@ class MesServer:
         """Stop listening; cancel the calls still waiting in the background."""
         for task in list(self._late):
             task.cancel()
+        if self._conditions is not None:
+            self._conditions.stop()
         with contextlib.suppress(Exception):
             await self._server.stop()
+
+    async def follow_alarms(self) -> None:
+        """Keep the alarm conditions in step with the alarm service (none without `alarms`)."""
+        if self._conditions is not None:
+            await self._conditions.follow()
 
     # -- binding ----------------------------------------------------------------------------
 

@@ -1,6 +1,7 @@
 """The MES gateway process: the OPC UA server for the plant MES (DESIGN §9).
 
-It holds jobOrders, jobResults, cellStatus, safetyState, alarmView, stop, identity (OPC UA
+It holds jobOrders, jobResults, cellStatus, safetyState, alarmView, alarmActions (an OPC UA
+Acknowledge is relayed with the caller's identity session), stop, identity (OPC UA
 passwords are checked there) and its auditWriter, and never a connection to the PLC. The
 server listens on settings.opcua_host:opcua_port and is stopped with the service.
 """
@@ -12,7 +13,12 @@ import logging
 from collections.abc import AsyncIterator
 
 from cell import (
+    ActionResult,
     Actor,
+    AlarmAction,
+    AlarmActionsClient,
+    AlarmInfo,
+    AlarmViewClient,
     CellStatus,
     CommandResult,
     Exports,
@@ -23,6 +29,7 @@ from cell import (
     JobResultsClient,
     JobStatus,
     LoginResult,
+    Role,
     SafetySnapshot,
     ServiceContext,
     StopClient,
@@ -32,6 +39,7 @@ from cell import (
     mirror_status,
     unknown_safety,
 )
+from gateways.mes._diagnostics import follow_diagnostics
 from gateways.mes._grants import FreshGrant
 from gateways.mes._nodesets import NodeSetsMissing, missing_files, nodeset_dir
 from gateways.mes._security import follow_trust_store
@@ -83,6 +91,35 @@ class _Stop:
         return await self._grant.client.stop(actor, reason)
 
 
+class _Alarms:
+    """The condition manager's AlarmsPort over the current alarmView and alarmActions grants."""
+
+    def __init__(
+        self, view: FreshGrant[AlarmViewClient], actions: FreshGrant[AlarmActionsClient]
+    ) -> None:
+        self._view = view
+        self._actions = actions
+
+    async def active(self) -> list[AlarmInfo]:
+        """Relay."""
+        return await self._view.client.active()
+
+    async def act(
+        self,
+        key: str,
+        action: AlarmAction,
+        actor: Actor,
+        roles: frozenset[Role],
+        comment: str,
+        duration_s: int,
+        session_token: str,
+    ) -> ActionResult:
+        """Relay, with the person's identity session: the alarm service verifies it itself."""
+        return await self._actions.client.act(
+            key, action, actor, roles, comment, duration_s, session_token
+        )
+
+
 class _Identity:
     """The security side's IdentityPort over the current identity grant."""
 
@@ -116,7 +153,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     results = FreshGrant(context, "jobResults", JobResultsClient)
     stop = FreshGrant(context, "stop", StopClient)
     identity = FreshGrant(context, "identity", IdentityClient)
-    for grant in (orders, results, stop, identity):
+    alarm_view = FreshGrant(context, "alarmView", AlarmViewClient)
+    alarm_actions = FreshGrant(context, "alarmActions", AlarmActionsClient)
+    for grant in (orders, results, stop, identity, alarm_view, alarm_actions):
         context.tasks.create_task(grant.keep_fresh())
     record = context.recorder()
     server = MesServer(
@@ -127,11 +166,14 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         folder,
         identity=_Identity(identity),
         record=record,
+        alarms=_Alarms(alarm_view, alarm_actions),
     )
     await server.start()
     context.tasks.create_task(follow_trust_store(settings, record, context.clock))
     context.tasks.create_task(server.follow_jobs())
+    context.tasks.create_task(follow_diagnostics(server.opcua, context.clock))
     context.tasks.create_task(server.follow_cell(status, safety))
+    context.tasks.create_task(server.follow_alarms())
     log.info("OPC UA server listening", extra={"url": server.endpoint})
     try:
         yield Exports()

@@ -16,11 +16,13 @@ from gateways.plc._errors import (
     PlcExceptionResponse,
     PlcImageError,
     PlcLinkError,
+    PlcSecurityError,
     PlcStatusRefusal,
     PlcTimeoutError,
 )
 from gateways.plc._link import LinkStatistics, ModbusPlcLink, PlcLink
 from gateways.plc._opcua_link import OpcUaPlcLink
+from gateways.plc._opcua_security import OpcUaClientSecurity, PlcUser, read_user_file
 from gateways.plc._poller import PlcPoller, PlcView, PollerStatistics
 from gateways.plc._registers import (
     REGISTER_MAP,
@@ -62,6 +64,7 @@ __all__ = [
     "HeartbeatState",
     "LinkStatistics",
     "ModbusPlcLink",
+    "OpcUaClientSecurity",
     "OpcUaPlcLink",
     "PlcError",
     "PlcExceptionResponse",
@@ -69,8 +72,10 @@ __all__ = [
     "PlcLink",
     "PlcLinkError",
     "PlcPoller",
+    "PlcSecurityError",
     "PlcStatusRefusal",
     "PlcTimeoutError",
+    "PlcUser",
     "PlcView",
     "PollerStatistics",
     "Recorder",
@@ -82,4 +87,5 @@ __all__ = [
     "image_problems",
     "next_cmd_seq",
     "observe_heartbeats",
+    "read_user_file",
 ]

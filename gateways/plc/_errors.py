@@ -25,6 +25,11 @@ class PlcLinkError(PlcError):
     """The connection to the PLC is lost, refused or not delivering answers."""
 
 
+class PlcSecurityError(PlcLinkError):
+    """The secured link cannot be set up: an untrusted or missing certificate, no secure
+    endpoint, or a session the PLC refused. Retrying does not help until someone acts."""
+
+
 class PlcTimeoutError(PlcLinkError, TimeoutError):
     """The PLC did not answer a request in time."""
 

@@ -12,6 +12,12 @@ read returns the image at once while the last publish is recent; otherwise it wa
 next one (the poller's data-age watch reports DATA_STALE meanwhile, as for a Modbus read that
 hangs), and when nothing at all arrives within `stale_after_s` the link counts as broken
 (LINK_DOWN) and reconnects with back-off.
+
+Security (`_opcua_security`): with an `OpcUaClientSecurity` every connection is SignAndEncrypt
+with the PLC's certificate pinned; without one only NoSecurity, which only the simulator's
+loopback mock may use (`allow_no_security`). A connection refused for a security reason (an
+untrusted PLC certificate, no secure endpoint, the PLC refusing our certificate or user) is
+logged once per distinct reason, however often the reconnect loop meets it.
 """
 
 from __future__ import annotations
@@ -27,8 +33,20 @@ from asyncua import Client, ua
 from asyncua.ua.uaerrors import UaError, UaStatusCodeError
 
 from cell import Clock
-from gateways.plc._errors import PlcImageError, PlcLinkError, PlcStatusRefusal, PlcTimeoutError
+from gateways.plc._errors import (
+    PlcImageError,
+    PlcLinkError,
+    PlcSecurityError,
+    PlcStatusRefusal,
+    PlcTimeoutError,
+)
 from gateways.plc._link import LinkStatistics
+from gateways.plc._opcua_security import (
+    REFUSED_BY_PLC,
+    OpcUaClientSecurity,
+    describe_refusal,
+    secure_client,
+)
 from gateways.plc._registers import REGISTER_MAP, STATUS_BLOCK, U16_MASK
 
 _log = logging.getLogger(__name__)
@@ -76,18 +94,18 @@ class OpcUaPlcLink:
         *,
         clock: Clock,
         allow_no_security: bool,
+        security: OpcUaClientSecurity | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         publishing_interval_s: float = DEFAULT_PUBLISHING_INTERVAL_S,
         stale_after_s: float = DEFAULT_STALE_AFTER_S,
         reconnect_delay_s: float = DEFAULT_RECONNECT_DELAY_S,
         reconnect_delay_max_s: float = DEFAULT_RECONNECT_DELAY_MAX_S,
     ) -> None:
-        if not allow_no_security:
+        if security is None and not allow_no_security:
             # Never fall back to an unauthenticated, unencrypted session on a real cell.
             raise ValueError(
-                "the OPC UA PLC link supports only the simulator's NoSecurity endpoint so far; "
-                "a real PLC needs Basic256Sha256 SignAndEncrypt with certificates (use Modbus "
-                "on an isolated cell network until then)"
+                "an OPC UA PLC link without security is only for the simulator's loopback "
+                "mock; a real PLC needs SignAndEncrypt with certificates ([plc] opcua_security)"
             )
         keepalive_s = publishing_interval_s * KEEPALIVE_COUNT
         if timeout_s <= 0 or publishing_interval_s <= 0 or stale_after_s <= keepalive_s:
@@ -96,6 +114,10 @@ class OpcUaPlcLink:
             raise ValueError("reconnect delays must be positive, max >= min")
         self._endpoint = endpoint
         self._clock = clock
+        self._security = security
+        self._policy = "None"
+        # The last security refusal logged, so a reconnect loop says it once.
+        self._refusal_logged = ""
         self._timeout_s = timeout_s
         self._publishing_interval_s = publishing_interval_s
         # A read is answered from the image while the last publish is this recent: three
@@ -128,6 +150,11 @@ class OpcUaPlcLink:
     def address(self) -> str:
         """The endpoint URL, for logs and the snapshot's `source`."""
         return self._endpoint
+
+    @property
+    def security_policy(self) -> str:
+        """The security policy of the current (or last) session: "None" or the policy name."""
+        return self._policy
 
     @property
     def is_up(self) -> bool:
@@ -171,11 +198,17 @@ class OpcUaPlcLink:
             await self._tasks.__aexit__(None, None, None)
             raise
         if connected:
-            _log.info("PLC link %s connected", self.address, extra={"plc": self.address})
-        else:
-            _log.warning(
-                "PLC link %s down: %s", self.address, self._cause, extra={"plc": self.address}
+            _log.info(
+                "PLC link %s connected (security %s)",
+                self.address,
+                self._policy,
+                extra={"plc": self.address, "security_policy": self._policy},
             )
+        else:
+            if self._cause != self._refusal_logged:  # a security refusal is logged already
+                _log.warning(
+                    "PLC link %s down: %s", self.address, self._cause, extra={"plc": self.address}
+                )
             self._broken.set()
         self._workers = [
             self._tasks.create_task(self._keep_connected(), name="plc-opcua-reconnect"),
@@ -385,6 +418,18 @@ class OpcUaPlcLink:
         client.session_timeout = 10_000
         self._client = client
         try:
+            if self._security is not None:
+                # Discovery and the certificate check, then a session with that one pinned.
+                self._policy = await asyncio.wait_for(
+                    secure_client(
+                        client,
+                        self._security,
+                        self._endpoint,
+                        timeout_s=self._timeout_s,
+                        clock=self._clock,
+                    ),
+                    4 * self._timeout_s,
+                )
             await asyncio.wait_for(client.connect(), 4 * self._timeout_s)
             self._namespace = await asyncio.wait_for(
                 client.get_namespace_index(NAMESPACE_URI), self._timeout_s
@@ -393,16 +438,42 @@ class OpcUaPlcLink:
             await asyncio.wait_for(self._subscribe(client), 2 * self._timeout_s)
             # Network time, not the injected clock: this waits for bytes, like a timeout.
             await asyncio.wait_for(self._first_image.wait(), self._stale_after_ns / 1e9)
+        except PlcSecurityError as err:
+            await self._refused(str(err))
+            return False
+        except UaStatusCodeError as err:
+            if err.code in REFUSED_BY_PLC:
+                await self._refused(describe_refusal(err.code))
+                return False
+            self._failures += 1
+            self._cause = f"cannot connect: {err!r}"
+            await self._drop_client()
+            return False
         except (TimeoutError, UaError, OSError, ConnectionError, ValueError) as err:
             self._failures += 1
             self._cause = f"cannot connect: {err!r}"
             await self._drop_client()
             return False
         client.connection_lost_callback = self._on_connection_lost
+        self._refusal_logged = ""
         self._up = True
         self._connects += 1
         self._broken.clear()
         return True
+
+    async def _refused(self, reason: str) -> None:
+        """A connection refused for a security reason: no session; say why once."""
+        self._failures += 1
+        self._cause = f"cannot connect: {reason}"
+        await self._drop_client()
+        if self._cause != self._refusal_logged:
+            self._refusal_logged = self._cause
+            _log.error(
+                "PLC link %s refused: %s",
+                self.address,
+                reason,
+                extra={"plc": self.address, "security_refusal": True},
+            )
 
     async def _subscribe(self, client: Any) -> None:
         params = ua.CreateSubscriptionParameters(

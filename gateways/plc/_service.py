@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 from cell import (
     CellCommandServer,
@@ -24,9 +25,11 @@ from cell import (
     Settings,
     StopServer,
 )
+from cell._certs import PlcCertificateStore
 from gateways.plc._commands import CommandExecutor
 from gateways.plc._link import ModbusPlcLink
 from gateways.plc._opcua_link import OpcUaPlcLink
+from gateways.plc._opcua_security import OpcUaClientSecurity, read_user_file
 from gateways.plc._poller import PlcPoller
 
 log = logging.getLogger(__name__)
@@ -47,7 +50,8 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             source,
             clock=context.clock,
             # Only the simulator's loopback endpoint; the config check refuses it elsewhere.
-            allow_no_security=settings.sim,
+            allow_no_security=settings.sim and settings.plc_opcua_security == "none",
+            security=opcua_security(settings),
             timeout_s=settings.plc_timeout_s,
             publishing_interval_s=settings.poll_period_ms / 1000,
         )
@@ -99,3 +103,29 @@ def opcua_endpoint(settings: Settings) -> str:
     if settings.plc_opcua_endpoint:
         return settings.plc_opcua_endpoint
     return f"opc.tcp://{settings.plc_host}:{settings.mockplc_opcua_port}/"
+
+
+def opcua_security(settings: Settings) -> OpcUaClientSecurity | None:
+    """The link's security from `[plc] opcua_*`; None for NoSecurity (sim only).
+
+    In `--sim` a missing client certificate is made here and the PLC's certificate is trusted
+    on first use, as the MES server does with client certificates; outside `--sim` the config
+    check has made sure both are in place.
+    """
+    if settings.plc_opcua_security != "sign_and_encrypt":
+        return None
+    store = PlcCertificateStore(settings.state_path)
+    if settings.sim and not store.has_client_certificate():
+        info = store.create_client_certificate(
+            application_uri=f"urn:cell-supervisor:{settings.cell_name}:plc-client:sim"
+        )
+        log.warning("sim: created the PLC client certificate %s", info.thumbprint)
+    user = None
+    if settings.plc_opcua_user_file:
+        user = read_user_file(Path(settings.plc_opcua_user_file))
+    return OpcUaClientSecurity(
+        store,
+        policy=settings.plc_opcua_policy,
+        trust_on_first_use=settings.sim,
+        user=user,
+    )

@@ -565,3 +565,38 @@ def _append_to(ledger: list[AuditEntryDraft]) -> Any:
         return len(ledger)
 
     return record
+
+
+# ----------------------------------------------------------------------------- alarm actions
+
+
+async def test_an_admins_identity_session_lives_as_long_as_the_opcua_session(
+    world: World,
+) -> None:
+    # Kept for the alarm service to verify an Acknowledge; closed when the OPC UA session is.
+    client = await connect(
+        world.plant.url, world.trusted_client, user="boss", password="boss-password"
+    )
+    try:
+        assert await call_start(client) is True
+        admin = world.plant.callers[-1]
+        assert admin is not None and admin.identity_token
+        assert admin.identity_token not in repr(admin)
+        session = await world.identity.service.check(admin.identity_token, touch=False)
+        assert session is not None and session.username == "boss"
+    finally:
+        await client.disconnect()
+    deadline = time.monotonic() + 5
+    while await world.identity.service.check(admin.identity_token, touch=False) is not None:
+        assert time.monotonic() < deadline, "the identity session outlived the OPC UA session"
+        await asyncio.sleep(0.05)
+    # Nobody else's is kept.
+    client = await connect(
+        world.plant.url, world.trusted_client, user="mes", password="mes-password"
+    )
+    try:
+        assert await call_start(client) is True
+        mes = world.plant.callers[-1]
+        assert mes is not None and mes.identity_token == ""
+    finally:
+        await client.disconnect()

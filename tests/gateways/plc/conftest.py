@@ -61,6 +61,8 @@ class MockPlcProcess:
     control_path: Path
     # The OPC UA endpoint when the mock serves one, else "".
     opcua_endpoint: str = ""
+    # The secured OPC UA endpoint's certificate file, else "".
+    opcua_certificate: str = ""
 
     async def cli(self, *args: str) -> str:
         """Run `python -m mockplc ARGS --control SOCK`; fail the test if it fails."""
@@ -118,13 +120,19 @@ def _tail(path: Path) -> str:
 
 @contextlib.asynccontextmanager
 async def launch_mock_plc(
-    log_path: Path, port: int = 0, *, opcua_port: int | None = None
+    log_path: Path,
+    port: int = 0,
+    *,
+    opcua_port: int | None = None,
+    extra_args: tuple[str, ...] = (),
 ) -> AsyncIterator[MockPlcProcess]:
     """`python -m mockplc serve` on 127.0.0.1 (`port` 0: it picks a free one), until exit.
 
-    With `opcua_port` (0: any free) it serves the register map over OPC UA too.
+    With `opcua_port` (0: any free) it serves the register map over OPC UA too; `extra_args`
+    go to `serve` as they are (e.g. `--opcua-security sign_and_encrypt --opcua-pki DIR`).
     """
     opcua_args = [] if opcua_port is None else ["--opcua-port", str(opcua_port)]
+    opcua_args.extend(extra_args)
     control_dir = Path(tempfile.mkdtemp(prefix="plcgw-"))
     control = control_dir / "control.sock"
     log = log_path.open("ab")
@@ -155,6 +163,7 @@ async def launch_mock_plc(
             int(ready["modbus_port"]),
             control,
             ready.get("opcua_endpoint", ""),
+            ready.get("opcua_certificate", ""),
         )
     finally:
         if process.returncode is None:

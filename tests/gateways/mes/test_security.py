@@ -22,12 +22,11 @@ import pytest_asyncio
 from argon2 import PasswordHasher
 from asyncua import Client, Server, ua
 from asyncua.crypto import security_policies
-from asyncua.crypto.cert_gen import setup_self_signed_certificate
 from asyncua.ua.uaerrors import UaStatusCodeError
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell import FakeClock, LoginResult, Role, Settings, SystemClock, load_settings
-from cell._certs import CertificateStore, thumbprint_of
+from cell._certs import CertificateStore, create_application_certificate, thumbprint_of
 from cell._types import AuditEntryDraft
 from cell.approval._identity import IdentityService, IdentityStore
 from gateways.mes._security import (
@@ -70,8 +69,15 @@ async def make_cert(folder: Path, name: str) -> ClientCert:
     await asyncio.to_thread(folder.mkdir, parents=True, exist_ok=True)
     uri = f"urn:test:{name}"
     cert, key = folder / f"{name}.der", folder / f"{name}.pem"
-    await setup_self_signed_certificate(
-        key, cert, uri, "127.0.0.1", [ExtendedKeyUsageOID.CLIENT_AUTH], {"commonName": name}
+    # The project's own maker: it dates the certificate from a few minutes back, so the
+    # servers' fake clocks (set when the fixture started) already find it valid.
+    await asyncio.to_thread(
+        create_application_certificate,
+        cert,
+        key,
+        common_name=name,
+        application_uri=uri,
+        usages=(ExtendedKeyUsageOID.CLIENT_AUTH,),
     )
     return ClientCert(cert, key, uri)
 

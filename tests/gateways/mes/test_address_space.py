@@ -20,6 +20,7 @@ from tests.gateways.mes.mes_support import (
     VENDOR_URI,
     Mes,
     connect,
+    job_order,
 )
 
 pytestmark = pytest.mark.timeout(90)
@@ -154,3 +155,16 @@ async def test_a_viewer_reads_but_may_not_call(shared_cell: RunningCell) -> None
         with pytest.raises(ua.UaStatusCodeError) as refused:
             await anonymous.control_call("Start", "ANY")
         assert refused.value.code == ua.StatusCodes.BadUserAccessDenied
+
+
+async def test_a_viewer_account_calling_store_is_refused_and_nothing_is_stored(
+    shared_cell: RunningCell,
+) -> None:
+    async with connect(shared_cell, user="viewer", password="viewer-sim") as viewer:
+        before = await viewer.job_list()
+        with pytest.raises(ua.UaStatusCodeError) as refused:
+            await viewer.store(job_order("VIEWER-1"))
+        assert refused.value.code == ua.StatusCodes.BadUserAccessDenied
+        assert await viewer.job_list() == before
+    jobs = shared_cell.client().get("/api/jobs").json()
+    assert all(job["id"] != "VIEWER-1" for job in jobs)

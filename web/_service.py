@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import AsyncIterator, Callable, Generator
-from typing import Any, Generic, TypeVar
+from collections.abc import AsyncIterator, Generator
+from typing import TypeVar
 
 import uvicorn
 
 from cell import (
     Actor,
-    CapabilityError,
     CellStatus,
     Exports,
     Feed,
@@ -45,6 +44,7 @@ from cell._approvaltypes import (
 )
 from cell._auditcaps import AuditReaderClient
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
+from cell._freshgrant import FreshGrant
 from cell._jobcaps import JobOrdersClient
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from web._app import create_app
@@ -54,7 +54,6 @@ from web._server import ConsoleServer
 log = logging.getLogger(__name__)
 
 C = TypeVar("C")
-REGRANT_RETRY_S = 0.5
 
 
 class _EmbeddedServer(ConsoleServer):
@@ -66,38 +65,10 @@ class _EmbeddedServer(ConsoleServer):
         yield
 
 
-class _FreshGrant(Generic[C]):
-    """The client of one granted capability, replaced after each revocation.
-
-    When the issuing service dies the launcher cuts our wrapper; calls through it fail (the
-    console answers 503) until the issuer is back and a fresh wrapper is in place.
-    """
-
-    def __init__(self, context: ServiceContext, name: str, make: Callable[[Any], C]) -> None:
-        self._context = context
-        self._name = name
-        self._make = make
-        self.client: C = make(context.grants.raw(name))
-
-    async def keep_fresh(self) -> None:
-        """Wait for each revocation and swap in a fresh client; runs for the service's life."""
-        grants = self._context.grants
-        while True:
-            await grants.revoked(self._name).wait()
-            log.warning("%s revoked; waiting for its service to come back", self._name)
-            try:
-                self.client = self._make(await grants.regrant(self._name))
-            except CapabilityError as err:
-                log.warning("regrant of %s failed (%s); trying again", self._name, err)
-                await self._context.clock.sleep(REGRANT_RETRY_S)
-                continue
-            log.info("%s is back", self._name)
-
-
 class _Identity:
     """IdentityPort over the current identity grant."""
 
-    def __init__(self, grant: _FreshGrant[IdentityClient]) -> None:
+    def __init__(self, grant: FreshGrant[IdentityClient]) -> None:
         self._grant = grant
 
     async def login(self, username: str, password: str, terminal: str) -> LoginResult:
@@ -116,7 +87,7 @@ class _Identity:
 class _UserAdmin:
     """UserAdminPort over the current userAdmin grant."""
 
-    def __init__(self, grant: _FreshGrant[UserAdminClient]) -> None:
+    def __init__(self, grant: FreshGrant[UserAdminClient]) -> None:
         self._grant = grant
 
     async def list_users(self, admin_token: str) -> UserListing:
@@ -151,7 +122,7 @@ class _UserAdmin:
 class _ApprovalDesk:
     """ApprovalDeskPort over the current approvalDesk grant."""
 
-    def __init__(self, grant: _FreshGrant[ApprovalDeskClient]) -> None:
+    def __init__(self, grant: FreshGrant[ApprovalDeskClient]) -> None:
         self._grant = grant
 
     async def pending(self) -> list[ApprovalRecord]:
@@ -178,7 +149,7 @@ class _ApprovalDesk:
 class _JobOrders:
     """JobOrdersPort over the current jobOrders grant."""
 
-    def __init__(self, grant: _FreshGrant[JobOrdersClient]) -> None:
+    def __init__(self, grant: FreshGrant[JobOrdersClient]) -> None:
         self._grant = grant
 
     async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
@@ -208,7 +179,7 @@ class _Alarms:
     """AlarmsPort over the current alarmView and alarmActions grants."""
 
     def __init__(
-        self, view: _FreshGrant[AlarmViewClient], actions: _FreshGrant[AlarmActionsClient]
+        self, view: FreshGrant[AlarmViewClient], actions: FreshGrant[AlarmActionsClient]
     ) -> None:
         self._view = view
         self._actions = actions
@@ -244,7 +215,7 @@ class _Alarms:
 class _AuditReader:
     """AuditPort over the current auditReader grant."""
 
-    def __init__(self, grant: _FreshGrant[AuditReaderClient]) -> None:
+    def __init__(self, grant: FreshGrant[AuditReaderClient]) -> None:
         self._grant = grant
 
     async def search(self, query: AuditQuery) -> list[AuditRecord]:
@@ -265,13 +236,13 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
     context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
-    identity = _FreshGrant(context, "identity", IdentityClient)
-    desk = _FreshGrant(context, "approvalDesk", ApprovalDeskClient)
-    orders = _FreshGrant(context, "jobOrders", JobOrdersClient)
-    alarm_view = _FreshGrant(context, "alarmView", AlarmViewClient)
-    alarm_actions = _FreshGrant(context, "alarmActions", AlarmActionsClient)
-    audit_reader = _FreshGrant(context, "auditReader", AuditReaderClient)
-    user_admin = _FreshGrant(context, "userAdmin", UserAdminClient)
+    identity = FreshGrant(context, "identity", IdentityClient)
+    desk = FreshGrant(context, "approvalDesk", ApprovalDeskClient)
+    orders = FreshGrant(context, "jobOrders", JobOrdersClient)
+    alarm_view = FreshGrant(context, "alarmView", AlarmViewClient)
+    alarm_actions = FreshGrant(context, "alarmActions", AlarmActionsClient)
+    audit_reader = FreshGrant(context, "auditReader", AuditReaderClient)
+    user_admin = FreshGrant(context, "userAdmin", UserAdminClient)
     for grant in (identity, desk, orders, alarm_view, alarm_actions, audit_reader, user_admin):
         context.tasks.create_task(grant.keep_fresh())
     app = create_app(

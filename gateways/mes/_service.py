@@ -39,8 +39,8 @@ from cell import (
     mirror_status,
     unknown_safety,
 )
+from cell._freshgrant import FreshGrant
 from gateways.mes._diagnostics import follow_diagnostics
-from gateways.mes._grants import FreshGrant
 from gateways.mes._nodesets import NodeSetsMissing, missing_files, nodeset_dir
 from gateways.mes._security import follow_trust_store
 from gateways.mes._server import MesServer

@@ -1,7 +1,8 @@
 """Granted capabilities that stay usable across restarts of the services that issue them.
 
-The same pattern as the web service's: when an issuer dies the launcher cuts our wrapper; calls
-through it fail until the issuer is back and a fresh client is in place.
+When an issuer dies the launcher cuts the holder's wrapper; calls through it fail (as
+`CapabilityError`, which the console answers as 503 and the MES server as a bad status) until the
+issuer is back and `keep_fresh` has put a fresh client in place.
 """
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ import logging
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
-from cell import CapabilityError, ServiceContext
+from cell._errors import CapabilityError
+from cell._runtime import ServiceContext
 
 log = logging.getLogger(__name__)
 

@@ -215,6 +215,8 @@ def test_abort_works_at_once_for_the_second_operator(running_cell: RunningCell) 
     wait_for(lambda: mock.registers(20, 1)[0] == 2, 5, what="robot idle")
 
 
+# Refusing bad requests happens in the console and the jobs service; the PLC link plays no part.
+@pytest.mark.parametrize("plc_protocol", ["modbus"])
 def test_bad_requests_are_clear_and_change_nothing(running_cell: RunningCell) -> None:
     op1 = running_cell.client("op1", "op1-sim")
     before = op1.get("/api/jobs").json()

@@ -522,7 +522,7 @@ def default_plc_client_uri() -> str:
 def _dedupe(names: Iterable[str]) -> list[str]:
     seen: list[str] = []
     for name in names:
-        # Wildcard addresses never name this host in a certificate.  # allow-bind
+        # Wildcard addresses never name this host in a certificate.
         if name and name not in seen and name not in {"0.0.0.0", "::"}:  # allow-bind
             seen.append(name)
     return seen

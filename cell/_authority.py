@@ -166,29 +166,22 @@ def service(name: str) -> ServiceSpec:
     raise KeyError(f"no service {name!r} in the authority table")
 
 
-def start_waves(
-    table: tuple[ServiceSpec, ...] = AUTHORITY,
-) -> tuple[tuple[ServiceSpec, ...], ...]:
-    """The rows in waves: each wave's services hold only what earlier waves serve, so the
-    services of one wave may start at the same time."""
-    waves: list[tuple[ServiceSpec, ...]] = []
+def start_order() -> tuple[ServiceSpec, ...]:
+    """The rows in an order where every issuer starts before its holders."""
+    done: list[ServiceSpec] = []
     names: set[str] = set()
-    pending = list(table)
+    pending = list(AUTHORITY)
     while pending:
-        ready = tuple(s for s in pending if s.depends_on <= names)
+        ready = [s for s in pending if s.depends_on <= names]
         if not ready:
             raise ValueError(
                 "the authority table has a cycle: " + ", ".join(s.name for s in pending)
             )
-        waves.append(ready)
-        names.update(spec.name for spec in ready)
-        pending = [s for s in pending if s not in ready]
-    return tuple(waves)
-
-
-def start_order() -> tuple[ServiceSpec, ...]:
-    """The rows in an order where every issuer starts before its holders."""
-    return tuple(spec for wave in start_waves() for spec in wave)
+        for spec in ready:
+            done.append(spec)
+            names.add(spec.name)
+            pending.remove(spec)
+    return tuple(done)
 
 
 def render_markdown() -> str:

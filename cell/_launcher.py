@@ -29,7 +29,7 @@ import capnp
 
 from cell import _schema as schema
 from cell._alarmcaps import SupervisorEventsClient
-from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order, start_waves
+from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
 from cell._config import Settings, default_mockplc_control
 from cell._membrane import Revoker, revocable
@@ -184,13 +184,8 @@ class Launcher:
         try:
             if self._start_mock:
                 await self._start_mock_plc()
-            if self._table is AUTHORITY:
-                # Issuers before holders; the services of one wave start side by side.
-                for wave in start_waves():
-                    await self._start_wave(wave)
-            else:
-                for spec in self._table:
-                    await self._start(spec)
+            for spec in start_order() if self._table is AUTHORITY else self._table:
+                await self._start(spec)
         except BaseException:
             await self.aclose()
             raise
@@ -287,16 +282,6 @@ class Launcher:
         return len(cut)
 
     # ----------------------------------------------------------------- processes
-
-    async def _start_wave(self, wave: tuple[ServiceSpec, ...]) -> None:
-        """Start the services of one wave at the same time; the first failure is raised as
-        itself (a LaunchError naming the service), the others of the wave are cancelled."""
-        try:
-            async with asyncio.TaskGroup() as starting:
-                for spec in wave:
-                    starting.create_task(self._start(spec))
-        except BaseExceptionGroup as group:
-            raise group.exceptions[0] from None
 
     async def _start(self, spec: ServiceSpec) -> None:
         generation = (

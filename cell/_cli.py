@@ -20,6 +20,11 @@ _RUN_FLAGS = {
     "plc_port": ("--plc-port", int, "PLC Modbus TCP port (sim default 5020)"),
     "plc_protocol": ("--plc-protocol", str, "PLC link: modbus (default) or opcua"),
     "poll_period_ms": ("--poll-ms", int, "PLC poll period in ms (default 20)"),
+    "plc_data_age_limit_ms": (
+        "--plc-data-age-ms",
+        int,
+        "PLC data older than this reads DATA_STALE (default 200)",
+    ),
     "mockplc_control": ("--mockplc-control", str, "control socket of the mock PLC (sim)"),
     "mockplc_opcua_port": ("--mockplc-opcua-port", int, "mock PLC OPC UA port (sim default 4841)"),
 }

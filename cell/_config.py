@@ -39,6 +39,8 @@ class Settings:
     plc_port: int = 5020
     plc_unit: int = 1
     plc_timeout_s: float = 0.3
+    # PLC data older than this is not trusted: safety reads DATA_STALE (and commands are refused).
+    plc_data_age_limit_ms: int = 200
     poll_period_ms: int = 20
     # `[plc] opcua_endpoint` for protocol "opcua"; "" means the mock's, on plc_host at
     # mockplc_opcua_port (sim only: a real PLC link over OPC UA needs security, not there yet).
@@ -108,6 +110,7 @@ _TOML_SECTIONS = {
         "port": "plc_port",
         "unit": "plc_unit",
         "timeout_s": "plc_timeout_s",
+        "data_age_limit_ms": "plc_data_age_limit_ms",
         "poll_period_ms": "poll_period_ms",
         "opcua_endpoint": "plc_opcua_endpoint",
         "opcua_security": "plc_opcua_security",
@@ -230,6 +233,10 @@ def _check(settings: Settings) -> None:
         )
     if not 10 <= settings.web_seat_idle_s <= 86_400:
         raise ConfigError(f"web seat_idle_s: {settings.web_seat_idle_s} outside 10..86400")
+    if not 50 <= settings.plc_data_age_limit_ms <= 2000:
+        raise ConfigError(
+            f"plc data_age_limit_ms: {settings.plc_data_age_limit_ms} outside 50..2000"
+        )
     if not 5 <= settings.poll_period_ms <= 1000:
         raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
 

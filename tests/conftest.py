@@ -185,6 +185,8 @@ def cell_run_command(settings: Settings) -> list[str]:
         str(settings.mockplc_opcua_port),
         "--mockplc-control",
         settings.mockplc_control,
+        "--plc-data-age-ms",
+        str(settings.plc_data_age_limit_ms),
     ]
 
 

@@ -31,6 +31,7 @@ from gateways.plc._link import ModbusPlcLink
 from gateways.plc._opcua_link import OpcUaPlcLink
 from gateways.plc._opcua_security import OpcUaClientSecurity, read_user_file
 from gateways.plc._poller import PlcPoller
+from gateways.plc._safety import SafetyLimits
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +69,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         raise ValueError(f"PLC protocol {settings.plc_protocol!r} is not supported")
     safety: Feed[SafetySnapshot] = Feed(SafetySnapshot.unknown(source))
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
+    limits = SafetyLimits(data_age_limit_ms=settings.plc_data_age_limit_ms)
     async with (
         link,
         PlcPoller(
@@ -77,9 +79,16 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             on_safety=safety.publish,
             on_status=status.publish,
             poll_period_s=settings.poll_period_ms / 1000,
+            limits=limits,
         ) as poller,
     ):
-        executor = CommandExecutor(link, context.clock, poller.view, context.recorder())
+        executor = CommandExecutor(
+            link,
+            context.clock,
+            poller.view,
+            context.recorder(),
+            data_age_limit_ms=limits.data_age_limit_ms,
+        )
         log.info(
             "polling the PLC",
             extra={

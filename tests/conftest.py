@@ -85,7 +85,11 @@ def wait_for(predicate, timeout_s: float, interval_s: float = 0.02, what: str = 
 
 
 def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings:
-    """Settings for a simulated cell on free loopback ports, with its own state folder."""
+    """Settings for a simulated cell on free loopback ports, with its own state folder.
+
+    PLC data may be 500 ms old before it reads as stale (200 ms by default): these cells run
+    beside Chromium, other cells and pytest on two cores, and a stall of a few hundred ms would
+    trip safety mid-run (seen in CI). The default limit is what tests/gateways/plc checks."""
     control_dir = Path(f"/tmp/cell-test-{os.getpid()}-{free_port()}")
     control_dir.mkdir(mode=0o700)
     return Settings(
@@ -97,6 +101,7 @@ def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings
         mockplc_opcua_port=free_port(),
         mockplc_control=str(control_dir / "control.sock"),
         plc_protocol=plc_protocol,
+        plc_data_age_limit_ms=500,
     )
 
 

@@ -4,21 +4,17 @@ them → an in-process client (anonymous or logged in) or a real server."""
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import secrets
 from collections.abc import AsyncIterator
-from pathlib import Path
 
 import httpx
 import pytest
 import uvicorn
 from fastapi import FastAPI
 
-from cell import Settings
 from cell._clock import FakeClock
 from cell._feed import Feed
 from cell._types import AuditEntryDraft
-from tests.conftest import make_sim_settings
 from tests.web.web_support import (
     SIM_USERS,
     FakeApprovalDesk,
@@ -34,17 +30,6 @@ from tests.web.web_support import (
 )
 from web import create_app
 from web._server import ConsoleServer
-
-
-@pytest.fixture
-def sim_settings(tmp_path: Path, plc_protocol: str) -> Settings:
-    """A real cell for the console's tests: its PLC data may be 500 ms old before it reads as
-    stale (200 ms by default), because these tests run Chromium beside the whole cell on two
-    cores, and a stall of a few hundred ms would trip safety mid-run. Staleness itself is tested
-    in tests/gateways/plc with the default."""
-    return dataclasses.replace(
-        make_sim_settings(tmp_path / "state", plc_protocol), plc_data_age_limit_ms=500
-    )
 
 
 @pytest.fixture

@@ -235,16 +235,21 @@ class MockPlc:
     async def _scan_forever(self) -> None:
         loop = asyncio.get_running_loop()
         period_s = self._config.scan_period_ms / 1000
+        # Never two scans closer than half a period: a host stall that wakes the loop late makes
+        # that cycle late, not the next one follow it in a burst, as a PLC's cyclic task would not.
+        min_gap_s = period_s / 2
         deadline = loop.time()
+        last_scan_at: float | None = None
         while True:
             deadline += period_s
-            delay_s = deadline - loop.time()
-            if delay_s < 0:
+            if deadline < loop.time():
                 # Late (a busy host): skip ahead rather than scan in a burst to catch up.
                 self._scan_overruns += 1
                 deadline = loop.time()
-                delay_s = 0
-            await asyncio.sleep(delay_s)
+            if last_scan_at is not None:
+                deadline = max(deadline, last_scan_at + min_gap_s)
+            await asyncio.sleep(max(0.0, deadline - loop.time()))
+            last_scan_at = loop.time()
             self._scan_once()
             await self._show()
 

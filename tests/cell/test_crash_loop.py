@@ -24,7 +24,7 @@ from cell import Actor, CapabilityError, Settings, schema
 from cell._approvalcaps import ApprovalDeskClient
 from cell._approvaltypes import Signature
 from cell._jobcaps import JobOrdersClient
-from cell._jobtypes import JobOrder, Transition
+from cell._jobtypes import JobOrder, JobState, Transition
 from cell._launcher import Launcher
 from cell.audit import ledger_paths, search, verify
 
@@ -32,6 +32,7 @@ pytestmark = pytest.mark.timeout(600)
 
 KILLS = 50
 VICTIMS = ("cell.approval", "jobs", "gateways.plc")
+_WAITING = (JobState.NOT_ALLOWED_TO_START, JobState.ALLOWED_TO_START)
 T = TypeVar("T")
 
 
@@ -101,9 +102,10 @@ async def test_sigkill_at_random_points_never_executes_an_approval_twice(
         assert submitted.ok or "exists" in submitted.detail, submitted
         victim = VICTIMS[round_no % len(VICTIMS)]
         killer = asyncio.ensure_future(_kill_after(launcher, victim, rng.uniform(0.0, 2.0)))
-        # Sign this job's request as the second operator as soon as it shows up.
+        # Sign this job's request as the second operator as soon as it shows up, until the
+        # kill is over and the job is past its approval (or 3 s have gone by).
         deadline = time.monotonic() + 3.0
-        while not killer.done() or time.monotonic() < deadline:
+        while True:
             pending = await desk.call(lambda d: d.pending())
             for record in pending:
                 if record.request.job_order_id == job_id:
@@ -112,7 +114,9 @@ async def test_sigkill_at_random_points_never_executes_an_approval_twice(
                             r.approval_id, Signature("op2", "op2-sim", "approve")
                         )
                     )
-            if time.monotonic() > deadline and killer.done():
+            if killer.done() and (
+                time.monotonic() > deadline or await _past_approval(jobs, job_id)
+            ):
                 break
             await asyncio.sleep(0.05)
         victims_killed[await killer] += 1
@@ -121,6 +125,11 @@ async def test_sigkill_at_random_points_never_executes_an_approval_twice(
 
     assert sum(victims_killed.values()) == KILLS
     _assert_ledger_invariants(launcher)
+
+
+async def _past_approval(jobs: _Holder, job_id: str) -> bool:
+    status = await jobs.call(lambda j: j.get(job_id))
+    return status is not None and status.state not in _WAITING
 
 
 async def _kill_after(launcher: Launcher, victim: str, delay_s: float) -> str:
@@ -154,5 +163,8 @@ def _assert_ledger_invariants(launcher: Launcher) -> None:
         dispatched[(record.approval_id, record.action)] += 1
     twice = {key: n for key, n in dispatched.items() if n > 1}
     assert not twice, f"executed more than once: {twice}"
+    # And the loop did exercise execution: most rounds' approvals reached the PLC.
+    started = {approval for approval, action in dispatched if action == "cell.command.start"}
+    assert len(started) >= KILLS // 2, f"only {len(started)} of {KILLS} rounds started a cycle"
     crashes = [r for r in records if r.action == "service.crash"]
     assert len(crashes) >= KILLS

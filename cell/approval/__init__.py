@@ -20,6 +20,7 @@ from cell.approval._identity import (
     default_hasher,
     identity_db_path,
     normalize_user_name,
+    sim_hasher,
 )
 from cell.approval._leases import (
     CommandPort,
@@ -82,4 +83,5 @@ __all__ = [
     "identity_db_path",
     "normalize_user_name",
     "run_user_command",
+    "sim_hasher",
 ]

@@ -6,8 +6,10 @@ in an outbox table that the running service drains into the audit ledger (the le
 writer, so the command line cannot append to it itself).
 
 Passwords are hashed with argon2id (argon2-cffi's RFC 9106 low-memory profile: 64 MiB, t=3,
-p=4). Session tokens are random and only their SHA-256 is stored, so reading the database gives
-no usable token. Every login, failed login and logout goes to the ledger.
+p=4); the simulator, whose passwords are all published, hashes at a low cost instead (8 MiB, one
+pass), and a login never replaces a stronger hash with a weaker one. Session tokens are random
+and only their SHA-256 is stored, so reading the database gives no usable token. Every login,
+failed login and logout goes to the ledger.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from argon2 import PasswordHasher
+from argon2 import PasswordHasher, extract_parameters
 from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatchError
 
 from cell._approvaltypes import LoginResult, Role, Session, UserInfo
@@ -98,6 +100,28 @@ def identity_db_path(state_dir: Path) -> Path:
 def default_hasher() -> PasswordHasher:
     """The production hasher: argon2id, 64 MiB, 3 passes, 4 lanes (RFC 9106 low-memory)."""
     return PasswordHasher()
+
+
+def sim_hasher() -> PasswordHasher:
+    """The simulator's hasher: argon2id, 8 MiB, 1 pass, 1 lane.
+
+    Every simulated user's password is published (`op1-sim`, ...), so a costly hash would guard
+    nothing and cost about a second at every start of a simulated cell and a tenth of one at
+    every login and signature.
+    """
+    return PasswordHasher(time_cost=1, memory_cost=8 * 1024, parallelism=1)
+
+
+def _weaker_than(stored: str, hasher: PasswordHasher) -> bool:
+    """Whether `hasher` would make a stronger hash than the stored one (so replacing it is an
+    upgrade); a stored hash stronger in any parameter is kept."""
+    params = extract_parameters(stored)
+    return (
+        params.memory_cost <= hasher.memory_cost
+        and params.time_cost <= hasher.time_cost
+        and params.parallelism <= hasher.parallelism
+        and params.hash_len <= hasher.hash_len
+    )
 
 
 def normalize_user_name(name: str) -> str:
@@ -615,7 +639,11 @@ class IdentityService:
         # Made now, so not even the first unknown name answers slower than a known one.
         self._dummy_hash = self._store.hasher.hash(secrets.token_hex(16))
         if created:
-            log.info("sim: created the simulated cell's users %s", ", ".join(created))
+            log.info(
+                "sim: created the simulated cell's users %s (their passwords are published and "
+                "hashed at the simulator's low cost)",
+                ", ".join(created),
+            )
         if not self.has_users():
             log.warning("no users exist, so nobody can log in or sign: %s", NO_USERS)
         return created
@@ -702,7 +730,7 @@ class IdentityService:
     def _upgrade_hash(self, username: str, stored: str, password: str) -> None:
         hasher = self._store.hasher
         try:
-            if hasher.check_needs_rehash(stored):
+            if hasher.check_needs_rehash(stored) and _weaker_than(stored, hasher):
                 self._store.replace_hash(username, stored, hasher.hash(password))
         except (InvalidHashError, sqlite3.Error) as err:
             log.warning("could not upgrade the hash of %r: %s", username, err)

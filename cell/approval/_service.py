@@ -37,6 +37,7 @@ from cell.approval._identity import (
     IdentityStore,
     default_hasher,
     identity_db_path,
+    sim_hasher,
 )
 from cell.approval._requests import ApprovalService
 from cell.approval._store import ApprovalStore, approvals_db_path
@@ -116,8 +117,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     context.tasks.create_task(mirror_safety(context.grants, safety, clock))
     context.tasks.create_task(mirror_status(context.grants, status, clock))
     record = context.recorder()
+    hasher = sim_hasher() if settings.sim else default_hasher()
     identity_store = IdentityStore(
-        identity_db_path(settings.state_path), default_hasher(), clock.wall_ns, actor="service"
+        identity_db_path(settings.state_path), hasher, clock.wall_ns, actor="service"
     )
     approval_store = ApprovalStore(approvals_db_path(settings.state_path))
     try:

@@ -17,6 +17,7 @@ from cell.approval import (
     LoginLimits,
     SessionPolicy,
     default_hasher,
+    sim_hasher,
 )
 from tests.cell.approval.conftest import FakeLedger, cheap_hasher
 
@@ -276,3 +277,24 @@ async def test_a_burst_of_parallel_guesses_is_locked_like_a_sequence(
     # At most one guess per hash slot beyond the limit gets checked before the lock holds.
     assert reasons.count("wrong_password") <= 6
     assert reasons.count("locked") >= 14
+
+
+async def test_a_login_never_replaces_a_stronger_hash_with_a_weaker_one(
+    tmp_path: Path, clock: FakeClock
+) -> None:
+    # A user added with the production hasher (`cell user add`) logs in to a simulated cell.
+    strong = IdentityStore(tmp_path / "identity.sqlite3", default_hasher(), clock.wall_ns, "test")
+    strong.add_user("alice", "a long enough password", frozenset({Role.OPERATOR}))
+    made = strong.password_hash("alice")
+    strong.close()
+    weak = IdentityStore(tmp_path / "identity.sqlite3", sim_hasher(), clock.wall_ns, "test")
+    service = IdentityService(weak, clock, FakeLedger())
+    assert (await service.login("alice", "a long enough password", "t")).ok
+    assert weak.password_hash("alice") == made
+    weak.close()
+
+
+def test_the_simulators_hasher_is_argon2id_at_low_cost() -> None:
+    hasher = sim_hasher()
+    assert hasher.type is Type.ID
+    assert hasher.hash("op1-sim").startswith("$argon2id$v=19$m=8192,t=1,p=1$")

@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import types
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol, Self
+from typing import Any, Protocol
 
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException, ModbusIOException
@@ -24,6 +22,8 @@ from gateways.plc._errors import (
     PlcLinkError,
     PlcTimeoutError,
 )
+from gateways.plc._lifecycle import LinkStatistics as LinkStatistics  # re-exported for the package
+from gateways.plc._lifecycle import ReconnectingLink
 from gateways.plc._registers import MAP_VERSION, STATUS_BLOCK, U16_MASK, UNIT_ID
 
 _log = logging.getLogger(__name__)
@@ -62,21 +62,7 @@ class PlcLink(Protocol):
         ...
 
 
-@dataclass(frozen=True, slots=True)
-class LinkStatistics:
-    """Counters of a PLC link, for diagnostics."""
-
-    up: bool
-    requests: int
-    failures: int
-    connects: int
-    reconnects: int
-    down_since_ns: int
-    last_outage_ms: int
-    last_cause: str
-
-
-class ModbusPlcLink:
+class ModbusPlcLink(ReconnectingLink):
     """An async context manager owning the one Modbus TCP connection to the PLC.
 
     A request never waits for a reconnect: while the link is down every call raises
@@ -99,6 +85,13 @@ class ModbusPlcLink:
     ) -> None:
         if timeout_s <= 0 or reconnect_delay_s <= 0 or reconnect_delay_max_s < reconnect_delay_s:
             raise ValueError("timeout and reconnect delays must be positive, max >= min")
+        super().__init__(
+            f"modbus://{host}:{port}",
+            clock=clock,
+            log=_log,
+            reconnect_delay_s=reconnect_delay_s,
+            reconnect_delay_max_s=reconnect_delay_max_s,
+        )
         self._host = host
         self._port = port
         self._clock = clock
@@ -108,100 +101,18 @@ class ModbusPlcLink:
         self._reconnect_delay_max_s = reconnect_delay_max_s
         self._client: Any = None
         self._lock = asyncio.Lock()
-        self._up = False
-        self._broken = asyncio.Event()
-        self._down_since_ns = 0
-        self._cause = ""
-        self._requests = 0
-        self._failures = 0
-        self._connects = 0
-        self._reconnects = 0
-        self._last_outage_ms = 0
-        self._tasks: asyncio.TaskGroup | None = None
-        self._keeper: asyncio.Task[None] | None = None
-        self._closed = False
 
-    @property
-    def address(self) -> str:
-        """The link as a URL, for logs and the snapshot's `source`."""
-        return f"modbus://{self._host}:{self._port}"
-
-    @property
-    def is_up(self) -> bool:
-        """Whether the connection currently works."""
-        return self._up
-
-    @property
-    def reconnects(self) -> int:
-        """How many times the connection has been re-established after a break."""
-        return self._reconnects
-
-    def statistics(self) -> LinkStatistics:
-        """Counters for the console and /metrics."""
-        return LinkStatistics(
-            up=self._up,
-            requests=self._requests,
-            failures=self._failures,
-            connects=self._connects,
-            reconnects=self._reconnects,
-            down_since_ns=0 if self._up else self._down_since_ns,
-            last_outage_ms=self._last_outage_ms,
-            last_cause=self._cause,
-        )
-
-    async def __aenter__(self) -> Self:
-        if self._tasks is not None:
-            raise RuntimeError("a ModbusPlcLink can be entered only once")
-        self._tasks = asyncio.TaskGroup()
-        await self._tasks.__aenter__()
-        self._down_since_ns = self._clock.monotonic_ns()
-        try:
-            connected = await self._connect()
-        except BaseException:
-            self._closed = True
-            self._drop_client()
-            await self._tasks.__aexit__(None, None, None)
-            raise
-        if connected:
+    async def _start(self) -> None:
+        self._health.starting()
+        if await self._connect():
             _log.info("PLC link %s connected", self.address, extra={"plc": self.address})
         else:
             # Not fatal: a gateway that starts before its PLC keeps trying in the background.
-            _log.warning(
-                "PLC link %s down: %s", self.address, self._cause, extra={"plc": self.address}
-            )
-            self._broken.set()
-        self._keeper = self._tasks.create_task(self._keep_connected(), name="plc-link-reconnect")
-        return self
+            self._health.down_at_start()
+        self._spawn(self._health.keep_connected(self._connect), name="plc-link-reconnect")
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: types.TracebackType | None,
-    ) -> None:
-        await self._close(exc_type, exc, tb)
-
-    async def aclose(self) -> None:
-        """Stop reconnecting and close the connection; safe to call twice."""
-        await self._close(None, None, None)
-
-    async def _close(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: types.TracebackType | None,
-    ) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._up = False
-        try:
-            if self._keeper is not None:
-                self._keeper.cancel()
-            if self._tasks is not None:
-                await self._tasks.__aexit__(exc_type, exc, tb)
-        finally:
-            self._drop_client()
+    async def _release(self) -> None:
+        self._drop_client()
 
     async def read_status_block(self) -> tuple[int, ...]:
         """Read the whole status block (registers 0..39) in one FC3 request."""
@@ -248,12 +159,12 @@ class ModbusPlcLink:
         `probe` is the reconnect's proving read, the only request allowed while the link is down.
         """
         async with self._lock:
-            usable = self._up or probe
+            usable = self._health.is_up or probe
             if not usable or self._client is None or not self._client.connected:
-                if self._up:
+                if self._health.is_up:
                     self._mark_broken("the PLC closed the connection")
-                raise PlcLinkError(self._down_text())
-            self._requests += 1
+                raise PlcLinkError(self._health.down_text())
+            self._health.counted_request()
             try:
                 response = await call(self._client)
             except ModbusIOException as err:
@@ -271,7 +182,7 @@ class ModbusPlcLink:
                 self._mark_broken(str(error))
                 raise error from err
             if response.isError():
-                self._failures += 1
+                self._health.counted_failure()
                 exception_code = int(getattr(response, "exception_code", 0))
                 function_code = int(getattr(response, "function_code", 0))
                 refusal = PlcExceptionResponse(
@@ -282,26 +193,13 @@ class ModbusPlcLink:
                 raise refusal
             return response
 
-    def _down_text(self) -> str:
-        down_ms = (self._clock.monotonic_ns() - self._down_since_ns) // 1_000_000
-        cause = self._cause or "not connected yet"
-        return f"PLC link {self.address} down for {down_ms} ms: {cause}"
-
     def _mark_broken(self, cause: str) -> None:
-        self._failures += 1
-        if not self._up:
-            # Already down (or a reconnect's proving read failed): the same outage goes on.
-            return
-        self._up = False
-        self._cause = cause
-        self._drop_client()
-        self._broken.set()
-        self._down_since_ns = self._clock.monotonic_ns()
-        _log.warning("PLC link %s down: %s", self.address, cause, extra={"plc": self.address})
+        if self._health.broke(cause):
+            self._drop_client()
 
     def _on_transport(self, client: Any, connected: bool) -> None:
         # pymodbus reports a connection closed by the peer here; act only for the live client.
-        if not connected and client is self._client and self._up:
+        if not connected and client is self._client and self._health.is_up:
             self._mark_broken("the PLC closed the connection")
 
     def _drop_client(self) -> None:
@@ -335,8 +233,7 @@ class ModbusPlcLink:
             connected = False
             failure = f"cannot connect: {err}"
         if not connected:
-            self._failures += 1
-            self._cause = failure
+            self._health.attempt_failed(failure)
             self._drop_client()
             return False
         # A socket that accepts but never answers is not a link: prove it with one small read,
@@ -345,30 +242,12 @@ class ModbusPlcLink:
         try:
             await self._read(MAP_VERSION.address, 1, probe=True)
         except PlcLinkError as err:
-            self._cause = f"connected, but the PLC does not answer: {err}"
+            # Not counted again: a proving read that went out counted its own failure.
+            cause = f"connected, but the PLC does not answer: {err}"
+            self._health.attempt_failed(cause, count_failure=False)
             self._drop_client()
             return False
         except PlcError:
             pass
-        self._up = True
-        self._connects += 1
-        self._broken.clear()
+        self._health.connected()
         return True
-
-    async def _keep_connected(self) -> None:
-        while True:
-            await self._broken.wait()
-            delay_s = self._reconnect_delay_s
-            while True:
-                await self._clock.sleep(delay_s)
-                if await self._connect():
-                    break
-                delay_s = min(2 * delay_s, self._reconnect_delay_max_s)
-            self._reconnects += 1
-            self._last_outage_ms = (self._clock.monotonic_ns() - self._down_since_ns) // 1_000_000
-            _log.info(
-                "PLC link %s recovered after %d ms",
-                self.address,
-                self._last_outage_ms,
-                extra={"plc": self.address, "outage_ms": self._last_outage_ms},
-            )

@@ -25,9 +25,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import types
 from collections.abc import Sequence
-from typing import Any, Self
+from typing import Any
 
 from asyncua import Client, ua
 from asyncua.ua.uaerrors import UaError, UaStatusCodeError
@@ -40,7 +39,7 @@ from gateways.plc._errors import (
     PlcStatusRefusal,
     PlcTimeoutError,
 )
-from gateways.plc._link import LinkStatistics
+from gateways.plc._lifecycle import ReconnectingLink
 from gateways.plc._opcua_security import (
     REFUSED_BY_PLC,
     OpcUaClientSecurity,
@@ -80,12 +79,13 @@ _SESSION_LOST = frozenset(
 _VARIABLE_AT: dict[int, str] = {p.address: p.name for p in REGISTER_MAP if p.words == 1}
 
 
-class OpcUaPlcLink:
+class OpcUaPlcLink(ReconnectingLink):
     """An async context manager owning the one OPC UA session to the PLC (a `PlcLink`).
 
     Like the Modbus link, a request never waits for a reconnect: while the link is down every
     call raises `PlcLinkError` at once, a background task reconnects with exponential
-    back-off, and the break and the recovery are each logged once.
+    back-off, and the break and the recovery are each logged once. It is up while the session
+    works and the subscription is alive.
     """
 
     def __init__(
@@ -112,6 +112,13 @@ class OpcUaPlcLink:
             raise ValueError("timeouts must be positive and stale_after_s above a keep-alive")
         if reconnect_delay_s <= 0 or reconnect_delay_max_s < reconnect_delay_s:
             raise ValueError("reconnect delays must be positive, max >= min")
+        super().__init__(
+            endpoint,
+            clock=clock,
+            log=_log,
+            reconnect_delay_s=reconnect_delay_s,
+            reconnect_delay_max_s=reconnect_delay_max_s,
+        )
         self._endpoint = endpoint
         self._clock = clock
         self._security = security
@@ -124,8 +131,6 @@ class OpcUaPlcLink:
         # intervals, well inside the 100 ms heartbeat staleness, so a live PLC always is.
         self._fresh_ns = round(3 * publishing_interval_s * 1e9)
         self._stale_after_ns = round(stale_after_s * 1e9)
-        self._reconnect_delay_s = reconnect_delay_s
-        self._reconnect_delay_max_s = reconnect_delay_max_s
         self._client: Any = None
         self._namespace = 0
         self._image: tuple[int, ...] | None = None
@@ -133,23 +138,6 @@ class OpcUaPlcLink:
         self._subscription_id = -1
         self._last_publish_ns = 0
         self._publishes = 0
-        self._up = False
-        self._broken = asyncio.Event()
-        self._down_since_ns = 0
-        self._cause = ""
-        self._requests = 0
-        self._failures = 0
-        self._connects = 0
-        self._reconnects = 0
-        self._last_outage_ms = 0
-        self._tasks: asyncio.TaskGroup | None = None
-        self._workers: list[asyncio.Task[None]] = []
-        self._closed = False
-
-    @property
-    def address(self) -> str:
-        """The endpoint URL, for logs and the snapshot's `source`."""
-        return self._endpoint
 
     @property
     def security_policy(self) -> str:
@@ -157,47 +145,13 @@ class OpcUaPlcLink:
         return self._policy
 
     @property
-    def is_up(self) -> bool:
-        """Whether the session works and the subscription is alive."""
-        return self._up
-
-    @property
-    def reconnects(self) -> int:
-        """How many times the session has been re-established after a break."""
-        return self._reconnects
-
-    @property
     def publishes(self) -> int:
         """Publish responses (data changes and keep-alives) received so far."""
         return self._publishes
 
-    def statistics(self) -> LinkStatistics:
-        """Counters for the console and /metrics."""
-        return LinkStatistics(
-            up=self._up,
-            requests=self._requests,
-            failures=self._failures,
-            connects=self._connects,
-            reconnects=self._reconnects,
-            down_since_ns=0 if self._up else self._down_since_ns,
-            last_outage_ms=self._last_outage_ms,
-            last_cause=self._cause,
-        )
-
-    async def __aenter__(self) -> Self:
-        if self._tasks is not None:
-            raise RuntimeError("an OpcUaPlcLink can be entered only once")
-        self._tasks = asyncio.TaskGroup()
-        await self._tasks.__aenter__()
-        self._down_since_ns = self._clock.monotonic_ns()
-        try:
-            connected = await self._connect()
-        except BaseException:
-            self._closed = True
-            await self._drop_client()
-            await self._tasks.__aexit__(None, None, None)
-            raise
-        if connected:
+    async def _start(self) -> None:
+        self._health.starting()
+        if await self._connect():
             _log.info(
                 "PLC link %s connected (security %s)",
                 self.address,
@@ -205,46 +159,13 @@ class OpcUaPlcLink:
                 extra={"plc": self.address, "security_policy": self._policy},
             )
         else:
-            if self._cause != self._refusal_logged:  # a security refusal is logged already
-                _log.warning(
-                    "PLC link %s down: %s", self.address, self._cause, extra={"plc": self.address}
-                )
-            self._broken.set()
-        self._workers = [
-            self._tasks.create_task(self._keep_connected(), name="plc-opcua-reconnect"),
-            self._tasks.create_task(self._watch_publishes(), name="plc-opcua-staleness"),
-        ]
-        return self
+            # A security refusal is logged already, once.
+            self._health.down_at_start(logged=self._health.cause == self._refusal_logged)
+        self._spawn(self._health.keep_connected(self._connect), name="plc-opcua-reconnect")
+        self._spawn(self._watch_publishes(), name="plc-opcua-staleness")
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: types.TracebackType | None,
-    ) -> None:
-        await self._close(exc_type, exc, tb)
-
-    async def aclose(self) -> None:
-        """Stop reconnecting and close the session; safe to call twice."""
-        await self._close(None, None, None)
-
-    async def _close(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: types.TracebackType | None,
-    ) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._up = False
-        try:
-            for worker in self._workers:
-                worker.cancel()
-            if self._tasks is not None:
-                await self._tasks.__aexit__(exc_type, exc, tb)
-        finally:
-            await self._drop_client()
+    async def _release(self) -> None:
+        await self._drop_client()
 
     # -- the PlcLink protocol ----------------------------------------------------------------
 
@@ -256,8 +177,8 @@ class OpcUaPlcLink:
         """
         seen = self._publishes
         while True:
-            if not self._up or self._image is None:
-                raise PlcLinkError(self._down_text())
+            if not self._health.is_up or self._image is None:
+                raise PlcLinkError(self._health.down_text())
             now_ns = self._clock.monotonic_ns()
             silent_ns = now_ns - self._last_publish_ns
             if silent_ns <= self._fresh_ns or self._publishes != seen:
@@ -329,9 +250,9 @@ class OpcUaPlcLink:
     async def _request(self, what: str, service: str, params: Any) -> Any:
         """Run one Read or Write; the one place asyncua errors become gateway errors."""
         client = self._client
-        if not self._up or client is None:
-            raise PlcLinkError(self._down_text())
-        self._requests += 1
+        if not self._health.is_up or client is None:
+            raise PlcLinkError(self._health.down_text())
+        self._health.counted_request()
         try:
             call = client.uaclient.read if service == "read" else client.uaclient.write
             return await asyncio.wait_for(call(params), self._timeout_s)
@@ -343,7 +264,7 @@ class OpcUaPlcLink:
                 await self._mark_broken(str(lost))
                 raise lost from err
             # A service fault: the PLC answered and refused the whole request.
-            self._failures += 1
+            self._health.counted_failure()
             raise PlcStatusRefusal(
                 f"{what}: the PLC answered {code.name}",
                 status_code=code.value,
@@ -380,24 +301,12 @@ class OpcUaPlcLink:
     async def _on_connection_lost(self, exc: Exception) -> None:
         await self._mark_broken(f"the PLC closed the session ({exc!r})")
 
-    def _down_text(self) -> str:
-        down_ms = (self._clock.monotonic_ns() - self._down_since_ns) // 1_000_000
-        cause = self._cause or "not connected yet"
-        return f"PLC link {self.address} down for {down_ms} ms: {cause}"
-
     def _silence_text(self, silent_ns: int) -> str:
         return f"no data change or keep-alive from the PLC for {silent_ns // 1_000_000} ms"
 
     async def _mark_broken(self, cause: str) -> None:
-        self._failures += 1
-        if not self._up:
-            return
-        self._up = False
-        self._cause = cause
-        self._down_since_ns = self._clock.monotonic_ns()
-        self._broken.set()
-        _log.warning("PLC link %s down: %s", self.address, cause, extra={"plc": self.address})
-        await self._drop_client()
+        if self._health.broke(cause):
+            await self._drop_client()
 
     async def _drop_client(self) -> None:
         client, self._client = self._client, None
@@ -445,29 +354,25 @@ class OpcUaPlcLink:
             if err.code in REFUSED_BY_PLC:
                 await self._refused(describe_refusal(err.code))
                 return False
-            self._failures += 1
-            self._cause = f"cannot connect: {err!r}"
+            self._health.attempt_failed(f"cannot connect: {err!r}")
             await self._drop_client()
             return False
         except (TimeoutError, UaError, OSError, ConnectionError, ValueError) as err:
-            self._failures += 1
-            self._cause = f"cannot connect: {err!r}"
+            self._health.attempt_failed(f"cannot connect: {err!r}")
             await self._drop_client()
             return False
         client.connection_lost_callback = self._on_connection_lost
         self._refusal_logged = ""
-        self._up = True
-        self._connects += 1
-        self._broken.clear()
+        self._health.connected()
         return True
 
     async def _refused(self, reason: str) -> None:
         """A connection refused for a security reason: no session; say why once."""
-        self._failures += 1
-        self._cause = f"cannot connect: {reason}"
+        cause = f"cannot connect: {reason}"
+        self._health.attempt_failed(cause)
         await self._drop_client()
-        if self._cause != self._refusal_logged:
-            self._refusal_logged = self._cause
+        if cause != self._refusal_logged:
+            self._refusal_logged = cause
             _log.error(
                 "PLC link %s refused: %s",
                 self.address,
@@ -511,23 +416,5 @@ class OpcUaPlcLink:
         while True:
             await self._clock.sleep(self._publishing_interval_s)
             silent_ns = self._clock.monotonic_ns() - self._last_publish_ns
-            if self._up and silent_ns > self._stale_after_ns:
+            if self._health.is_up and silent_ns > self._stale_after_ns:
                 await self._mark_broken(self._silence_text(silent_ns))
-
-    async def _keep_connected(self) -> None:
-        while True:
-            await self._broken.wait()
-            delay_s = self._reconnect_delay_s
-            while True:
-                await self._clock.sleep(delay_s)
-                if await self._connect():
-                    break
-                delay_s = min(2 * delay_s, self._reconnect_delay_max_s)
-            self._reconnects += 1
-            self._last_outage_ms = (self._clock.monotonic_ns() - self._down_since_ns) // 1_000_000
-            _log.info(
-                "PLC link %s recovered after %d ms",
-                self.address,
-                self._last_outage_ms,
-                extra={"plc": self.address, "outage_ms": self._last_outage_ms},
-            )

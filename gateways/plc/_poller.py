@@ -6,13 +6,13 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
-import types
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
-from typing import Self, TypeVar
+from typing import TypeVar
 
 from cell import CellStatus, Clock, SafetyReason, SafetySnapshot
 from gateways.plc._errors import PlcError, PlcExceptionResponse, PlcImageError, PlcLinkError
+from gateways.plc._lifecycle import TaskGroupOwner
 from gateways.plc._link import PlcLink
 from gateways.plc._registers import SUP_HEARTBEAT, U16_MASK
 from gateways.plc._safety import (
@@ -88,7 +88,7 @@ class _FailureLog:
             _log.info("%s working again after %d ms", self._what, duration_ms)
 
 
-class PlcPoller:
+class PlcPoller(TaskGroupOwner):
     """An async context manager that polls the PLC and keeps SUP_HEARTBEAT moving.
 
     Callbacks hear of every change, in revision order, and of nothing else. A failed read
@@ -111,6 +111,7 @@ class PlcPoller:
     ) -> None:
         if poll_period_s <= 0 or sup_heartbeat_period_s <= 0:
             raise ValueError("poll and heartbeat periods must be positive")
+        super().__init__()
         self._link = link
         self._clock = clock
         self._source = source
@@ -146,9 +147,6 @@ class PlcPoller:
         self._heartbeat_log = _FailureLog(clock, f"SUP_HEARTBEAT write to {source}")
         self._callback_log = _FailureLog(clock, "safety/status subscriber callback")
         self._internal_log = _FailureLog(clock, "PLC poll (internal error)")
-        self._tasks: asyncio.TaskGroup | None = None
-        self._workers: list[asyncio.Task[None]] = []
-        self._closed = False
 
     def view(self) -> PlcView:
         """The newest derived state."""
@@ -180,43 +178,18 @@ class PlcPoller:
             heartbeat_failures=self._heartbeat_failures,
         )
 
-    async def __aenter__(self) -> Self:
-        if self._tasks is not None:
-            raise RuntimeError("a PlcPoller can be entered only once")
-        self._tasks = asyncio.TaskGroup()
-        await self._tasks.__aenter__()
-        self._workers = [
-            self._tasks.create_task(self._poll_forever(), name="plc-poll"),
-            self._tasks.create_task(self._heartbeat_forever(), name="plc-sup-heartbeat"),
-            self._tasks.create_task(self._watch_data_age_forever(), name="plc-data-age"),
-        ]
-        return self
+    async def _start(self) -> None:
+        self._spawn(self._poll_forever(), name="plc-poll")
+        self._spawn(self._heartbeat_forever(), name="plc-sup-heartbeat")
+        self._spawn(self._watch_data_age_forever(), name="plc-data-age")
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: types.TracebackType | None,
-    ) -> None:
-        await self._close(exc_type, exc, tb)
+    def _closing(self) -> None:
+        # Nothing to refuse: reads of the last view stay valid after close.
+        pass
 
-    async def aclose(self) -> None:
-        """Stop polling and writing the heartbeat; safe to call twice."""
-        await self._close(None, None, None)
-
-    async def _close(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: types.TracebackType | None,
-    ) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        for worker in self._workers:
-            worker.cancel()
-        if self._tasks is not None:
-            await self._tasks.__aexit__(exc_type, exc, tb)
+    async def _release(self) -> None:
+        # Nothing to free: the link belongs to whoever handed it in.
+        pass
 
     async def poll_once(self) -> None:
         """One poll: read, derive, publish on change (the loop calls this every period)."""

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import random
 import statistics
 import time
 from pathlib import Path
@@ -17,14 +16,11 @@ from pathlib import Path
 import capnp
 from pymodbus.client import AsyncModbusTcpClient
 
-from bench._support import control, pct, sim_settings
+from bench._support import estop_latencies, pct, print_table, safety_state, sim_settings
 from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, schema
 from cell._approvalcaps import ApprovalDeskClient, ApprovalRequestsClient
 from cell._approvaltypes import ApprovalAction, ApprovalRequest, Signature
-from cell._caps import SafetyStateClient
-from cell._feed import Feed
 from cell._launcher import Launcher
-from cell._mirror import unknown_safety
 
 
 def _rss_kib(pid: int) -> int:
@@ -61,36 +57,10 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
 
         # Safety reaction: PLC bit change (the mock's acknowledgement of the injection) to the
         # snapshot arriving at a subscriber in another process hop, through the launcher.
-        wrapper = await launcher._wrap_grant("alarms", "safetyState")
-        safety = SafetyStateClient(schema.safety.SafetyState._new_client(wrapper))
-        feed = Feed(unknown_safety())
-        subscription = await safety.mirror_into(feed)
-        control_path = settings.mockplc_control
-
-        async def wait_feed(ok: bool, timeout_s: float = 5.0) -> float:
-            deadline = time.perf_counter() + timeout_s
-            async for snapshot in feed.follow():
-                if snapshot.ok is ok:
-                    return time.perf_counter()
-                if time.perf_counter() > deadline:
-                    raise TimeoutError(f"safety never became ok={ok}")
-            raise AssertionError("feed ended")
-
-        await asyncio.wait_for(wait_feed(True), 10)
-        latencies: list[float] = []
-        phase = random.Random(7)
-        for _ in range(rounds):
-            # Inject at a random point of the poll cycle, not right after a poll.
-            await asyncio.sleep(phase.uniform(0, poll_s))
-            waiter = asyncio.ensure_future(wait_feed(False))
-            t0 = time.perf_counter()
-            await control(control_path, {"op": "inject", "kind": "estop", "args": {}})
-            t1 = await asyncio.wait_for(waiter, 5)
-            latencies.append(t1 - t0)
-            await control(control_path, {"op": "clear", "kind": "estop"})
-            await control(control_path, {"op": "inject", "kind": "safety-reset", "args": {}})
-            await asyncio.wait_for(wait_feed(True), 5)
-        await subscription.cancel()
+        safety = await safety_state(launcher)
+        latencies = await estop_latencies(
+            safety, settings.mockplc_control, poll_s, rounds, ready_timeout_s=10
+        )
         median_s, p99_s = statistics.median(latencies), pct(latencies, 0.99)
         rows.append(("poll period (baseline)", f"{poll_s * 1e3:.0f} ms", "1.00"))
         rows.append(
@@ -220,11 +190,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--rounds", type=int, default=50, help="repetitions per measurement")
     args = parser.parse_args()
-    rows = asyncio.run(capnp.run(_bench(max(5, min(args.rounds, 1000)))))
-    width = max(len(r[0]) for r in rows)
-    print(f"{'measurement':<{width}}  {'value':>12}  ratio")
-    for name, value, ratio in rows:
-        print(f"{name:<{width}}  {value:>12}  {ratio}")
+    print_table(asyncio.run(capnp.run(_bench(max(5, min(args.rounds, 1000))))))
 
 
 if __name__ == "__main__":

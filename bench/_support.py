@@ -1,17 +1,24 @@
 """What the benchmarks share: free loopback ports, percentiles, the mock PLC's control socket,
-and settings for a simulated cell in a fresh temporary state directory."""
+settings for a simulated cell in a fresh temporary state directory, the e-stop-to-subscriber
+measurement and the printed table."""
 
 from __future__ import annotations
 
 import asyncio
 import json
 import os
+import random
 import socket
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
-from cell import Settings
+from cell import Settings, schema
+from cell._caps import SafetyStateClient
+from cell._feed import Feed
+from cell._launcher import Launcher
+from cell._mirror import unknown_safety
 
 
 def free_port() -> int:
@@ -25,6 +32,14 @@ def pct(values: list[float], q: float) -> float:
     """The q-quantile by nearest rank (q=0.99 of 100 values is the largest)."""
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+def print_table(rows: list[tuple[str, str, str]]) -> None:
+    """Print (measurement, value, ratio) rows as one aligned table."""
+    width = max(len(r[0]) for r in rows)
+    print(f"{'measurement':<{width}}  {'value':>12}  ratio")
+    for name, value, ratio in rows:
+        print(f"{name:<{width}}  {value:>12}  {ratio}")
 
 
 async def control(path: str, message: dict[str, object]) -> dict[str, Any]:
@@ -50,3 +65,45 @@ def sim_settings(prefix: str) -> Settings:
         plc_port=free_port(),
         mockplc_control=str(control_dir / "control.sock"),
     )
+
+
+async def safety_state(launcher: Launcher) -> SafetyStateClient:
+    """The safetyState capability as the alarm service holds it, through the launcher."""
+    wrapper = await launcher._wrap_grant("alarms", "safetyState")
+    return SafetyStateClient(schema.safety.SafetyState._new_client(wrapper))
+
+
+async def estop_latencies(
+    safety: SafetyStateClient, control_path: str, poll_s: float, rounds: int, ready_timeout_s: float
+) -> list[float]:
+    """Seconds from each injected e-stop to its snapshot reaching a subscriber of `safety`.
+
+    The first wait for a safe cell is bounded by `ready_timeout_s`; every later wait by 5 s.
+    """
+    feed = Feed(unknown_safety())
+    subscription = await safety.mirror_into(feed)
+
+    async def wait_feed(ok: bool, timeout_s: float = 5.0) -> float:
+        deadline = time.perf_counter() + timeout_s
+        async for snapshot in feed.follow():
+            if snapshot.ok is ok:
+                return time.perf_counter()
+            if time.perf_counter() > deadline:
+                raise TimeoutError(f"safety never became ok={ok}")
+        raise AssertionError("feed ended")
+
+    await asyncio.wait_for(wait_feed(True), ready_timeout_s)
+    latencies: list[float] = []
+    phase = random.Random(7)
+    for _ in range(rounds):
+        # Inject at a random point of the poll cycle, not right after a poll.
+        await asyncio.sleep(phase.uniform(0, poll_s))
+        waiter = asyncio.ensure_future(wait_feed(False))
+        t0 = time.perf_counter()
+        await control(control_path, {"op": "inject", "kind": "estop", "args": {}})
+        latencies.append(await asyncio.wait_for(waiter, 5) - t0)
+        await control(control_path, {"op": "clear", "kind": "estop"})
+        await control(control_path, {"op": "inject", "kind": "safety-reset", "args": {}})
+        await asyncio.wait_for(wait_feed(True), 5)
+    await subscription.cancel()
+    return latencies

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
-import random
 import statistics
 import time
 
@@ -19,47 +18,17 @@ import capnp
 from asyncua import Client, ua
 from pymodbus.client import AsyncModbusTcpClient
 
-from bench._support import control, free_port, pct, sim_settings
-from cell import schema
-from cell._caps import SafetyStateClient
-from cell._feed import Feed
+from bench._support import (
+    estop_latencies,
+    free_port,
+    pct,
+    print_table,
+    safety_state,
+    sim_settings,
+)
 from cell._launcher import Launcher
-from cell._mirror import unknown_safety
 
 _NAMESPACE_URI = "urn:cell-supervisor:mockplc"
-
-
-async def _estop_latencies(
-    launcher: Launcher, control_path: str, poll_s: float, rounds: int
-) -> list[float]:
-    wrapper = await launcher._wrap_grant("alarms", "safetyState")
-    safety = SafetyStateClient(schema.safety.SafetyState._new_client(wrapper))
-    feed = Feed(unknown_safety())
-    subscription = await safety.mirror_into(feed)
-
-    async def wait_feed(ok: bool, timeout_s: float = 5.0) -> float:
-        deadline = time.perf_counter() + timeout_s
-        async for snapshot in feed.follow():
-            if snapshot.ok is ok:
-                return time.perf_counter()
-            if time.perf_counter() > deadline:
-                raise TimeoutError(f"safety never became ok={ok}")
-        raise AssertionError("feed ended")
-
-    await asyncio.wait_for(wait_feed(True), 15)
-    latencies: list[float] = []
-    phase = random.Random(7)
-    for _ in range(rounds):
-        await asyncio.sleep(phase.uniform(0, poll_s))
-        waiter = asyncio.ensure_future(wait_feed(False))
-        t0 = time.perf_counter()
-        await control(control_path, {"op": "inject", "kind": "estop", "args": {}})
-        latencies.append(await asyncio.wait_for(waiter, 5) - t0)
-        await control(control_path, {"op": "clear", "kind": "estop"})
-        await control(control_path, {"op": "inject", "kind": "safety-reset", "args": {}})
-        await asyncio.wait_for(wait_feed(True), 5)
-    await subscription.cancel()
-    return latencies
 
 
 async def _bare_asyncua_read(endpoint: str, count: int) -> float:
@@ -111,8 +80,12 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
                 endpoint = f"opc.tcp://127.0.0.1:{settings.mockplc_opcua_port}/"
                 bare["opcua"] = await _bare_asyncua_read(endpoint, 300)
             bare["modbus"] = await _bare_modbus_read(settings.plc_port, 300)
-            results[protocol] = await _estop_latencies(
-                launcher, settings.mockplc_control, poll_s, rounds
+            results[protocol] = await estop_latencies(
+                await safety_state(launcher),
+                settings.mockplc_control,
+                poll_s,
+                rounds,
+                ready_timeout_s=15,
             )
     base = bare["opcua"]
     rows.append(("bare asyncua read of Status[40] (baseline)", f"{base * 1e3:.3f} ms", "1.00"))
@@ -149,11 +122,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--rounds", type=int, default=50, help="e-stops per link")
     args = parser.parse_args()
-    rows = asyncio.run(capnp.run(_bench(max(5, min(args.rounds, 1000)))))
-    width = max(len(r[0]) for r in rows)
-    print(f"{'measurement':<{width}}  {'value':>12}  ratio")
-    for name, value, ratio in rows:
-        print(f"{name:<{width}}  {value:>12}  {ratio}")
+    print_table(asyncio.run(capnp.run(_bench(max(5, min(args.rounds, 1000))))))
 
 
 if __name__ == "__main__":

@@ -6,12 +6,10 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import AsyncIterator, Generator
-from typing import TypeVar
 
 import uvicorn
 
 from cell import (
-    Actor,
     CellStatus,
     Exports,
     Feed,
@@ -22,23 +20,13 @@ from cell import (
     unknown_safety,
 )
 from cell._alarmcaps import AlarmActionsClient, AlarmViewClient
-from cell._alarmtypes import (
-    ActionResult,
-    AlarmAction,
-    AlarmInfo,
-    AlarmKpis,
-    JournalEntry,
-    JournalQuery,
-)
 from cell._approvalcaps import ApprovalDeskClient, IdentityClient, UserAdminClient
 from cell._approvaltypes import (
     AdminResult,
     ApprovalRecord,
     Decision,
     LeaseInfo,
-    LoginResult,
     Role,
-    Session,
     Signature,
     UserListing,
 )
@@ -46,14 +34,12 @@ from cell._auditcaps import AuditReaderClient
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._freshgrant import FreshGrant
 from cell._jobcaps import JobOrdersClient
-from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
+from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay
 from web._app import create_app
 from web._secret import load_or_create_secret, secret_path
 from web._server import ConsoleServer
 
 log = logging.getLogger(__name__)
-
-C = TypeVar("C")
 
 
 class _EmbeddedServer(ConsoleServer):
@@ -63,25 +49,6 @@ class _EmbeddedServer(ConsoleServer):
     def capture_signals(self) -> Generator[None, None, None]:
         """Leave signals to the service runtime."""
         yield
-
-
-class _Identity:
-    """IdentityPort over the current identity grant."""
-
-    def __init__(self, grant: FreshGrant[IdentityClient]) -> None:
-        self._grant = grant
-
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
-        """Relay a login."""
-        return await self._grant.client.login(username, password, terminal)
-
-    async def check(self, token: str, touch: bool = True) -> Session | None:
-        """Relay a session check."""
-        return await self._grant.client.check(token, touch)
-
-    async def logout(self, token: str) -> None:
-        """Relay a logout."""
-        await self._grant.client.logout(token)
 
 
 class _UserAdmin:
@@ -146,72 +113,6 @@ class _ApprovalDesk:
         return await self._grant.client.revoke_lease(lease_id, signature)
 
 
-class _JobOrders:
-    """JobOrdersPort over the current jobOrders grant."""
-
-    def __init__(self, grant: FreshGrant[JobOrdersClient]) -> None:
-        self._grant = grant
-
-    async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
-        """Relay."""
-        return await self._grant.client.submit(actor, order, start)
-
-    async def update(self, actor: Actor, order: JobOrder) -> TransitionResult:
-        """Relay."""
-        return await self._grant.client.update(actor, order)
-
-    async def control(
-        self, actor: Actor, job_order_id: str, transition: Transition, reason: str = ""
-    ) -> TransitionResult:
-        """Relay."""
-        return await self._grant.client.control(actor, job_order_id, transition, reason)
-
-    async def list(self) -> list[JobStatus]:
-        """Relay."""
-        return await self._grant.client.list()
-
-    async def get(self, job_order_id: str) -> JobStatus | None:
-        """Relay."""
-        return await self._grant.client.get(job_order_id)
-
-
-class _Alarms:
-    """AlarmsPort over the current alarmView and alarmActions grants."""
-
-    def __init__(
-        self, view: FreshGrant[AlarmViewClient], actions: FreshGrant[AlarmActionsClient]
-    ) -> None:
-        self._view = view
-        self._actions = actions
-
-    async def active(self) -> list[AlarmInfo]:
-        """Relay."""
-        return await self._view.client.active()
-
-    async def journal(self, query: JournalQuery) -> list[JournalEntry]:
-        """Relay."""
-        return await self._view.client.journal(query)
-
-    async def kpis(self, from_ns: int, to_ns: int) -> AlarmKpis:
-        """Relay."""
-        return await self._view.client.kpis(from_ns, to_ns)
-
-    async def act(
-        self,
-        key: str,
-        action: AlarmAction,
-        actor: Actor,
-        roles: frozenset[Role],
-        comment: str,
-        duration_s: int,
-        session_token: str = "",
-    ) -> ActionResult:
-        """Relay, with the person's session so the alarm service can verify it itself."""
-        return await self._actions.client.act(
-            key, action, actor, roles, comment, duration_s, session_token
-        )
-
-
 class _AuditReader:
     """AuditPort over the current auditReader grant."""
 
@@ -249,10 +150,10 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         safety=safety,
         cell=status,
         sim=settings.sim,
-        identity=_Identity(identity),
+        identity=IdentityRelay(identity),
         approvals=_ApprovalDesk(desk),
-        jobs=_JobOrders(orders),
-        alarms=_Alarms(alarm_view, alarm_actions),
+        jobs=JobOrdersRelay(orders),
+        alarms=AlarmsRelay(alarm_view, alarm_actions),
         audit=_AuditReader(audit_reader),
         users=_UserAdmin(user_admin),
         secret=secret,

@@ -163,6 +163,8 @@ class Launcher:
         self._pending_audit: list[AuditEntryDraft] = []
         self._audit_lock = asyncio.Lock()
         self._log_files: dict[str, Any] = {}
+        # Processes spawned ahead of their turn at start-up, waiting for their socket.
+        self._prestarted: dict[str, asyncio.subprocess.Process] = {}
         # Supervisor events in force, for the alarm service: restarting services, verify failures.
         self._restarting: set[str] = set()
         self._ledger_failed = False
@@ -181,10 +183,15 @@ class Launcher:
         fd = os.open(self._settings_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "w") as out:
             out.write(self._settings.to_json())
+        order = list(start_order() if self._table is AUTHORITY else self._table)
         try:
+            # Every service's process is spawned at once, so each loads its code while those
+            # before it start; it connects only once its socket exists (see `_start`).
+            for spec in order:
+                await self._prestart(spec)
             if self._start_mock:
                 await self._start_mock_plc()
-            for spec in start_order() if self._table is AUTHORITY else self._table:
+            for spec in order:
                 await self._start(spec)
         except BaseException:
             await self.aclose()
@@ -215,6 +222,9 @@ class Launcher:
             code = await self._terminate(instance)
             if spec.name != AUDIT:
                 await self._record("service.stop", "ok", {"service": spec.name, "exit_code": code})
+        for process in self._prestarted.values():
+            await self._terminate_process(process)
+        self._prestarted.clear()
         if self._mock is not None:
             await self._terminate_process(self._mock)
         for handle in self._log_files.values():
@@ -289,7 +299,7 @@ class Launcher:
         )
         instance = _Instance(spec=spec, generation=generation)
         self._instances[spec.name] = instance
-        socket_path = self._run_dir / f"{spec.name}.sock"
+        socket_path = self._socket_path(spec)
         with contextlib.suppress(FileNotFoundError):
             socket_path.unlink()
 
@@ -302,21 +312,9 @@ class Launcher:
 
         instance.server = await capnp.AsyncIoStream.create_unix_server(on_connect, str(socket_path))
         os.chmod(socket_path, 0o600)
-        instance.process = await asyncio.create_subprocess_exec(
-            self._python,
-            "-m",
-            spec.module,
-            "--host-socket",
-            str(socket_path),
-            "--settings",
-            str(self._settings_path),
-            stdin=asyncio.subprocess.DEVNULL,
-            stdout=asyncio.subprocess.DEVNULL,
-            stderr=asyncio.subprocess.PIPE,
-            preexec_fn=_die_with_parent,
-        )
+        prestarted = self._prestarted.pop(spec.name, None) if generation == 1 else None
+        instance.process = prestarted or await self._spawn_service(spec)
         instance.started_at = time.monotonic()
-        self._spawn(self._pump_log(spec.name, instance.process))
         exited = asyncio.ensure_future(instance.process.wait())
         ready = asyncio.ensure_future(instance.ready.wait())
         done, _ = await asyncio.wait(
@@ -357,6 +355,30 @@ class Launcher:
         )
         self._spawn(self._watch(instance))
         self._write_run_file()
+
+    def _socket_path(self, spec: ServiceSpec) -> Path:
+        return self._run_dir / f"{spec.name}.sock"
+
+    async def _spawn_service(self, spec: ServiceSpec) -> asyncio.subprocess.Process:
+        """Spawn a service's process; it connects to its socket as soon as that exists."""
+        process = await asyncio.create_subprocess_exec(
+            self._python,
+            "-m",
+            spec.module,
+            "--host-socket",
+            str(self._socket_path(spec)),
+            "--settings",
+            str(self._settings_path),
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            preexec_fn=_die_with_parent,
+        )
+        self._spawn(self._pump_log(spec.name, process))
+        return process
+
+    async def _prestart(self, spec: ServiceSpec) -> None:
+        self._prestarted[spec.name] = await self._spawn_service(spec)
 
     async def _watch(self, instance: _Instance) -> None:
         assert instance.process is not None

@@ -14,7 +14,8 @@ import contextlib
 import logging
 import signal
 import sys
-from collections.abc import AsyncIterator, Callable, Coroutine
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from contextlib import AbstractAsyncContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +33,10 @@ from cell._types import AuditEntryDraft
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+
+# How long a process spawned ahead of its turn waits for the launcher to open its socket: the
+# launcher gives the one service before it READY_TIMEOUT_S (30 s) to become ready.
+SOCKET_WAIT_S = 120.0
 
 
 @dataclass(frozen=True)
@@ -152,6 +157,9 @@ class ServiceTasks:
 
 
 BuildService = Callable[[ServiceContext], AbstractAsyncContextManager[Exports]]
+# Start-up work that needs no other service (loading an information model, say), done before
+# the process connects to the launcher, which spawns it ahead of its turn; it returns the build.
+PrepareService = Callable[[Settings], Awaitable[BuildService]]
 
 
 def _parse_args(argv: list[str]) -> argparse.Namespace:
@@ -163,13 +171,24 @@ def _parse_args(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def run_service(name: str, build: BuildService, argv: list[str] | None = None) -> None:
-    """Run one service process until SIGTERM/SIGINT or until the launcher goes away."""
+def run_service(
+    name: str,
+    build: BuildService | None = None,
+    argv: list[str] | None = None,
+    *,
+    prepare: PrepareService | None = None,
+) -> None:
+    """Run one service process until SIGTERM/SIGINT or until the launcher goes away.
+
+    The service is `build`, or what `prepare` returns once it has done its start-up work.
+    """
+    if (build is None) == (prepare is None):
+        raise TypeError("run_service takes either build or prepare")
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     configure_logging(name)
     settings = Settings.from_json(Path(args.settings).read_text())
     try:
-        asyncio.run(capnp.run(_serve(name, build, settings, Path(args.host_socket))))
+        asyncio.run(capnp.run(_serve(name, build, prepare, settings, Path(args.host_socket))))
     except KeyboardInterrupt:
         pass
     except CapabilityError as err:
@@ -177,12 +196,21 @@ def run_service(name: str, build: BuildService, argv: list[str] | None = None) -
         sys.exit(3)
 
 
-async def _serve(name: str, build: BuildService, settings: Settings, socket_path: Path) -> None:
+async def _serve(
+    name: str,
+    build: BuildService | None,
+    prepare: PrepareService | None,
+    settings: Settings,
+    socket_path: Path,
+) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(signum, stop.set)
-    stream = await capnp.AsyncIoStream.create_unix_connection(str(socket_path))
+    if prepare is not None:
+        build = await prepare(settings)
+    assert build is not None
+    stream = await _connect_to_launcher(socket_path)
     client = capnp.TwoPartyClient(stream)
     host = client.bootstrap().cast_as(schema.host.ServiceHost)
     response = await host.grants()
@@ -208,6 +236,21 @@ async def _serve(name: str, build: BuildService, settings: Settings, socket_path
             for pending in (launcher_gone, stop_wait):
                 pending.cancel()
             tasks.cancel_all()
+
+
+async def _connect_to_launcher(path: Path) -> Any:
+    """Connect to our socket, waiting while it is not there yet: the launcher spawns a process
+    ahead of its turn, so its code is loaded by then, and opens the socket when it is its turn."""
+    deadline = time.monotonic() + SOCKET_WAIT_S
+    while True:
+        try:
+            return await capnp.AsyncIoStream.create_unix_connection(str(path))
+        except (FileNotFoundError, ConnectionRefusedError):
+            if time.monotonic() > deadline:
+                raise CapabilityError(
+                    f"the launcher did not open {path} within {SOCKET_WAIT_S:.0f} s"
+                ) from None
+            await asyncio.sleep(0.005)
 
 
 @contextlib.asynccontextmanager

@@ -1,7 +1,7 @@
 """Entry point of the `gateways.mes` service process."""
 
 from cell import run_service
-from gateways.mes._service import build
+from gateways.mes._service import prepare
 
 if __name__ == "__main__":
-    run_service("gateways.mes", build)
+    run_service("gateways.mes", prepare=prepare)

@@ -212,8 +212,42 @@ def _fits(variant: ua.Variant, want: _Expected) -> bool:
 # -- the server -----------------------------------------------------------------------------
 
 
+@dataclass(frozen=True, slots=True)
+class MesModel:
+    """The information model, built and not yet served: an initialised asyncua server with the
+    companion NodeSets imported and the cell's machine in it (no method bound, not listening)."""
+
+    server: Server
+    nodes: MesNodes
+
+
+async def load_model(settings: Settings, nodeset_folder: Path) -> MesModel:
+    """Build the information model (about 1.5 s of CPU: asyncua's standard address space, then
+    the NodeSets); it needs no other service, so the process does it before it connects."""
+    return await _build_model(Server(), settings, nodeset_folder)
+
+
+async def _build_model(server: Server, settings: Settings, nodeset_folder: Path) -> MesModel:
+    server.iserver.max_session_timeout_ms = settings.opcua_session_timeout_s * 1000
+    server.iserver.bind_condition_methods = True  # before init(): ConditionRefresh
+    await server.init()
+    server.set_server_name(f"{settings.cell_name} cell supervisor")
+    server.set_endpoint(endpoint_of(settings))
+    await import_nodesets(server, nodeset_folder)
+    return MesModel(server, await build_address_space(server, settings))
+
+
+def endpoint_of(settings: Settings) -> str:
+    """The endpoint URL the server listens on."""
+    return f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}/"
+
+
 class MesServer:
-    """The OPC UA server: the address space, its methods and the loops that keep it current."""
+    """The OPC UA server: the address space, its methods and the loops that keep it current.
+
+    Given a `model` (from `load_model`) it serves that; otherwise `start` builds one from the
+    NodeSets in `nodeset_folder`.
+    """
 
     def __init__(
         self,
@@ -225,6 +259,7 @@ class MesServer:
         identity: IdentityPort,
         record: Recorder | None = None,
         alarms: AlarmsPort | None = None,
+        model: MesModel | None = None,
     ) -> None:
         self._settings = settings
         self._jobs = jobs
@@ -233,14 +268,15 @@ class MesServer:
         self._nodeset_folder = nodeset_folder
         self._identity = identity
         self._record = record
-        self._server = Server()
+        self._model = model
+        self._server = model.server if model is not None else Server()
         self._nodes: MesNodes | None = None
         self._late: set[asyncio.Task[Any]] = set()
         self._known: dict[str, JobStatus] | None = None
         self._event: Any = None
         self._alarms = alarms
         self._conditions: ConditionManager | None = None
-        self.endpoint = f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}/"
+        self.endpoint = endpoint_of(settings)
 
     @property
     def opcua(self) -> Server:
@@ -255,15 +291,14 @@ class MesServer:
         return self._nodes
 
     async def start(self) -> None:
-        """Build the address space and listen on the configured address."""
+        """Bind the methods, arm events, conditions and security, and listen on the configured
+        address (building the model first unless it was given)."""
+        model = self._model or await _build_model(
+            self._server, self._settings, self._nodeset_folder
+        )
+        self._model = None  # served once: a second start would bind everything twice
         server = self._server
-        server.iserver.max_session_timeout_ms = self._settings.opcua_session_timeout_s * 1000
-        server.iserver.bind_condition_methods = True  # before init(): ConditionRefresh
-        await server.init()
-        server.set_server_name(f"{self._settings.cell_name} cell supervisor")
-        server.set_endpoint(self.endpoint)
-        await import_nodesets(server, self._nodeset_folder)
-        self._nodes = await build_address_space(server, self._settings)
+        self._nodes = model.nodes
         await self._bind_methods(self._nodes)
         self._event = await server.get_event_generator(
             ua.NodeId(STATUS_EVENT_TYPE, self._nodes.ns.isa95), server.nodes.server

@@ -207,10 +207,13 @@ async def _serve(
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(signum, stop.set)
+    # Until it is connected the process only prepares and waits for its turn: a SIGTERM then
+    # (the launcher giving up on a start) ends it at once.
     if prepare is not None:
-        build = await prepare(settings)
-    assert build is not None
-    stream = await _connect_to_launcher(socket_path)
+        build = await _unless_stopped(prepare(settings), stop)
+    stream = await _unless_stopped(_connect_to_launcher(socket_path), stop)
+    if build is None or stream is None:
+        return
     client = capnp.TwoPartyClient(stream)
     host = client.bootstrap().cast_as(schema.host.ServiceHost)
     response = await host.grants()
@@ -236,6 +239,22 @@ async def _serve(
             for pending in (launcher_gone, stop_wait):
                 pending.cancel()
             tasks.cancel_all()
+
+
+async def _unless_stopped(work: Awaitable[T], stop: asyncio.Event) -> T | None:
+    """The result of `work`, or None (and `work` cancelled) once `stop` is set."""
+    task = asyncio.ensure_future(work)
+    stopped = asyncio.ensure_future(stop.wait())
+    try:
+        await asyncio.wait({task, stopped}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        stopped.cancel()
+    if not task.done():
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        return None
+    return task.result()
 
 
 async def _connect_to_launcher(path: Path) -> Any:

@@ -21,15 +21,16 @@ from cell._jobtypes import (
 from web._models import SubstateName, substate_out, wall_time
 
 LIMITS = JOB_ORDER_LIMITS
-_ID_FORBIDDEN = frozenset("/\\") | {chr(c) for c in range(0x20)} | {"\x7f"}
+_ID_FORBIDDEN = frozenset("\\") | {chr(c) for c in range(0x20)} | {"\x7f"}
 
 
 def _check_job_id(value: str) -> str:
-    # The id becomes a URL path segment (`/api/jobs/{id}`), so no slashes, and no spaces or
-    # control characters that would hide in a ledger line.
+    # No spaces or control characters, which would hide in a ledger line, and no backslash,
+    # which some clients turn into a slash in a URL. A slash is fine: an MES may number its
+    # orders "2026/12/001", and the job routes take the id percent-encoded (`web._jobs`).
     if any(char in _ID_FORBIDDEN or char.isspace() for char in value):
         raise PydanticCustomError(
-            "job_id", "id may not contain spaces, slashes or control characters"
+            "job_id", "id may not contain spaces, backslashes or control characters"
         )
     return value
 

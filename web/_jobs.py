@@ -116,7 +116,10 @@ async def create_job(
     )
 
 
-@router.get("/{job_id}", response_model=JobOut, responses={404: answer("No such job order.")})
+# `:path`, because an ISA-95 JobOrderID may hold a slash ("2026/12/001" from an MES); a client
+# sends it percent-encoded, which the server decodes before routing. The control routes end in
+# a fixed segment, so a slash in the id never makes them ambiguous.
+@router.get("/{job_id:path}", response_model=JobOut, responses={404: answer("No such job order.")})
 async def read_job(job_id: str, console: ConsoleDep) -> JobOut:
     """One job order with its results and its history."""
     job = await console.jobs.get(job_id)
@@ -155,7 +158,7 @@ def _add_control_route(segment: str, transition: Transition, summary: str) -> No
         )
 
     router.add_api_route(
-        f"/{{job_id}}/{segment}",
+        f"/{{job_id:path}}/{segment}",
         control_job,
         methods=["POST"],
         response_model=TransitionOut,

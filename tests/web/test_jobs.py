@@ -240,7 +240,7 @@ MALFORMED = [
     pytest.param({**JOB, "runs_planned": 10**9}, "runs_planned", id="runs too many"),
     pytest.param({**JOB, "id": "J" * 10_000}, "id", id="10 kB id"),
     pytest.param({**JOB, "id": ""}, "id", id="empty id"),
-    pytest.param({**JOB, "id": "a/b"}, "id", id="slash in id"),
+    pytest.param({**JOB, "id": "a\\b"}, "id", id="backslash in id"),
     pytest.param({**JOB, "id": "a b"}, "id", id="space in id"),
     pytest.param({**JOB, "program": 0}, "program", id="program 0"),
     pytest.param({**JOB, "program": 70_000}, "program", id="program too big"),
@@ -299,3 +299,19 @@ async def test_a_transition_reason_is_bounded(operator: LoggedIn, services: Serv
     assert response.status_code == 422
     assert response.json()["field"] == "reason"
     assert services.jobs.calls == []
+
+
+async def test_a_job_id_with_slashes_is_read_and_steered_like_any_other(
+    operator: LoggedIn, services: Services
+) -> None:
+    # An MES numbers its orders "2026/12/001"; the console encodes the id as one path segment.
+    created = await operator.post("/api/jobs", {**JOB, "id": "2026/12/001"})
+    assert created.status_code == 201
+    assert created.headers["location"] == "/api/jobs/2026%2F12%2F001"
+
+    read = await operator.get("/api/jobs/2026%2F12%2F001")
+    assert read.status_code == 200 and read.json()["id"] == "2026/12/001"
+    started = await operator.post("/api/jobs/2026%2F12%2F001/start")
+    assert started.status_code == 200 and started.json()["id"] == "2026/12/001"
+    (control,) = services.jobs.called("control")
+    assert control.args[1:] == ("2026/12/001", Transition.START, "")

@@ -21,7 +21,7 @@ from cell._approvaltypes import Role, Session
 from cell._types import Actor, AuditEntryDraft
 from web._console import Console, ConsoleDep
 from web._cookies import SESSION_COOKIE
-from web._errors import ApiError, LoginRequired, calling
+from web._errors import ApiError, LoginRequired, PageRefused, calling
 from web._roles import RouteRule, rule_for
 from web._seatledger import end_seat_of
 
@@ -116,6 +116,8 @@ async def authorise(
         )
         if rule.mutating:
             await _record_denial(console, request, session, reason)
+        if rule.page:
+            raise PageRefused(reason)
         raise ApiError(403, reason)
     if rule.path not in _NOT_ACTIVITY:
         # The person did something: a control seat they hold stays theirs.

@@ -93,6 +93,15 @@ class LoginRequired(Exception):
         self.stale_cookie = stale_cookie
 
 
+class PageRefused(Exception):
+    """A page the session's roles may not see: answered 403 with an HTML page that says why and
+    leads back, not with the API's JSON."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
 # While a service is down every poll of every open page answers 503: log at most one line per
 # service in this time (the grant keeper logs the revocation and the recovery themselves).
 OUTAGE_LOG_EVERY_S = 30.0
@@ -119,6 +128,13 @@ def install_error_handlers(app: FastAPI, *, secure_cookies: bool, clock: Clock) 
         if exc.stale_cookie:
             clear_session_cookie(response, secure=secure_cookies)
         return response
+
+    async def page_refused(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, PageRefused)
+        templates = request.app.state.console.templates
+        return templates.TemplateResponse(  # type: ignore[no-any-return]
+            request, "refused.html", {"reason": exc.reason}, status_code=403
+        )
 
     async def http_error(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, StarletteHTTPException)
@@ -161,6 +177,7 @@ def install_error_handlers(app: FastAPI, *, secure_cookies: bool, clock: Clock) 
 
     app.add_exception_handler(ApiError, api_error)
     app.add_exception_handler(LoginRequired, login_required)
+    app.add_exception_handler(PageRefused, page_refused)
     app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(RequestValidationError, invalid_request)
     app.add_exception_handler(CapabilityError, service_down)

@@ -119,6 +119,20 @@ async def test_a_viewer_may_read_everything(viewer: LoggedIn) -> None:
         assert response.status_code == expected, (_rule_id(rule), response.text)
 
 
+async def test_a_page_not_for_the_role_is_a_page_that_says_why(viewer: LoggedIn) -> None:
+    # A person who follows a link to a page they may not see gets a page, not the API's JSON.
+    response = await viewer.get("/users")
+    assert response.status_code == 403
+    assert response.headers["content-type"].startswith("text/html")
+    assert "This page is not for your role" in response.text
+    assert "your roles (viewer) may not do this; it needs admin" in response.text
+    assert 'href="/"' in response.text
+    assert "not a safety function" in response.text
+    # The API behind it still answers in its one error shape.
+    api = await viewer.get("/api/users")
+    assert api.status_code == 403 and "needs admin" in api.json()["error"]
+
+
 async def test_a_viewer_may_change_nothing(viewer: LoggedIn, services: Services) -> None:
     forbidden = [rule for rule in MUTATING if Role.VIEWER not in rule.roles]
     # All but logging out, and verifying the ledger (a POST only because it is slow).

@@ -415,6 +415,10 @@ class IdentityHandler(Protocol):
         """End a session."""
         ...
 
+    async def account_roles(self, username: str) -> frozenset[Role]:
+        """The roles of an enabled account; empty for an unknown or disabled one."""
+        ...
+
 
 class UserAdminHandler(Protocol):
     """What a UserAdmin server delegates to; each call verifies the admin's session itself."""
@@ -596,6 +600,11 @@ class IdentityServer(schema.identity.Identity.Server):  # type: ignore[misc]
     async def logout(self, token: str, **_: Any) -> None:
         """End a session."""
         await self._handler.logout(str(token))
+
+    async def accountRoles(self, username: str, _context: Any, **_: Any) -> None:
+        """The roles of an enabled account."""
+        roles = await self._handler.account_roles(str(username))
+        _context.results.roles = roles_to_wire(roles)
 
 
 class UserAdminServer(schema.identity.UserAdmin.Server):  # type: ignore[misc]
@@ -839,6 +848,12 @@ class IdentityClient:
     async def logout(self, token: str) -> None:
         """End the session; idempotent."""
         await self._cap.logout(token)
+
+    @rpc_call
+    async def account_roles(self, username: str) -> frozenset[Role]:
+        """The roles of an enabled account; empty for an unknown or disabled one."""
+        response = await self._cap.accountRoles(username)
+        return roles_from_wire(response.roles)
 
 
 class UserAdminClient:

@@ -121,3 +121,7 @@ class IdentityRelay:
     async def logout(self, token: str) -> None:
         """Relay a logout."""
         await self._grant.client.logout(token)
+
+    async def account_roles(self, username: str) -> frozenset[Role]:
+        """Relay an account check."""
+        return await self._grant.client.account_roles(username)

@@ -735,6 +735,10 @@ class IdentityService:
         except (InvalidHashError, sqlite3.Error) as err:
             log.warning("could not upgrade the hash of %r: %s", username, err)
 
+    async def account_roles(self, username: str) -> frozenset[Role]:
+        """The roles of an enabled account; empty for an unknown or disabled one."""
+        return self.roles_of(normalize_user_name(username)) or frozenset()
+
     def roles_of(self, username: str) -> frozenset[Role] | None:
         """The roles of an enabled user; None for an unknown or disabled one."""
         user = self._store.user(username)

@@ -44,6 +44,10 @@ interface Identity {
   # alive forever.
   logout @2 (token :Text) -> ();
   # Idempotent.
+  accountRoles @3 (username :Text) -> (roles :List(Role));
+  # The roles of an enabled account; empty for an unknown or disabled one. For re-checking a
+  # long-lived protocol session opened with the account's password (an OPC UA session), which
+  # must end when the account is disabled or loses its roles. Says no more than a login would.
 }
 
 struct UserRecord {

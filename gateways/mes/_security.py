@@ -28,12 +28,20 @@ The contract the server module codes against:
       AddReferences, DeleteReferences and TransferSubscriptions refused for everyone. A refusal
       is a ServiceFault BadUserAccessDenied for the whole request (asyncua's way).
 
-    `identity` is anything with `login(username, password, terminal) -> LoginResult` and
-    `logout(token)`: `cell.IdentityClient` in the service. `record` (the service's ledger
-    recorder) receives `opcua.session_activated`, `opcua.login_refused`,
-    `opcua.cert_rejected_unknown` and `opcua.cert_trusted_on_first_use` entries, and the command
-    line's trust changes found in the outbox at start. Keep following that outbox with
+    `identity` is anything with `login(username, password, terminal) -> LoginResult`,
+    `logout(token)` and `account_roles(username)`: `cell.IdentityClient` in the service.
+    `record` (the service's ledger recorder) receives `opcua.session_activated`,
+    `opcua.login_refused`, `opcua.cert_rejected_unknown` and `opcua.cert_trusted_on_first_use`
+    entries, and the command line's trust changes found in the outbox at start. Keep following
+    that outbox with
     `follow_trust_store(settings, record, clock)` as a task of the service.
+
+`follow_accounts(server, identity, clock, record=None)`
+    A task of the service: every `ACCOUNT_CHECK_S` (5 s) each open password session is checked
+    against its account (`identity.account_roles`); a session whose account was disabled or
+    whose OPC UA roles changed is closed (`opcua.session_ended` in the ledger), so the client's
+    next request fails and its reconnect logs in afresh. X.509 and anonymous sessions are
+    configured, not accounts, and are not re-checked.
 
 `MesUser(name, roles, via)` and `current_user() -> MesUser | None`
     The user of the session whose Call is being served, for use inside an **async** method
@@ -128,6 +136,8 @@ Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
 Via = Literal["password", "certificate", "anonymous"]
 
 LOGIN_TIMEOUT_S = 3.0  # below the asyncua client's 4 s request timeout
+# How often open password sessions are checked against their account (disabled, roles).
+ACCOUNT_CHECK_S = 5.0
 LEDGER_TIMEOUT_S = 2.0
 TRUST_STORE_PERIOD_S = 5.0
 OPCUA_ROLES = frozenset({Role.MES, Role.VIEWER, Role.ADMIN})
@@ -207,6 +217,10 @@ class IdentityPort(Protocol):
 
     async def logout(self, token: str) -> None:
         """End a session."""
+        ...
+
+    async def account_roles(self, username: str) -> frozenset[Role]:
+        """The roles of an enabled account; empty for an unknown or disabled one."""
         ...
 
 
@@ -839,6 +853,62 @@ class _Activation:
             person=name[:64],
             parameters={"via": verdict.kind, "reason": reason, "peer": peer},
         )
+
+
+async def follow_accounts(
+    server: Server, identity: IdentityPort, clock: Clock, record: Recorder | None = None
+) -> None:
+    """Every `ACCOUNT_CHECK_S`, end the OPC UA sessions whose account no longer holds what it
+    logged in with (`end_revoked_sessions`); runs until cancelled."""
+    ledger = _Ledger(record, clock)
+    while True:
+        await clock.sleep(ACCOUNT_CHECK_S)
+        await end_revoked_sessions(server, identity, clock, ledger)
+
+
+async def end_revoked_sessions(
+    server: Server, identity: IdentityPort, clock: Clock, ledger: _Ledger | None = None
+) -> int:
+    """End every password session whose account was disabled or whose OPC UA roles changed;
+    how many were ended.
+
+    Disabling an account ends its identity sessions at once, but an OPC UA session lives in
+    this process and was authorised once, at activation. While the identity service does not
+    answer, sessions are kept (and it is logged): a check that cannot be made ends nothing.
+    """
+    sessions = list(getattr(server.iserver, "_external_sessions", {}).values())
+    roles_now: dict[str, frozenset[Role]] = {}
+    ended = 0
+    for session in sessions:
+        user = _mes_user_of(getattr(session, "user", None))
+        if user is None or user.via != "password" or session.state == SessionState.Closed:
+            continue
+        if user.name not in roles_now:
+            try:
+                roles = await _within(clock, LOGIN_TIMEOUT_S, identity.account_roles(user.name))
+            except Exception as err:
+                log.warning("cannot re-check the OPC UA account %r now: %s", user.name, err)
+                continue
+            roles_now[user.name] = roles & OPCUA_ROLES
+        if roles_now[user.name] == user.roles:
+            continue
+        why = "disabled or without an OPC UA role" if not roles_now[user.name] else "roles changed"
+        log.warning(
+            "ending the OPC UA session of %s: the account is %s",
+            user.name,
+            why,
+            extra={"user": user.name, "terminal": user.terminal},
+        )
+        await session.close_session(True)
+        ended += 1
+        if ledger is not None:
+            await ledger.note(
+                "opcua.session_ended",
+                "ok",
+                person=user.name,
+                parameters={"reason": why, "terminal": user.terminal},
+            )
+    return ended
 
 
 def _channel_certificate(processor: Any) -> bytes:

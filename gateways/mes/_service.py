@@ -37,7 +37,7 @@ from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
 from cell._runtime import BuildService
 from gateways.mes._diagnostics import follow_diagnostics
 from gateways.mes._nodesets import NodeSetsMissing, missing_files, nodeset_dir
-from gateways.mes._security import follow_trust_store
+from gateways.mes._security import follow_accounts, follow_trust_store
 from gateways.mes._server import MesModel, MesServer, load_model
 
 log = logging.getLogger(__name__)
@@ -92,19 +92,21 @@ async def build(context: ServiceContext, model: MesModel | None = None) -> Async
     for grant in (orders, results, stop, identity, alarm_view, alarm_actions):
         context.tasks.create_task(grant.keep_fresh())
     record = context.recorder()
+    accounts = IdentityRelay(identity)
     server = MesServer(
         settings,
         _Jobs(orders, results),
         StopRelay(stop),
         context.clock,
         folder,
-        identity=IdentityRelay(identity),
+        identity=accounts,
         record=record,
         alarms=AlarmsRelay(alarm_view, alarm_actions),
         model=model,
     )
     await server.start()
     context.tasks.create_task(follow_trust_store(settings, record, context.clock))
+    context.tasks.create_task(follow_accounts(server.opcua, accounts, context.clock, record))
     context.tasks.create_task(server.follow_jobs())
     context.tasks.create_task(follow_diagnostics(server.opcua, context.clock))
     context.tasks.create_task(server.follow_cell(status, safety))

@@ -298,3 +298,13 @@ def test_the_simulators_hasher_is_argon2id_at_low_cost() -> None:
     hasher = sim_hasher()
     assert hasher.type is Type.ID
     assert hasher.hash("op1-sim").startswith("$argon2id$v=19$m=8192,t=1,p=1$")
+
+
+async def test_account_roles_are_those_of_an_enabled_account_only(
+    identity: IdentityService, identity_store: IdentityStore
+) -> None:
+    assert await identity.account_roles("op1") == frozenset({Role.OPERATOR})
+    assert await identity.account_roles(" OP1 ") == frozenset({Role.OPERATOR})
+    identity_store.set_disabled("op1", True)
+    assert await identity.account_roles("op1") == frozenset()
+    assert await identity.account_roles("nobody") == frozenset()

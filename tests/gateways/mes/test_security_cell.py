@@ -4,6 +4,7 @@ trust on first use, and a `cell certs reject` that the running gateway ledgers a
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -122,3 +123,51 @@ async def test_security_on_a_running_sim_cell(running_cell: RunningCell, tmp_pat
     assert actions["opcua.session_activated"]["person"] == "viewer"
     logins = [e for e in entries if e["action"] == "identity.login" and e["person"] == "viewer"]
     assert logins and logins[-1]["parameters"]["terminal"] == "opcua:127.0.0.1"
+
+
+async def test_an_account_disabled_in_the_console_loses_its_open_opc_ua_session(
+    running_cell: RunningCell, tmp_path: Path
+) -> None:
+    cell = running_cell
+    client = await client_for(cell, tmp_path, "mes", "mes-sim")
+    await client.connect()
+    try:
+        supervisor, vendor = await vendor_stop(client, cell)
+        state = await supervisor.get_child(f"{vendor}:CellState")
+        assert isinstance(await state.read_value(), str)
+
+        def disable_mes() -> int:
+            admin = cell.client("admin", "admin-sim")
+            try:
+                return admin.post("/api/users/mes/disable").status_code
+            finally:
+                admin.close()
+
+        assert await asyncio.to_thread(disable_mes) == 200
+
+        async def refused() -> bool:
+            try:
+                await state.read_value()
+            except (UaStatusCodeError, ConnectionError, TimeoutError):
+                return True
+            return False
+
+        # The gateway re-checks open password sessions every 5 s.
+        for _ in range(40):
+            if await refused():
+                break
+            await asyncio.sleep(0.5)
+        else:
+            pytest.fail("the disabled account's OPC UA session still reads after 20 s")
+    finally:
+        with contextlib.suppress(Exception):
+            await client.disconnect()
+
+    # Logging in again is refused too, and the ledger says whose session ended and why.
+    again = await client_for(cell, tmp_path, "mes", "mes-sim")
+    with pytest.raises(UaStatusCodeError):
+        await again.connect()
+    entries = await ledger_actions(cell)
+    ended = [e for e in entries if e["action"] == "opcua.session_ended"]
+    assert ended and ended[-1]["person"] == "mes"
+    assert "disabled" in ended[-1]["parameters"]["reason"]

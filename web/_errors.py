@@ -131,9 +131,9 @@ def install_error_handlers(app: FastAPI, *, secure_cookies: bool, clock: Clock) 
 
     async def page_refused(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, PageRefused)
-        templates = request.app.state.console.templates
-        return templates.TemplateResponse(  # type: ignore[no-any-return]
-            request, "refused.html", {"reason": exc.reason}, status_code=403
+        console = request.app.state.console
+        return console.templates.TemplateResponse(  # type: ignore[no-any-return]
+            request, "refused.html", {"reason": exc.reason, "sim": console.sim}, status_code=403
         )
 
     async def http_error(request: Request, exc: Exception) -> Response:

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import AsyncIterator, Iterator, Sequence
 from dataclasses import dataclass
@@ -90,8 +91,9 @@ def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings
     PLC data may be 500 ms old before it reads as stale (200 ms by default): these cells run
     beside Chromium, other cells and pytest on two cores, and a stall of a few hundred ms would
     trip safety mid-run (seen in CI). The default limit is what tests/gateways/plc checks."""
-    control_dir = Path(f"/tmp/cell-test-{os.getpid()}-{free_port()}")
-    control_dir.mkdir(mode=0o700)
+    # A fresh folder every time (mode 0700), short enough for a Unix socket path; a name made
+    # of the pid and a free port collided once, when the kernel handed the same port out twice.
+    control_dir = Path(tempfile.mkdtemp(prefix="cell-test-", dir="/tmp"))
     return Settings(
         sim=True,
         state_dir=str(state_dir),

@@ -108,7 +108,8 @@ def test_serve_inject_status_clear_and_stop(served: ServedMock) -> None:
     started_s = time.monotonic()
     served.process.send_signal(signal.SIGTERM)
     _, stderr = served.process.communicate(timeout=5)
-    assert time.monotonic() - started_s < 1.0
+    # Ended by its own handler, inside the 3 s the launcher grants before it kills.
+    assert time.monotonic() - started_s < 3.0
     assert served.process.returncode == 0
     logs = [json.loads(line) for line in stderr.splitlines()]
     assert {entry["service"] for entry in logs} == {"mockplc"}

@@ -8,6 +8,7 @@ itself recorded in the ledger with the person who asked for it.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import logging
@@ -208,14 +209,42 @@ def audit_csv(records: Iterable[AuditRecordOut]) -> str:
 _RECORDS_JSON = TypeAdapter(list[AuditRecordOut])
 
 
-def _attachment(console: Console, body: str | bytes, suffix: str, media_type: str) -> Response:
+def _attachment(
+    console: Console, export: _Export, body: str | bytes, suffix: str, media_type: str
+) -> Response:
     stamp = datetime.fromtimestamp(console.clock.wall_ns() // 1_000_000_000, tz=UTC)
     name = f"audit-ledger-{stamp:%Y%m%dT%H%M%SZ}.{suffix}"
     return Response(
         body,
         media_type=media_type,
-        headers={"Content-Disposition": f'attachment; filename="{name}"'},
+        headers={
+            "Content-Disposition": f'attachment; filename="{name}"',
+            "X-Audit-Entries": str(len(export.records)),
+            "X-Audit-Complete": "false" if export.older_left_out else "true",
+        },
     )
+
+
+@dataclass(frozen=True, slots=True)
+class _Export:
+    """The entries of an export, and whether older matching entries were left out by its limit."""
+
+    records: list[AuditRecordOut]
+    older_left_out: bool
+
+
+async def _export(console: Console, filters: AuditFilters, limit: int) -> _Export:
+    records = await _audit(console).search(filters.query(limit))
+    older = False
+    if records and len(records) >= limit:
+        # Full: does anything else match at or before the oldest entry's time? Entries can share
+        # a time, so ask for one more than the export holds at that time.
+        oldest_ns = min(record.time_ns for record in records)
+        at_oldest = sum(1 for record in records if record.time_ns == oldest_ns)
+        up_to_oldest = dataclasses.replace(filters, to_ns=oldest_ns + 1)
+        found = await _audit(console).search(up_to_oldest.query(at_oldest + 1))
+        older = len(found) > at_oldest
+    return _Export([record_out(record) for record in records], older)
 
 
 async def _search(console: Console, filters: AuditFilters, limit: int) -> list[AuditRecordOut]:
@@ -247,9 +276,14 @@ ExportLimitQ = Annotated[int, Query(ge=1, le=EXPORT_LIMIT_MAX)]
 async def export_csv(
     console: ConsoleDep, filters: FiltersDep, limit: ExportLimitQ = EXPORT_LIMIT_MAX
 ) -> Response:
-    """The same search as a CSV file, newest first; parameters as JSON text in one column."""
-    records = await _search(console, filters, limit)
-    return _attachment(console, audit_csv(records), "csv", "text/csv; charset=utf-8")
+    """The same search as a CSV file, newest first; parameters as JSON text in one column.
+
+    At most `limit` entries, the newest; the `X-Audit-Complete` header says `false` when older
+    matching entries were left out (narrow the time range, or export again with `to` set to
+    the oldest entry's time).
+    """
+    export = await _export(console, filters, limit)
+    return _attachment(console, export, audit_csv(export.records), "csv", "text/csv; charset=utf-8")
 
 
 @router.get(
@@ -260,9 +294,13 @@ async def export_csv(
 async def export_json(
     console: ConsoleDep, filters: FiltersDep, limit: ExportLimitQ = EXPORT_LIMIT_MAX
 ) -> Response:
-    """The same search as a JSON file: an array of entries as `GET /api/audit` gives them."""
-    records = await _search(console, filters, limit)
-    return _attachment(console, _RECORDS_JSON.dump_json(records), "json", "application/json")
+    """The same search as a JSON file: an array of entries as `GET /api/audit` gives them.
+
+    At most `limit` entries, the newest; `X-Audit-Complete` as for the CSV export.
+    """
+    export = await _export(console, filters, limit)
+    body = _RECORDS_JSON.dump_json(export.records)
+    return _attachment(console, export, body, "json", "application/json")
 
 
 @router.post(

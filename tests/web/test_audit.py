@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
 import io
 import secrets
 from collections.abc import AsyncIterator
@@ -302,3 +303,31 @@ async def test_a_console_without_the_ledger_says_the_audit_service_is_unavailabl
 
     assert response.status_code == 503
     assert response.json() == {"error": "the audit service is unavailable, try again"}
+
+
+async def test_an_export_says_whether_older_entries_were_left_out(
+    auditor: LoggedIn, ledger: FakeLedger
+) -> None:
+    whole = await auditor.get("/api/audit/export.json")
+    assert whole.headers["x-audit-entries"] == "5"
+    assert whole.headers["x-audit-complete"] == "true"
+
+    newest = await auditor.get("/api/audit/export.csv", params={"limit": 3})
+    assert newest.headers["x-audit-entries"] == "3"
+    assert newest.headers["x-audit-complete"] == "false"
+    # Exactly as many as match: nothing was left out.
+    logins = await auditor.get(
+        "/api/audit/export.json", params={"limit": 3, "action": "identity.login"}
+    )
+    assert len(logins.json()) == 3
+    assert logins.headers["x-audit-complete"] == "true"
+
+    # Two entries at the same time, the limit taking only one: the other is not lost silently.
+    twin = dataclasses.replace(ledger.records[0], seq=6, action="job.store")
+    ledger.records.append(dataclasses.replace(twin, time_ns=ledger.records[0].time_ns))
+    ledger.records[0] = dataclasses.replace(ledger.records[0], action="job.store")
+    same_time = await auditor.get(
+        "/api/audit/export.json", params={"limit": 2, "action": "job.store"}
+    )
+    assert len(same_time.json()) == 2
+    assert same_time.headers["x-audit-complete"] == "false"

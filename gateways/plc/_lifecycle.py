@@ -148,6 +148,11 @@ class LinkHealth:
         self._last_outage_ms = 0
 
     @property
+    def address(self) -> str:
+        """The link as a URL."""
+        return self._address
+
+    @property
     def is_up(self) -> bool:
         """Whether the link currently works."""
         return self._up
@@ -261,29 +266,14 @@ class ReconnectingLink(TaskGroupOwner):
     and marks the link down as closing begins, so no request starts while the workers stop.
     """
 
-    def __init__(
-        self,
-        address: str,
-        *,
-        clock: Clock,
-        log: logging.Logger,
-        reconnect_delay_s: float,
-        reconnect_delay_max_s: float,
-    ) -> None:
+    def __init__(self, health: LinkHealth) -> None:
         super().__init__()
-        self._address = address
-        self._health = LinkHealth(
-            address,
-            clock=clock,
-            log=log,
-            reconnect_delay_s=reconnect_delay_s,
-            reconnect_delay_max_s=reconnect_delay_max_s,
-        )
+        self._health = health
 
     @property
     def address(self) -> str:
         """The link as a URL, for logs and the snapshot's `source`."""
-        return self._address
+        return self._health.address
 
     @property
     def is_up(self) -> bool:

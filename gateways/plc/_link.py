@@ -22,8 +22,8 @@ from gateways.plc._errors import (
     PlcLinkError,
     PlcTimeoutError,
 )
+from gateways.plc._lifecycle import LinkHealth, ReconnectingLink
 from gateways.plc._lifecycle import LinkStatistics as LinkStatistics  # re-exported for the package
-from gateways.plc._lifecycle import ReconnectingLink
 from gateways.plc._registers import MAP_VERSION, STATUS_BLOCK, U16_MASK, UNIT_ID
 
 _log = logging.getLogger(__name__)
@@ -86,11 +86,13 @@ class ModbusPlcLink(ReconnectingLink):
         if timeout_s <= 0 or reconnect_delay_s <= 0 or reconnect_delay_max_s < reconnect_delay_s:
             raise ValueError("timeout and reconnect delays must be positive, max >= min")
         super().__init__(
-            f"modbus://{host}:{port}",
-            clock=clock,
-            log=_log,
-            reconnect_delay_s=reconnect_delay_s,
-            reconnect_delay_max_s=reconnect_delay_max_s,
+            LinkHealth(
+                f"modbus://{host}:{port}",
+                clock=clock,
+                log=_log,
+                reconnect_delay_s=reconnect_delay_s,
+                reconnect_delay_max_s=reconnect_delay_max_s,
+            )
         )
         self._host = host
         self._port = port

@@ -39,7 +39,7 @@ from gateways.plc._errors import (
     PlcStatusRefusal,
     PlcTimeoutError,
 )
-from gateways.plc._lifecycle import ReconnectingLink
+from gateways.plc._lifecycle import LinkHealth, ReconnectingLink
 from gateways.plc._opcua_security import (
     REFUSED_BY_PLC,
     OpcUaClientSecurity,
@@ -113,11 +113,13 @@ class OpcUaPlcLink(ReconnectingLink):
         if reconnect_delay_s <= 0 or reconnect_delay_max_s < reconnect_delay_s:
             raise ValueError("reconnect delays must be positive, max >= min")
         super().__init__(
-            endpoint,
-            clock=clock,
-            log=_log,
-            reconnect_delay_s=reconnect_delay_s,
-            reconnect_delay_max_s=reconnect_delay_max_s,
+            LinkHealth(
+                endpoint,
+                clock=clock,
+                log=_log,
+                reconnect_delay_s=reconnect_delay_s,
+                reconnect_delay_max_s=reconnect_delay_max_s,
+            )
         )
         self._endpoint = endpoint
         self._clock = clock

@@ -21,6 +21,7 @@ from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, 
 from cell._approvalcaps import ApprovalDeskClient, ApprovalRequestsClient
 from cell._approvaltypes import ApprovalAction, ApprovalRequest, Signature
 from cell._launcher import Launcher
+from cell.approval import default_hasher
 
 
 def _rss_kib(pid: int) -> int:
@@ -170,8 +171,23 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
         )
         rows.append(
             (
-                "  of which the signature (argon2id password check)",
+                "  of which the signature (sim: argon2id 8 MiB, 1 pass)",
                 f"{statistics.median(signing) * 1e3:.0f} ms",
+                "",
+            )
+        )
+        # What a real cell's signature adds instead: the production hash, checked here.
+        production = default_hasher()
+        stored = production.hash("op2-sim")
+        checks = []
+        for _ in range(5):
+            started = time.perf_counter()
+            production.verify(stored, "op2-sim")
+            checks.append(time.perf_counter() - started)
+        rows.append(
+            (
+                "  production password check (argon2id 64 MiB, 3 passes)",
+                f"{statistics.median(checks) * 1e3:.0f} ms",
                 "",
             )
         )

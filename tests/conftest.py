@@ -7,9 +7,11 @@ a capability themselves).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -94,6 +96,7 @@ def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings
     # A fresh folder every time (mode 0700), short enough for a Unix socket path; a name made
     # of the pid and a free port collided once, when the kernel handed the same port out twice.
     control_dir = Path(tempfile.mkdtemp(prefix="cell-test-", dir="/tmp"))
+    atexit.register(shutil.rmtree, control_dir, True)
     return Settings(
         sim=True,
         state_dir=str(state_dir),

@@ -112,7 +112,7 @@ from cell._jobtypes import (
     TransitionResult,
 )
 from cell._mirror import mirror_safety, mirror_status, unknown_safety
-from cell._runtime import Exports, Grants, ServiceContext, run_service
+from cell._runtime import Exports, Grants, ServiceContext, ServiceStartError, run_service
 from cell._types import (
     Actor,
     AuditEntryDraft,
@@ -224,6 +224,7 @@ __all__ = [
     "SafetyStateClient",
     "SafetyStateServer",
     "ServiceContext",
+    "ServiceStartError",
     "ServiceUnavailable",
     "Session",
     "Settings",

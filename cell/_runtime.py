@@ -156,6 +156,13 @@ class ServiceTasks:
             task.cancel()
 
 
+class ServiceStartError(Exception):
+    """The service cannot start as installed or configured; the message says what to do.
+
+    `run_service` logs it as one line and exits with code 2, without a traceback.
+    """
+
+
 BuildService = Callable[[ServiceContext], AbstractAsyncContextManager[Exports]]
 # Start-up work that needs no other service (loading an information model, say), done before
 # the process connects to the launcher, which spawns it ahead of its turn; it returns the build.
@@ -187,13 +194,21 @@ def run_service(
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     configure_logging(name)
     settings = Settings.from_json(Path(args.settings).read_text())
+    refusals: list[ServiceStartError] = []
     try:
-        asyncio.run(capnp.run(_serve(name, build, prepare, settings, Path(args.host_socket))))
+        try:
+            asyncio.run(capnp.run(_serve(name, build, prepare, settings, Path(args.host_socket))))
+        except* ServiceStartError as group:  # from prepare, or from build inside the TaskGroup
+            refusals.extend(e for e in group.exceptions if isinstance(e, ServiceStartError))
     except KeyboardInterrupt:
         pass
     except CapabilityError as err:
         log.error("service %s stopped: %s", name, err)
         sys.exit(3)
+    if refusals:
+        for refusal in refusals:
+            log.error("service %s cannot start: %s", name, refusal)
+        sys.exit(2)
 
 
 async def _serve(

@@ -18,6 +18,8 @@ from pathlib import Path
 
 from asyncua import Server
 
+from cell import ServiceStartError
+
 # In dependency order: Machinery 1.04 needs DI and IA; Machinery Jobs needs ISA-95 Job Control.
 NODESET_FILES = (
     "Opc.Ua.Di.NodeSet2.xml",
@@ -42,7 +44,7 @@ _OPTIONSET_DEFINITION = re.compile(
 )
 
 
-class NodeSetsMissing(RuntimeError):
+class NodeSetsMissing(ServiceStartError):
     """The NodeSet files are not where the service looks; the message says what to run."""
 
 

@@ -125,7 +125,7 @@ from asyncua.ua.ua_binary import nodeid_from_binary, struct_from_binary
 from cryptography import x509
 from cryptography.hazmat.primitives.serialization import Encoding
 
-from cell import Clock, LoginResult, Role, Settings, SystemClock
+from cell import Clock, LoginResult, Role, ServiceStartError, Settings, SystemClock
 from cell._certs import CertificateError, CertificateStore, application_uri_of, thumbprint_of
 from cell._types import AuditEntryDraft
 
@@ -204,7 +204,7 @@ _SECURE_POLICIES = [
 ]
 
 
-class SecurityConfigError(Exception):
+class SecurityConfigError(ServiceStartError):
     """The OPC UA server cannot be secured as configured; the message says what to do."""
 
 

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import types
 from pathlib import Path
 
@@ -16,6 +20,7 @@ from gateways.mes._nodesets import (
     patch,
     read_patched,
 )
+from tests.conftest import ROOT
 
 
 def test_make_setup_put_the_five_nodesets_in_the_checkout() -> None:
@@ -64,3 +69,31 @@ async def test_the_service_refuses_to_start_without_them(
     with pytest.raises(NodeSetsMissing, match=r"run `make setup`"):
         async with _service.build(context):  # type: ignore[arg-type]
             pass
+
+
+def test_the_service_process_says_what_to_run_in_one_line(tmp_path: Path) -> None:
+    # What an integrator sees in the log when `make setup` was skipped: a line, no traceback.
+    settings = tmp_path / "settings.json"
+    settings.write_text(Settings(sim=True, state_dir=str(tmp_path / "state")).to_json())
+    empty = tmp_path / "nodesets"
+    empty.mkdir()
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gateways.mes",
+            "--host-socket",
+            str(tmp_path / "never.sock"),
+            "--settings",
+            str(settings),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+        env={**os.environ, "CELL_NODESETS_DIR": str(empty)},
+    )
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    (line,) = [json.loads(text) for text in result.stderr.splitlines() if "cannot start" in text]
+    assert line["level"] == "error" and "run `make setup`" in line["msg"]

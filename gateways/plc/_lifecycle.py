@@ -146,6 +146,7 @@ class LinkHealth:
         self._connects = 0
         self._reconnects = 0
         self._last_outage_ms = 0
+        self._closed = False
 
     @property
     def address(self) -> str:
@@ -236,17 +237,22 @@ class LinkHealth:
     def closing(self) -> None:
         """The link closes: it is down for good, without an outage to report."""
         self._up = False
+        self._closed = True
+        self._broken.set()  # wake the reconnect worker, which then sees `_closed` and ends
 
     async def keep_connected(self, connect: Callable[[], Awaitable[bool]]) -> None:
         """The reconnect worker: after every break, retry `connect` with exponential back-off."""
-        while True:
+        # `_closed` ends it too, not only cancellation: see PlcPoller's loops for why.
+        while not self._closed:
             await self._broken.wait()
             delay_s = self._reconnect_delay_s
-            while True:
+            while not self._closed:
                 await self._clock.sleep(delay_s)
-                if await connect():
+                if self._closed or await connect():
                     break
                 delay_s = min(2 * delay_s, self._reconnect_delay_max_s)
+            if self._closed:
+                return
             self._reconnects += 1
             self._last_outage_ms = (self._clock.monotonic_ns() - self._down_since_ns) // 1_000_000
             self._log.info(

@@ -415,7 +415,7 @@ class OpcUaPlcLink(ReconnectingLink):
 
     async def _watch_publishes(self) -> None:
         """Declare the link broken when the subscription falls silent, read or no read."""
-        while True:
+        while not self._closed:  # not only cancellation: see PlcPoller's loops for why
             await self._clock.sleep(self._publishing_interval_s)
             silent_ns = self._clock.monotonic_ns() - self._last_publish_ns
             if self._health.is_up and silent_ns > self._stale_after_ns:

@@ -318,9 +318,12 @@ class PlcPoller(TaskGroupOwner):
         else:
             self._callback_log.worked()
 
+    # Each loop also stops on `_closed`: on Python 3.11 asyncio.wait_for (inside pymodbus and
+    # asyncua) can swallow a cancellation that lands as its inner call completes, and a loop
+    # that only waited to be cancelled then ran on and kept aclose() waiting for ever.
     async def _poll_forever(self) -> None:
         next_due_ns = self._clock.monotonic_ns()
-        while True:
+        while not self._closed:
             try:
                 await self.poll_once()
             except Exception as err:
@@ -330,6 +333,8 @@ class PlcPoller(TaskGroupOwner):
                 await self._publish_stale((self._clock.monotonic_ns() - last_read_ns) // 1_000_000)
             else:
                 self._internal_log.worked()
+            if self._closed:
+                break
             next_due_ns += self._poll_period_ns
             now_ns = self._clock.monotonic_ns()
             if next_due_ns < now_ns:
@@ -338,9 +343,10 @@ class PlcPoller(TaskGroupOwner):
             await self._clock.sleep((next_due_ns - now_ns) / 1e9)
 
     async def _watch_data_age_forever(self) -> None:
-        while True:
+        while not self._closed:
             await self._clock.sleep(self._poll_period_ns / 1e9)
-            await self.check_data_age()
+            if not self._closed:
+                await self.check_data_age()
 
     async def write_heartbeat_once(self) -> None:
         """Write the next SUP_HEARTBEAT value (the loop calls this every heartbeat period)."""
@@ -358,13 +364,15 @@ class PlcPoller(TaskGroupOwner):
             self._heartbeat_log.worked()
 
     async def _heartbeat_forever(self) -> None:
-        while True:
+        while not self._closed:
             try:
                 await self.write_heartbeat_once()
             except Exception as err:
                 # Without the heartbeat the PLC stops the cycle: keep trying, never crash.
                 self._heartbeat_failures += 1
                 self._heartbeat_log.failed(repr(err))
+            if self._closed:
+                break
             await self._clock.sleep(self._sup_heartbeat_period_s)
 
 

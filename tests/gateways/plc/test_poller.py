@@ -272,3 +272,32 @@ async def test_a_hanging_read_turns_ok_into_data_stale_before_the_link_times_out
     rig.plc.hang.set()
     await rig.run_for(0.04)
     assert rig.poller.safety.reasons == (SafetyReason.LINK_DOWN,)
+
+
+class _SwallowingPlc(FakePlc):
+    """A link whose status read, like Python 3.11's asyncio.wait_for when the inner call
+    completes as the cancellation lands, swallows one cancellation and returns."""
+
+    swallowed: int = 0
+
+    async def read_status_block(self) -> tuple[int, ...]:
+        try:
+            await asyncio.sleep(3600)
+        except asyncio.CancelledError:
+            self.swallowed += 1
+        return tuple(self.registers[:40])
+
+
+async def test_aclose_ends_even_when_a_read_swallows_its_cancellation() -> None:
+    clock = FakeClock()
+    plc = _SwallowingPlc()
+    subscriber = Subscriber(clock)
+    poller = PlcPoller(
+        plc, clock, source="fake", on_safety=subscriber.on_safety, on_status=subscriber.on_status
+    )
+    async with asyncio.timeout(5):  # a poller that only waited to be cancelled never closes
+        async with poller:
+            await asyncio.sleep(0)  # the first poll is waiting in its read
+    # Closed because the poll loop saw the close, not only the cancellation it swallowed.
+    assert plc.swallowed == 1
+    assert poller.statistics().polls == 1

@@ -101,8 +101,22 @@ def _prog_sel_detail(inputs: AlarmInputs) -> str:
 
 
 def _watchdog_lost(inputs: AlarmInputs) -> bool:
-    # With the link down the watchdog bit is unknown, not lost; the link alarm says that.
-    return inputs.status.link_up and not inputs.status.comm_watchdog_ok
+    # With the link down or the image untrusted (corrupt, refused) the watchdog bit is unknown,
+    # not lost; the link or image alarm says that.
+    status = inputs.status
+    return status.link_up and status.known and not status.comm_watchdog_ok
+
+
+def _manual_mode(inputs: AlarmInputs) -> bool:
+    return inputs.safety.mode in MANUAL_MODES
+
+
+def _manual_mode_detail(inputs: AlarmInputs) -> str:
+    return inputs.safety.mode.value.upper()
+
+
+def _stop_undelivered(inputs: AlarmInputs) -> bool:
+    return inputs.status.stop_undelivered
 
 
 def _conveyor_fault(inputs: AlarmInputs) -> bool:
@@ -208,6 +222,21 @@ DEFINITIONS: tuple[AlarmDefinition, ...] = (
     _safety(R.SAFE_OUTPUTS_OFF, _P.MEDIUM, "Drive power is off; clear the stop and reset."),
     _safety(R.MODE_UNKNOWN, _P.MEDIUM, "Check the mode selector switch."),
     _safety(R.MUTING_ACTIVE, _P.LOW, "Check that muting is expected right now."),
+    # The supervisor's own copy of the safety state is out of date: it withholds every start.
+    _safety(
+        R.STREAM_LOST,
+        _P.HIGH,
+        "The supervisor cannot see the cell's safety state and withholds every start; check "
+        "the gateways.plc service (its log) and the launcher.",
+        off_delay_s=1.0,
+    ),
+    _safety(
+        R.PLC_READ_REFUSED,
+        _P.HIGH,
+        "The PLC answers but refuses the status block; check the PLC program's Modbus (or OPC "
+        "UA) server and the register map.",
+        on_delay_s=0.5,
+    ),
     AlarmDefinition(
         key="robot.fault",
         source="CellStatus.robot_mode == fault or CellStatus.faulted",
@@ -235,6 +264,24 @@ DEFINITIONS: tuple[AlarmDefinition, ...] = (
         action="The PLC stops the cycle itself; check the supervisor's PLC gateway.",
         # The bit needs one watchdog period to come up after the link does.
         on_delay_s=1.0,
+    ),
+    AlarmDefinition(
+        key="cell.stop_not_delivered",
+        source="CellStatus.stop_undelivered (a stop could not be written to the PLC)",
+        condition=_stop_undelivered,
+        priority=_P.HIGH,
+        text="A stop could not be sent to the PLC",
+        action="Stop the cell at its own panel; check the PLC link.",
+    ),
+    AlarmDefinition(
+        key="cell.manual_mode",
+        source="SafetySnapshot.mode is t1 or t2 (the mode selector switch)",
+        condition=_manual_mode,
+        priority=_P.LOW,
+        text="Cell switched to manual mode",
+        action="Someone may be inside the cell with the enabling device; automatic jobs cannot "
+        "run until the switch is back on AUTO.",
+        detail=_manual_mode_detail,
     ),
     AlarmDefinition(
         key="drive.conveyor_fault",

@@ -55,8 +55,11 @@ async def _push_feed(feed: Feed[Any], push: Callable[[Any], Awaitable[None]]) ->
             await push(value)
     except asyncio.CancelledError:
         raise
-    except Exception as err:  # a dead or revoked subscriber ends its own subscription
-        log.info("subscriber gone, subscription ended: %s", str(err).splitlines()[0][:200])
+    except Exception as err:
+        # A dead or revoked subscriber ends its own subscription. The subscriber notices the
+        # silence (safety pushes come every poll) and subscribes again; said here once.
+        text = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+        log.warning("a subscription ended: its push failed (%s)", text)
 
 
 class SafetyStateServer(schema.safety.SafetyState.Server):  # type: ignore[misc]
@@ -71,7 +74,7 @@ class SafetyStateServer(schema.safety.SafetyState.Server):  # type: ignore[misc]
         _context.results.snapshot = wire.safety_to_wire(self._feed.latest)
 
     async def subscribe(self, sink: Any, _context: Any, **_: Any) -> None:
-        """Push every change to the sink until cancelled."""
+        """Push every snapshot the gateway publishes (after each poll) until cancelled."""
 
         async def push(snapshot: SafetySnapshot) -> None:
             await sink.push(wire.safety_to_wire(snapshot))
@@ -185,15 +188,35 @@ class FeedSubscription:
                 log.debug("cancel of a dead subscription: %s", str(err).splitlines()[0][:200])
 
 
-class _SafetySink(schema.safety.SafetySink.Server):  # type: ignore[misc]
+class SafetyReceiver(Protocol):
+    """Where pushed safety snapshots go: a consumer's aging mirror (`cell._mirror`)."""
+
+    async def accept(self, snapshot: SafetySnapshot) -> None:
+        """Take one pushed snapshot."""
+        ...
+
+
+class _FeedReceiver:
+    """A plain Feed as a receiver: changes are published, re-confirmations only refresh it."""
+
     def __init__(self, feed: Feed[SafetySnapshot]) -> None:
         self._feed = feed
 
-    async def push(self, snapshot: Any, **_: Any) -> None:
-        value = wire.safety_from_wire(snapshot)
+    async def accept(self, snapshot: SafetySnapshot) -> None:
+        latest = self._feed.latest
+        if snapshot.revision == latest.revision and snapshot.revision != 0:
+            self._feed.refresh(snapshot)
         # Pushes can overtake each other across hops; never let an older revision win.
-        if value.revision >= self._feed.latest.revision or value.revision == 0:
-            await self._feed.publish(value)
+        elif snapshot.revision > latest.revision or snapshot.revision == 0:
+            await self._feed.publish(snapshot)
+
+
+class _SafetySink(schema.safety.SafetySink.Server):  # type: ignore[misc]
+    def __init__(self, receiver: SafetyReceiver) -> None:
+        self._receiver = receiver
+
+    async def push(self, snapshot: Any, **_: Any) -> None:
+        await self._receiver.accept(wire.safety_from_wire(snapshot))
 
 
 class _StatusSink(schema.cell.CellStatusSink.Server):  # type: ignore[misc]
@@ -219,9 +242,10 @@ class SafetyStateClient:
         return wire.safety_from_wire(response.snapshot)
 
     @rpc_call
-    async def mirror_into(self, feed: Feed[SafetySnapshot]) -> FeedSubscription:
-        """Subscribe and publish every pushed snapshot into `feed`."""
-        sink = _SafetySink(feed)
+    async def mirror_into(self, target: Feed[SafetySnapshot] | SafetyReceiver) -> FeedSubscription:
+        """Subscribe; every pushed snapshot goes to `target` (a Feed gets each change)."""
+        receiver = _FeedReceiver(target) if isinstance(target, Feed) else target
+        sink = _SafetySink(receiver)
         response = await self._cap.subscribe(sink)
         return FeedSubscription(response.subscription, sink)
 

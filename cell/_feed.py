@@ -39,6 +39,11 @@ class Feed(Generic[T]):
             self._version += 1
             self._changed.notify_all()
 
+    def refresh(self, value: T) -> None:
+        """Replace the value without waking the followers: the same news, newly confirmed (a
+        later check time on an unchanged snapshot), so readers of `latest` see the newest."""
+        self._value = value
+
     def _changed_since(self, version: int) -> bool:
         return self._version != version
 

@@ -48,6 +48,18 @@ class SafetyReason(enum.Enum):
     MUTING_ACTIVE = "muting_active"
     MODE_UNKNOWN = "mode_unknown"
     SUPERVISOR_HEARTBEAT_NOT_SEEN = "supervisor_heartbeat_not_seen"
+    # The PLC answers, but refuses the status read (a Modbus exception, a Bad OPC UA status):
+    # the link is up, the data is missing. The snapshot's `detail` names the refusal.
+    PLC_READ_REFUSED = "plc_read_refused"
+    # Set by a consumer, never by the gateway: its own copy of the safety state is older than the
+    # data-age limit (the gateway froze, its push stream died, or it is restarting).
+    STREAM_LOST = "safety_stream_lost"
+
+    @property
+    def untrusted_data(self) -> bool:
+        """Whether this reason means the PLC's data itself cannot be trusted right now, so
+        nothing it says (a robot reported stopped included) is evidence of the present."""
+        return self in UNTRUSTED_DATA_REASONS
 
     @property
     def text(self) -> str:
@@ -76,7 +88,22 @@ _REASON_TEXT = {
     SafetyReason.MUTING_ACTIVE: "Safety muting active",
     SafetyReason.MODE_UNKNOWN: "Operating mode unknown",
     SafetyReason.SUPERVISOR_HEARTBEAT_NOT_SEEN: "PLC does not see the supervisor heartbeat",
+    SafetyReason.PLC_READ_REFUSED: "PLC refuses the status read",
+    SafetyReason.STREAM_LOST: "No current safety state from the PLC gateway",
 }
+
+UNTRUSTED_DATA_REASONS = frozenset(
+    {
+        SafetyReason.LINK_DOWN,
+        SafetyReason.DATA_STALE,
+        SafetyReason.MAP_VERSION_UNKNOWN,
+        SafetyReason.IMAGE_CORRUPT,
+        SafetyReason.STATUS_INVALID,
+        SafetyReason.PLC_HEARTBEAT_STALE,
+        SafetyReason.PLC_READ_REFUSED,
+        SafetyReason.STREAM_LOST,
+    }
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +120,30 @@ class SafetySnapshot:
     taken_at_ns: int
     event_counter: int
     link_up: bool
+    # CLOCK_MONOTONIC (one clock for the whole host) when the gateway last stood behind this
+    # snapshot: it re-sends it after every poll (and every poll period while a read hangs) with
+    # this moved on, so every consumer treats one older than the data-age limit as SAFETY
+    # UNKNOWN. `age_ms` is how old the PLC data was at that moment. 0: never checked.
+    checked_at_mono_ns: int = 0
+    # Specifics in words that the reasons cannot carry (the Modbus exception, how long a
+    # consumer has heard nothing); "" when there are none.
+    detail: str = ""
+
+    @property
+    def data_trusted(self) -> bool:
+        """Whether the PLC data behind this snapshot is evidence of the present (it may still
+        be unsafe): read, trusted and fresh when the gateway last checked it."""
+        return self.checked_at_mono_ns > 0 and not any(r.untrusted_data for r in self.reasons)
+
+    def silent_ms_at(self, now_mono_ns: int) -> int:
+        """How long the gateway has not stood behind this snapshot at `now_mono_ns`."""
+        if self.checked_at_mono_ns <= 0:
+            return 0
+        return max(0, (now_mono_ns - self.checked_at_mono_ns) // 1_000_000)
+
+    def age_ms_at(self, now_mono_ns: int) -> int:
+        """How old the PLC data behind this snapshot is at `now_mono_ns` (the live age)."""
+        return self.age_ms + self.silent_ms_at(now_mono_ns)
 
     @classmethod
     def unknown(cls, source: str, taken_at_ns: int = 0) -> SafetySnapshot:
@@ -154,6 +205,27 @@ class CellStatus:
     age_ms: int
     prog_sel_status: int
     taken_at_ns: int
+    # CLOCK_MONOTONIC when the read that produced these fields was sent; 0 when never read. It
+    # moves only when a field changes, so a status read after a command is evidence of what
+    # the command did.
+    read_at_mono_ns: int = 0
+    # Whether the fields come from a trusted PLC image; False when the link is down, the PLC
+    # refuses the read or the image is corrupt (then every field reads as unknown, `link_up`
+    # says whether the PLC still answers).
+    known: bool = False
+    # A stop could not be written to the PLC (no link) and nothing has since shown the robot
+    # stopped: an operator must stop the cell at its own panel.
+    stop_undelivered: bool = False
+
+    @property
+    def moving(self) -> bool:
+        """Whether the PLC reports the robot running or holding a program."""
+        return (
+            self.robot_mode in (RobotMode.RUNNING, RobotMode.HELD)
+            or self.program_running
+            or self.program_paused
+            or self.held
+        )
 
     @classmethod
     def unknown(cls) -> CellStatus:

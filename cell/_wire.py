@@ -88,6 +88,8 @@ def safety_to_wire(snapshot: SafetySnapshot) -> Any:
     msg.takenAtNs = snapshot.taken_at_ns
     msg.eventCounter = snapshot.event_counter & 0xFFFF
     msg.linkUp = snapshot.link_up
+    msg.checkedAtMonoNs = snapshot.checked_at_mono_ns
+    msg.detail = snapshot.detail
     return msg
 
 
@@ -108,6 +110,8 @@ def safety_from_wire(msg: Any) -> SafetySnapshot:
         taken_at_ns=int(msg.takenAtNs),
         event_counter=int(msg.eventCounter),
         link_up=bool(msg.linkUp),
+        checked_at_mono_ns=int(msg.checkedAtMonoNs),
+        detail=str(msg.detail),
     )
 
 
@@ -137,6 +141,9 @@ _STATUS_FIELDS = (
     ("age_ms", "ageMs"),
     ("prog_sel_status", "progSelStatus"),
     ("taken_at_ns", "takenAtNs"),
+    ("read_at_mono_ns", "readAtMonoNs"),
+    ("known", "known"),
+    ("stop_undelivered", "stopUndelivered"),
 )
 
 

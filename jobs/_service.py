@@ -102,7 +102,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Open the job store, start the sequencer, and serve JobOrders and JobResults."""
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
-    context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
+    context.tasks.create_task(
+        mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
+    )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
     with JobStore(store_path(context.settings.state_dir)) as store:
         book = JobBook(store, context.clock, safety=safety)

@@ -5,10 +5,14 @@ Implements the register map and handshake of DESIGN §4.1. Imports nothing of th
 
 from mockplc._cell import (
     PROGRAMS,
+    CommandRecord,
+    CommandSource,
     FieldInputs,
     ImageFaults,
+    LocalStartOutcome,
     OperatingMode,
     ProgramSpec,
+    RunCounters,
     SafetyResetOutcome,
     ScanResult,
     SimulatedCell,
@@ -28,6 +32,7 @@ from mockplc._docs import (
     render_register_table,
 )
 from mockplc._faults import FAULT_SPECS, FaultError, FaultKind, FaultParam, FaultSpec
+from mockplc._journal import JOURNAL_CAPACITY, CommandJournal, JournalEntry
 from mockplc._plc import ControlReply, MockPlc, MockPlcConfig, MockPlcStatistics
 from mockplc._registers import (
     MAP_VERSION_VALUE,
@@ -51,13 +56,17 @@ from mockplc._registers import (
 
 __all__ = [
     "FAULT_SPECS",
+    "JOURNAL_CAPACITY",
     "MAP_VERSION_VALUE",
     "PROGRAMS",
     "REGISTER_COUNT",
     "REGISTER_MAP",
     "UNIT_ID",
     "Command",
+    "CommandJournal",
+    "CommandRecord",
     "CommandResult",
+    "CommandSource",
     "ControlPathError",
     "ControlReply",
     "ControlUnavailableError",
@@ -69,6 +78,8 @@ __all__ = [
     "FieldInputs",
     "GripperState",
     "ImageFaults",
+    "JournalEntry",
+    "LocalStartOutcome",
     "MockPlc",
     "MockPlcConfig",
     "MockPlcStatistics",
@@ -81,6 +92,7 @@ __all__ = [
     "RegisterPoint",
     "RobotMode",
     "RobotStatusBit",
+    "RunCounters",
     "SafetyBit",
     "SafetyResetOutcome",
     "ScanResult",

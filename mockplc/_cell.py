@@ -117,6 +117,40 @@ class CellEvent:
     fields: Mapping[str, int | str] = field(default_factory=dict)
 
 
+class CommandSource(enum.StrEnum):
+    """Who gave a command: the supervisor's request block, or the cell's own operator panel."""
+
+    SUPERVISOR = "supervisor"
+    LOCAL = "local"
+
+
+@dataclass(frozen=True, slots=True)
+class RunCounters:
+    """CYCLE_COUNT, PARTS_GOOD and PARTS_BAD as they read at one moment."""
+
+    cycle_count: int
+    parts_good: int
+    parts_bad: int
+
+
+@dataclass(frozen=True, slots=True)
+class CommandRecord:
+    """One command the PLC executed, accepted or refused, and what it changed."""
+
+    source: CommandSource
+    # The CMD code as given; an unknown code is kept as its number.
+    command: int
+    result: CommandResult
+    mode_before: RobotMode
+    mode_after: RobotMode
+    # The CMD_SEQ value that carried it; None for a local command, which has none.
+    seq: int | None = None
+    # PROG_REQ for SELECT_PROGRAM, the program started for START (0: none selected).
+    program: int | None = None
+    # START only: the counters just before it (an accepted START then resets them).
+    counters_before: RunCounters | None = None
+
+
 @dataclass(frozen=True, slots=True)
 class ScanResult:
     """What one scan publishes: the status block and the clamped speed override."""
@@ -124,6 +158,8 @@ class ScanResult:
     status: tuple[int, ...]
     speed_override_pct: int
     events: tuple[CellEvent, ...]
+    # The command this scan executed on a change of CMD_SEQ, if any.
+    commands: tuple[CommandRecord, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +169,21 @@ class SafetyResetOutcome:
     accepted: bool
     was_required: bool
     remaining_causes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class LocalStartOutcome:
+    """Result of a start from the cell's own operator panel: its record and any refusal."""
+
+    record: CommandRecord
+    # Why the PLC refused it, in words; empty when the program started.
+    refusal: str = ""
+    events: tuple[CellEvent, ...] = ()
+
+    @property
+    def accepted(self) -> bool:
+        """Whether the program started."""
+        return self.record.result is CommandResult.OK
 
 
 def _pack(bits: Iterable[tuple[enum.IntFlag, bool]]) -> int:
@@ -248,10 +299,11 @@ class SimulatedCell:
         self._watch_supervisor(now_s, requests.heartbeat, events)
         self._apply_interlocks(inputs, events)
         speed_pct = self._speed_pct = min(requests.speed_override_pct, 100)
+        commands: tuple[CommandRecord, ...] = ()
         if requests.command_seq != self._last_seq:
-            self._execute(now_s, requests, events)
+            commands = (self._execute(now_s, requests, events),)
         self._advance(now_s, speed_pct, events)
-        return ScanResult(self._render(now_s, faults), speed_pct, tuple(events))
+        return ScanResult(self._render(now_s, faults), speed_pct, tuple(events), commands)
 
     def sense(
         self, now_s: float, inputs: FieldInputs, image_faults: ImageFaults | None = None
@@ -290,6 +342,52 @@ class SimulatedCell:
     def clear_robot_fault(self) -> None:
         """Clear the robot fault as the pendant's reset would."""
         self._robot_fault_code = 0
+
+    def start_locally(self, now_s: float, program: int | None = None) -> LocalStartOutcome:
+        """Select and start a program from the cell's own panel, bypassing the supervisor.
+
+        `program` None means the one selected now, else 1. Only the PLC's own interlocks apply
+        (safe, AUTO, no robot fault, robot idle); the supervisor's request block, CMD_ACK_SEQ,
+        CMD_RESULT and PROG_SEL_STATUS stay as they are, so nothing reads as a supervisor command.
+        """
+        number = program if program is not None else self._selected or 1
+        mode_before, counters = self._robot_mode(), self._counters()
+        result, refusal = self._local_start_check(number)
+        events: list[CellEvent] = []
+        if result is CommandResult.OK:
+            self._selected = self._sel_ack = number
+            self._begin_run(now_s)
+            events.append(CellEvent("local_start", {"program": number}))
+        else:
+            events.append(CellEvent("local_start_refused", {"program": number, "reason": refusal}))
+        record = CommandRecord(
+            CommandSource.LOCAL,
+            Command.START,
+            result,
+            mode_before,
+            self._robot_mode(),
+            program=number,
+            counters_before=counters,
+        )
+        return LocalStartOutcome(record, refusal, tuple(events))
+
+    def _local_start_check(self, program: int) -> tuple[CommandResult, str]:
+        if program not in self._programs:
+            return CommandResult.INVALID, f"no program {program}"
+        if self._causes:
+            causes = "; ".join(text for _, text in self._causes)
+            return CommandResult.SAFETY_NOT_OK, f"safety not OK: {causes}"
+        if self._reset_required:
+            return CommandResult.SAFETY_NOT_OK, "safety stop latched, press safety-reset first"
+        if not self._auto:
+            return CommandResult.NOT_ALLOWED, f"mode selector in {self._operating_mode}, not auto"
+        if self._robot_fault_code:
+            return CommandResult.NOT_ALLOWED, f"robot fault {self._robot_fault_code}"
+        if self._run is _Run.RUNNING:
+            return CommandResult.NOT_ALLOWED, f"program {self._selected} is already running"
+        if self._run is _Run.HELD:
+            return CommandResult.NOT_ALLOWED, f"program {self._selected} is held"
+        return CommandResult.OK, ""
 
     # -- scan steps ------------------------------------------------------------------------
 
@@ -356,13 +454,21 @@ class SimulatedCell:
     def _auto(self) -> bool:
         return self._operating_mode is OperatingMode.AUTO
 
-    def _execute(self, now_s: float, requests: SupervisorRequests, events: list[CellEvent]) -> None:
+    def _execute(
+        self, now_s: float, requests: SupervisorRequests, events: list[CellEvent]
+    ) -> CommandRecord:
         self._last_seq = requests.command_seq
+        mode_before, counters = self._robot_mode(), self._counters()
+        program: int | None = None
         try:
             command = Command(requests.command)
         except ValueError:
             result = CommandResult.INVALID
         else:
+            if command is Command.SELECT_PROGRAM:
+                program = requests.program
+            elif command is Command.START:
+                program = self._selected
             if requests.command_in_seq_write:
                 result = self._dispatch(command, requests, now_s)
             else:
@@ -374,6 +480,19 @@ class SimulatedCell:
                 {"cmd": requests.command, "seq": requests.command_seq, "result": result.name},
             )
         )
+        return CommandRecord(
+            CommandSource.SUPERVISOR,
+            requests.command,
+            result,
+            mode_before,
+            self._robot_mode(),
+            seq=requests.command_seq,
+            program=program,
+            counters_before=counters if requests.command == Command.START else None,
+        )
+
+    def _counters(self) -> RunCounters:
+        return RunCounters(self._cycle_count, self._parts_good, self._parts_bad)
 
     def _dispatch(
         self, command: Command, requests: SupervisorRequests, now_s: float
@@ -444,6 +563,10 @@ class SimulatedCell:
             return CommandResult.SAFETY_NOT_OK
         if self._run is not _Run.IDLE or not self._selected or not self._may_move():
             return CommandResult.NOT_ALLOWED
+        self._begin_run(now_s)
+        return CommandResult.OK
+
+    def _begin_run(self, now_s: float) -> None:
         self._run = _Run.RUNNING
         self._cycle_count = 0
         self._cycle_time_ms = 0
@@ -456,7 +579,6 @@ class SimulatedCell:
         self._at_home = False
         if self._stop_cause is StopCause.COMMS:
             self._stop_cause = StopCause.NONE
-        return CommandResult.OK
 
     def _advance(self, now_s: float, speed_pct: int, events: list[CellEvent]) -> None:
         if self._run is not _Run.RUNNING:

@@ -76,6 +76,16 @@ def _port(text: str) -> int:
     return port
 
 
+def _index(text: str) -> int:
+    try:
+        index = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a journal index, got {text!r}") from None
+    if index < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {index}")
+    return index
+
+
 def _build_parser() -> _Parser:
     parser = _Parser(prog="python -m mockplc", description="Mock cell PLC with fault injection.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -140,8 +150,22 @@ def _build_parser() -> _Parser:
     clear.add_argument("--all", action="store_true", help="clear every fault")
     with_control(clear)
 
-    status = commands.add_parser("status", help="print active faults and registers as JSON")
+    status = commands.add_parser(
+        "status", help="print active faults, registers and the newest journal entries as JSON"
+    )
     with_control(status)
+
+    journal = commands.add_parser(
+        "journal", help="print the journal of executed commands, one JSON object per line"
+    )
+    journal.add_argument(
+        "--since",
+        type=_index,
+        default=0,
+        metavar="N",
+        help="only the entries with an index above N (default 0: every entry kept)",
+    )
+    with_control(journal)
 
     commands.add_parser("kinds", help="list fault kinds and their arguments")
     commands.add_parser("docs", help="print the generated reference tables (markdown)")
@@ -252,8 +276,13 @@ def _ask(path: Path, request: dict[str, object]) -> dict[str, object]:
 def _run_inject(ns: argparse.Namespace) -> int:
     # Checked here first, so a typo is reported even when no mock is running.
     args = args_from_words(ns.kind, ns.args)
-    _ask(ns.control, {"op": "inject", "kind": ns.kind, "args": args})
-    shown = " ".join(f"{name}={value}" for name, value in args.items())
+    reply = _ask(ns.control, {"op": "inject", "kind": ns.kind, "args": args})
+    # An argument the mock chose from the cell's state (local-start's program) is in its reply.
+    used = {
+        **args,
+        **{p.name: reply[p.name] for p in fault_spec(ns.kind).params if p.name in reply},
+    }
+    shown = " ".join(f"{name}={value}" for name, value in used.items())
     print(f"ok: {ns.kind} {shown}".rstrip())
     return 0
 
@@ -266,7 +295,8 @@ def _run_clear(ns: argparse.Namespace) -> int:
         names = ", ".join(str(kind) for kind in cleared) if isinstance(cleared, list) else ""
         print(f"ok: cleared {names or 'nothing'}")
         return 0
-    fault_spec(ns.kind)
+    if fault_spec(ns.kind).momentary:
+        raise FaultError(f"{ns.kind} is a momentary button press; there is nothing to clear")
     if _ask(ns.control, {"op": "clear", "kind": ns.kind}).get("was_active"):
         print(f"ok: {ns.kind} cleared")
     else:
@@ -276,6 +306,15 @@ def _run_clear(ns: argparse.Namespace) -> int:
 
 def _run_status(ns: argparse.Namespace) -> int:
     print(json.dumps(_ask(ns.control, {"op": "status"}), indent=2))
+    return 0
+
+
+def _run_journal(ns: argparse.Namespace) -> int:
+    entries = _ask(ns.control, {"op": "journal", "since": ns.since}).get("entries")
+    if not isinstance(entries, list):
+        raise ControlUnavailableError(f"the mock PLC at {ns.control} sent no journal entries")
+    for entry in entries:
+        print(json.dumps(entry))
     return 0
 
 
@@ -295,6 +334,7 @@ _COMMANDS = {
     "inject": _run_inject,
     "clear": _run_clear,
     "status": _run_status,
+    "journal": _run_journal,
     "kinds": _run_kinds,
     "docs": _run_docs,
 }

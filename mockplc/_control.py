@@ -18,6 +18,8 @@ from pathlib import Path
 
 _log = logging.getLogger("mockplc.control")
 _MAX_LINE_BYTES = 64 * 1024
+# A full journal (10,000 entries of about 350 bytes) is one reply line; leave it ample room.
+_MAX_REPLY_BYTES = 64 * 1024 * 1024
 
 ControlHandler = Callable[[Mapping[str, object]], Awaitable[dict[str, object]]]
 
@@ -172,11 +174,13 @@ def request_control(
         conn.sendall(json.dumps(dict(request)).encode() + b"\n")
         with conn.makefile("rb") as stream:
             try:
-                line = stream.readline(_MAX_LINE_BYTES * 16)
+                line = stream.readline(_MAX_REPLY_BYTES)
             except TimeoutError as err:
                 raise ControlUnavailableError(f"the mock PLC at {path} did not answer") from err
     if not line:
         raise ControlUnavailableError(f"the mock PLC at {path} closed the connection")
+    if not line.endswith(b"\n"):
+        raise ControlUnavailableError(f"the mock PLC at {path} sent a reply that was cut short")
     reply = json.loads(line)
     if not isinstance(reply, dict):
         raise ControlUnavailableError(f"the mock PLC at {path} sent a malformed reply")

@@ -70,6 +70,8 @@ def _param_doc(param: FaultParam) -> str:
         text = f"`{param.name}`: {param.doc}"
     else:
         text = f"`{param.name}`: {param.doc}, {param.minimum:g}..{param.maximum:g}"
+    if param.default_doc:
+        return text + f" (default: {param.default_doc})"
     return text + ("" if param.default is None else f" (default {param.default})")
 
 

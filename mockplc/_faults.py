@@ -15,6 +15,7 @@ from mockplc._cell import (
     ALL_ESTOPS_HEALTHY,
     ESTOP_CIRCUIT_COUNT,
     GUARD_DOOR_COUNT,
+    PROGRAMS,
     FieldInputs,
     ImageFaults,
     OperatingMode,
@@ -47,6 +48,7 @@ class FaultKind(enum.StrEnum):
     ROBOT_FAULT = "robot-fault"
     SAFETY_RESET = "safety-reset"
     MODE = "mode"
+    LOCAL_START = "local-start"
 
 
 class ParamType(enum.Enum):
@@ -64,11 +66,19 @@ class FaultParam:
     name: str
     value_type: ParamType
     doc: str
-    # None means the argument is required.
+    # None means the argument is required, unless `default_doc` says how the mock chooses it.
     default: FaultValue | None = None
     minimum: float | None = None
     maximum: float | None = None
     choices: tuple[FaultValue, ...] = ()
+    # An optional argument whose default depends on the cell at that moment, in words; when
+    # it is left out, it is left out of the parsed arguments too and the mock chooses.
+    default_doc: str = ""
+
+    @property
+    def required(self) -> bool:
+        """Whether the argument must be given."""
+        return self.default is None and not self.default_doc
 
     def usage(self) -> str:
         """The argument as the command line shows it."""
@@ -76,7 +86,7 @@ class FaultParam:
             shown = "|".join(str(choice) for choice in self.choices)
         else:
             shown = self.name.upper()
-        return shown if self.default is None else f"[{shown}]"
+        return shown if self.required else f"[{shown}]"
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,6 +239,25 @@ FAULT_SPECS: tuple[FaultSpec, ...] = (
         "program aborted; auto (or clear) returns to MODE_AUTO",
         (FaultParam("mode", ParamType.CHOICE, "selector position", choices=("auto", "t1", "t2")),),
     ),
+    FaultSpec(
+        FaultKind.LOCAL_START,
+        "select and start a program at the cell's own operator panel, bypassing the supervisor "
+        "(the PLC's interlocks still apply: safe, auto, no robot fault, robot idle)",
+        "ROBOT_MODE 3, PROG_RUNNING, ACTIVE_PROGRAM = PROG_SEL_ACK = PROGRAM, CYCLE_COUNT and "
+        "PARTS_* reset; CMD_ACK_SEQ, CMD_RESULT, PROG_SEL_STATUS and 100..104 unchanged; a "
+        "journal entry with source local; refused with the reason otherwise",
+        (
+            FaultParam(
+                "program",
+                ParamType.INT,
+                "program to start",
+                minimum=min(program.number for program in PROGRAMS),
+                maximum=max(program.number for program in PROGRAMS),
+                default_doc="the program selected now, else 1",
+            ),
+        ),
+        momentary=True,
+    ),
 )
 
 SPECS_BY_KIND: dict[str, FaultSpec] = {spec.kind.value: spec for spec in FAULT_SPECS}
@@ -287,7 +316,7 @@ def _parse_value(spec: FaultSpec, param: FaultParam, raw: object) -> FaultValue:
 def parse_fault_args(
     kind: str, args: Mapping[str, object]
 ) -> tuple[FaultSpec, dict[str, FaultValue]]:
-    """Validate named arguments for a kind, filling in defaults."""
+    """Validate named arguments for a kind, filling in the fixed defaults."""
     spec = fault_spec(kind)
     known = {param.name for param in spec.params}
     unknown = sorted(set(args) - known)
@@ -298,9 +327,9 @@ def parse_fault_args(
     for param in spec.params:
         if param.name in args:
             parsed[param.name] = _parse_value(spec, param, args[param.name])
-        elif param.default is None:
+        elif param.required:
             raise FaultError(f"{kind}: missing argument {param.name} (usage: {spec.usage()})")
-        else:
+        elif param.default is not None:
             parsed[param.name] = param.default
     return spec, parsed
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-from mockplc._cell import CellEvent, SimulatedCell
+from mockplc._cell import CellEvent, CommandRecord, SimulatedCell
 from mockplc._control import ControlServer
 from mockplc._faults import (
     FaultError,
@@ -21,6 +21,12 @@ from mockplc._faults import (
     FaultValue,
     fault_spec,
     parse_fault_args,
+)
+from mockplc._journal import (
+    JOURNAL_CAPACITY,
+    STATUS_JOURNAL_ENTRIES,
+    CommandJournal,
+    JournalEntry,
 )
 from mockplc._opcua import OpcUaFace
 from mockplc._opcua_security import MockOpcUaSecurity
@@ -47,6 +53,8 @@ class MockPlcConfig:
     control_path: Path | None = None
     # None: the OPC UA endpoint is NoSecurity; else SignAndEncrypt only (`_opcua_security`).
     opcua_security: MockOpcUaSecurity | None = None
+    # How many journal entries are kept; older ones are dropped, the index keeps counting.
+    journal_capacity: int = JOURNAL_CAPACITY
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,11 +97,14 @@ class MockPlc:
         config: MockPlcConfig | None = None,
         *,
         monotonic: Callable[[], float] = time.monotonic,
+        wall_clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self._config = config or MockPlcConfig()
         if self._config.scan_period_ms < 1:
             raise ValueError("scan_period_ms must be at least 1")
         self._monotonic = monotonic
+        self._wall_clock_ns = wall_clock_ns
+        self._journal = CommandJournal(self._config.journal_capacity)
         self._faults = FaultState()
         self._cell = SimulatedCell(boot_s=monotonic(), seed=self._config.seed)
         self._face = ModbusFace(lambda: self._faults.link_faults().exception_code)
@@ -263,7 +274,15 @@ class MockPlc:
         )
         self._face.publish(result.status, result.speed_override_pct)
         self._scans += 1
+        for record in result.commands:
+            self._journal_record(record, now_s)
         self._log_events(result.events)
+
+    def _journal_record(self, record: CommandRecord, now_s: float) -> JournalEntry:
+        # Stamped with the scan's own time: the moment the PLC acted, on the clock it acts by.
+        return self._journal.record(
+            record, wall_time_ns=self._wall_clock_ns(), monotonic_ns=round(now_s * 1e9)
+        )
 
     @staticmethod
     def _log_events(events: tuple[CellEvent, ...]) -> None:
@@ -305,7 +324,15 @@ class MockPlc:
             "faults": self.active_faults(),
             "registers": decode_points(self._face.snapshot()),
             "statistics": asdict(self.statistics()),
+            "journal": {
+                "total": self._journal.total,
+                "newest": [e.to_json() for e in self._journal.newest(STATUS_JOURNAL_ENTRIES)],
+            },
         }
+
+    def journal(self, since: int = 0) -> tuple[JournalEntry, ...]:
+        """The journal entries with an index above `since` that are still kept, oldest first."""
+        return self._journal.since(since)
 
     def statistics(self) -> MockPlcStatistics:
         """Counters since start."""
@@ -326,7 +353,7 @@ class MockPlc:
     # -- fault injection ---------------------------------------------------------------------
 
     async def inject(self, kind: str, **args: FaultValue) -> ControlReply:
-        """Inject a fault (or press the safety-reset button); FaultError for bad input."""
+        """Inject a fault or press a button (safety-reset, local-start); FaultError if bad."""
         return await self._inject(kind, args)
 
     async def _inject(self, kind: str, args: Mapping[str, object]) -> ControlReply:
@@ -347,6 +374,9 @@ class MockPlc:
             self._sense(now_s)
             await self._show()
             return ControlReply(True, detail={"was_required": outcome.was_required})
+        if spec.kind is FaultKind.LOCAL_START:
+            program = parsed.get("program")
+            return await self._start_locally(None if program is None else int(program), now_s)
         _log.info("fault injected", extra={"fields": fields})
         if spec.kind is FaultKind.ROBOT_FAULT:
             self._log_events(self._cell.raise_robot_fault(int(parsed["code"])))
@@ -358,6 +388,23 @@ class MockPlc:
             for proxy in self._proxies():
                 await proxy.drop_link()
         return ControlReply(True)
+
+    async def _start_locally(self, program: int | None, now_s: float) -> ControlReply:
+        # The panel reads the inputs as they are now, so a trip since the last scan counts.
+        self._sense(now_s)
+        outcome = self._cell.start_locally(now_s, program)
+        entry = self._journal_record(outcome.record, now_s)
+        self._log_events(outcome.events)
+        self._sense(now_s)
+        await self._show()
+        detail: dict[str, object] = {"program": outcome.record.program, "index": entry.index}
+        if outcome.accepted:
+            return ControlReply(True, detail=detail)
+        return ControlReply(
+            False,
+            f"local start refused: {outcome.refusal}",
+            {"refused": True, "result": outcome.record.result.name, **detail},
+        )
 
     def _sense(self, now_s: float) -> None:
         # The safety PLC sees an input change at once, so even an e-stop cleared again before
@@ -423,10 +470,19 @@ class MockPlc:
                     return (await self.clear(kind)).to_json()
                 case "status":
                     return {"ok": True, **self.status()}
+                case "journal":
+                    since = request.get("since", 0)
+                    if not isinstance(since, int) or isinstance(since, bool) or since < 0:
+                        return {"ok": False, "error": "'since' must be a non-negative integer"}
+                    return {
+                        "ok": True,
+                        "entries": [entry.to_json() for entry in self.journal(since)],
+                        "next": self._journal.total,
+                    }
                 case _:
                     return {
                         "ok": False,
-                        "error": f"unknown op {op!r} (known: inject, clear, status)",
+                        "error": f"unknown op {op!r} (known: inject, clear, status, journal)",
                     }
         except FaultError as err:
             return {"ok": False, "error": str(err)}

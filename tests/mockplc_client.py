@@ -48,6 +48,14 @@ class MockPlc:
         assert answer.get("ok"), answer
         return answer
 
+    def journal(self, since: int = 0) -> list[dict[str, object]]:
+        """The commands the mock executed, entries with an index above `since`, oldest first."""
+        answer = self.request({"op": "journal", "since": since})
+        assert answer.get("ok"), answer
+        entries = answer["entries"]
+        assert isinstance(entries, list) and all(isinstance(e, dict) for e in entries), answer
+        return entries
+
     def registers(self, address: int, count: int) -> list[int]:
         """Read holding registers with a plain synchronous Modbus client."""
         client = ModbusTcpClient(self.host, port=self.port, timeout=1, retries=0)

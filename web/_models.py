@@ -22,12 +22,23 @@ class SafetyOut(_Response):
     """The safety state as the PLC gateway last reported it."""
 
     ok: bool = Field(description="True only when every required safety condition holds.")
+    unknown: bool = Field(
+        default=False,
+        description=(
+            "True when the console has no current safety state from the PLC gateway (its copy "
+            "is older than the data-age limit, or nothing was heard yet): SAFETY UNKNOWN."
+        ),
+    )
     reasons: list[SafetyReason] = Field(description="Each missing condition, by name.")
     reason_texts: list[str] = Field(description="The same reasons in words, in the same order.")
     revision: int = Field(description="+1 on every change of the safety snapshot.")
     stop_cause: StopCause
     mode: CellMode
-    age_ms: int = Field(description="Age of the PLC data the snapshot was made from.")
+    age_ms: int = Field(
+        description="Age of the PLC data the snapshot was made from, now (it grows while "
+        "nothing new arrives)."
+    )
+    detail: str = Field(default="", description="Specifics the reasons cannot carry, in words.")
 
 
 class CellOut(_Response):
@@ -76,18 +87,27 @@ class StatusOut(_Response):
 
 
 def status_from(
-    safety: SafetySnapshot, cell: CellStatus, job: JobStatus | None = None
+    safety: SafetySnapshot,
+    cell: CellStatus,
+    job: JobStatus | None = None,
+    now_mono_ns: int | None = None,
 ) -> StatusOut:
-    """Combine the latest safety snapshot, cell status and current job into the status shape."""
+    """Combine the latest safety snapshot, cell status and current job into the status shape.
+
+    With `now_mono_ns` the data's age is its live age at that moment.
+    """
+    age_ms = safety.age_ms if now_mono_ns is None else safety.age_ms_at(now_mono_ns)
     return StatusOut(
         safety=SafetyOut(
             ok=safety.ok,
+            unknown=SafetyReason.STREAM_LOST in safety.reasons,
             reasons=list(safety.reasons),
             reason_texts=[reason.text for reason in safety.reasons],
             revision=safety.revision,
             stop_cause=safety.stop_cause,
             mode=safety.mode,
-            age_ms=safety.age_ms,
+            age_ms=age_ms,
+            detail=safety.detail,
         ),
         cell=CellOut(
             robot_mode=cell.robot_mode,

@@ -26,7 +26,12 @@ router = APIRouter(include_in_schema=False)
 @router.get("/", response_class=HTMLResponse)
 async def status_page(request: Request, caller: CallerDep, console: ConsoleDep) -> HTMLResponse:
     """The cell overview: safety state with reasons, modes, program, counts and PLC link."""
-    status = status_from(console.safety.latest, console.cell.latest, console.current_job.latest)
+    status = status_from(
+        console.safety.latest,
+        console.cell.latest,
+        console.current_job.latest,
+        console.clock.monotonic_ns(),
+    )
     return console.templates.TemplateResponse(
         request,
         "status.html",

@@ -135,7 +135,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     secret = load_or_create_secret(secret_path(settings.state_path))
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
-    context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
+    context.tasks.create_task(
+        mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
+    )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
     identity = FreshGrant(context, "identity", IdentityClient)
     desk = FreshGrant(context, "approvalDesk", ApprovalDeskClient)

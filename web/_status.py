@@ -15,4 +15,9 @@ router = APIRouter(prefix="/api", tags=["status"], responses=COMMON_RESPONSES)
 async def read_status(console: ConsoleDep) -> StatusOut:
     """The current safety state, cell status, PLC link and job."""
     # Read the feeds directly rather than the hub so the answer is fresh even without a lifespan.
-    return status_from(console.safety.latest, console.cell.latest, console.current_job.latest)
+    return status_from(
+        console.safety.latest,
+        console.cell.latest,
+        console.current_job.latest,
+        console.clock.monotonic_ns(),
+    )

@@ -10,6 +10,12 @@ p=4); the simulator, whose passwords are all published, hashes at a low cost ins
 pass), and a login never replaces a stronger hash with a weaker one. Session tokens are random
 and only their SHA-256 is stored, so reading the database gives no usable token. Every login,
 failed login and logout goes to the ledger.
+
+A password is checked for one use (`CredentialUse`): a login, a signature or a revocation.
+Failed logins are limited per user name and for the whole cell; wrong passwords at signing and
+at revoking are limited per person, each apart from logins and from the other, with no overall
+lock, and each use hashes in slots of its own: a flood at the login page can neither lock nor
+delay a signer or a supervisor revoking a lease.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import re
 import secrets
 import sqlite3
 from collections import deque
-from collections.abc import Awaitable, Callable, Iterable
+from collections.abc import Awaitable, Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -481,7 +487,17 @@ class AuthFailure(enum.Enum):
     UNKNOWN_USER = "unknown_user"
     WRONG_PASSWORD = "wrong_password"
     DISABLED = "disabled"
-    LOCKED = "locked"
+    LOCKED = "locked"  # this name, for this use of the password, after its own failures
+    LOCKED_OVERALL = "locked_overall"  # every login, after too many failures on the cell
+
+
+class CredentialUse(enum.Enum):
+    """What a password is checked for. Each use has its own failure limits and hash slots, so
+    failures or a queue at the login page never hold up a signature or a revocation."""
+
+    LOGIN = "login"  # console and OPC UA logins: anyone can try any name
+    SIGNATURE = "signature"  # approve or reject, by the person of a session
+    REVOCATION = "revocation"  # ending a cycle lease early, by the person of a session
 
 
 @dataclass(frozen=True, slots=True)
@@ -513,11 +529,44 @@ class LoginLimits:
 
 
 @dataclass(frozen=True, slots=True)
+class SignatureLimits:
+    """How many wrong passwords one person may give when signing, and apart from that when
+    revoking, before that alone is locked for them. There is no overall lock: it would let
+    anyone who can reach the service stop everyone from signing or revoking."""
+
+    max_failures: int = 5
+    window_s: float = 300.0
+    first_lock_s: float = 30.0
+    max_lock_s: float = 900.0
+    tracked_names: int = 1000
+
+
+@dataclass(frozen=True, slots=True)
 class SessionPolicy:
     """How long a session lives: idle time, refreshed by each touching check, and a hard limit."""
 
     inactivity_s: float = 15 * 60.0
     absolute_s: float = 12 * 3600.0
+
+
+# What a person is told when a limit refuses them; a name is locked whether it exists or not,
+# so none of these reveals an account.
+_LOCKED_TEXT: Mapping[tuple[CredentialUse, AuthFailure], str] = {
+    (CredentialUse.LOGIN, AuthFailure.LOCKED): (
+        "too many failed logins for this user name; try again in {wait_s} s"
+    ),
+    (CredentialUse.LOGIN, AuthFailure.LOCKED_OVERALL): (
+        "too many failed logins on this cell, so every login is refused; try again in {wait_s} s"
+    ),
+    (CredentialUse.SIGNATURE, AuthFailure.LOCKED): (
+        "too many wrong passwords at signing, so signing is locked for {name}; "
+        "try again in {wait_s} s"
+    ),
+    (CredentialUse.REVOCATION, AuthFailure.LOCKED): (
+        "too many wrong passwords at revoking, so revoking is locked for {name}; "
+        "try again in {wait_s} s"
+    ),
+}
 
 
 @dataclass
@@ -527,28 +576,34 @@ class _NameFailures:
     locks: int = 0
 
 
-class LoginLimiter:
-    """Counts failed attempts per user name tried (known or not) and overall; monotonic time."""
+def _seconds_until(until_ns: int, now_ns: int) -> int:
+    if until_ns <= now_ns:
+        return 0
+    return max(1, -(-(until_ns - now_ns) // 1_000_000_000))
 
-    def __init__(self, limits: LoginLimits) -> None:
+
+class NameLimiter:
+    """Counts failed attempts per name tried (known or not); each lock of a name in a row lasts
+    twice as long as the one before. Monotonic time."""
+
+    def __init__(self, limits: LoginLimits | SignatureLimits, attempts: str) -> None:
         self._limits = limits
+        self._attempts = attempts  # what is counted, for the log: "failed logins", ...
         self._names: dict[str, _NameFailures] = {}
-        self._overall: deque[int] = deque()
-        self._overall_locked_until_ns = 0
         self._window_ns = round(limits.window_s * 1e9)
+
+    def lockout(self, name: str, now_ns: int) -> tuple[AuthFailure, int]:
+        """(LOCKED, seconds to wait) while `name` is locked; (NONE, 0) when it may try now."""
+        entry = self._names.get(name)
+        wait_s = 0 if entry is None else _seconds_until(entry.locked_until_ns, now_ns)
+        return (AuthFailure.LOCKED, wait_s) if wait_s else (AuthFailure.NONE, 0)
 
     def retry_after_s(self, name: str, now_ns: int) -> int:
         """Seconds until `name` may try again; 0 when it may now."""
-        until = self._overall_locked_until_ns
-        entry = self._names.get(name)
-        if entry is not None:
-            until = max(until, entry.locked_until_ns)
-        if until <= now_ns:
-            return 0
-        return max(1, -(-(until - now_ns) // 1_000_000_000))
+        return self.lockout(name, now_ns)[1]
 
     def failed(self, name: str, now_ns: int) -> None:
-        """Count one failed attempt; lock the name (or everything) when the limit is reached."""
+        """Count one failed attempt; lock the name when its limit is reached."""
         limits = self._limits
         entry = self._names.setdefault(name, _NameFailures())
         _trim(entry.failures, now_ns - self._window_ns)
@@ -558,18 +613,12 @@ class LoginLimiter:
             lock_s = min(limits.first_lock_s * 2 ** (entry.locks - 1), limits.max_lock_s)
             entry.locked_until_ns = now_ns + round(lock_s * 1e9)
             entry.failures.clear()
-            log.warning("user name %r locked for %.0f s after failed logins", name, lock_s)
-        _trim(self._overall, now_ns - self._window_ns)
-        self._overall.append(now_ns)
-        if len(self._overall) >= limits.overall_max_failures:
-            self._overall_locked_until_ns = now_ns + round(limits.overall_lock_s * 1e9)
-            self._overall.clear()
-            log.warning("all logins refused for %.0f s: too many failures", limits.overall_lock_s)
+            log.warning("name %r locked for %.0f s after %s", name, lock_s, self._attempts)
         if len(self._names) > limits.tracked_names:
             self._forget_quiet(now_ns)
 
     def succeeded(self, name: str) -> None:
-        """A correct login: the name's count and its lock history start over."""
+        """A right password: the name's count and its lock history start over."""
         self._names.pop(name, None)
 
     def _forget_quiet(self, now_ns: int) -> None:
@@ -581,13 +630,53 @@ class LoginLimiter:
                 del self._names[name]
 
 
+class LoginLimiter:
+    """Counts failed logins per user name tried (known or not) and overall; monotonic time."""
+
+    def __init__(self, limits: LoginLimits) -> None:
+        self._limits = limits
+        self._names = NameLimiter(limits, "failed logins")
+        self._overall: deque[int] = deque()
+        self._overall_locked_until_ns = 0
+        self._window_ns = round(limits.window_s * 1e9)
+
+    def lockout(self, name: str, now_ns: int) -> tuple[AuthFailure, int]:
+        """The lock that keeps `name` waiting longest (LOCKED for the name, LOCKED_OVERALL for
+        every name) and the seconds to wait; (NONE, 0) when it may try now."""
+        name_lock = self._names.lockout(name, now_ns)
+        overall_s = _seconds_until(self._overall_locked_until_ns, now_ns)
+        if overall_s and overall_s >= name_lock[1]:
+            return AuthFailure.LOCKED_OVERALL, overall_s
+        return name_lock
+
+    def retry_after_s(self, name: str, now_ns: int) -> int:
+        """Seconds until `name` may try again; 0 when it may now."""
+        return self.lockout(name, now_ns)[1]
+
+    def failed(self, name: str, now_ns: int) -> None:
+        """Count one failed attempt; lock the name (or everything) when the limit is reached."""
+        self._names.failed(name, now_ns)
+        _trim(self._overall, now_ns - self._window_ns)
+        self._overall.append(now_ns)
+        if len(self._overall) >= self._limits.overall_max_failures:
+            lock_s = self._limits.overall_lock_s
+            self._overall_locked_until_ns = now_ns + round(lock_s * 1e9)
+            self._overall.clear()
+            log.warning("all logins refused for %.0f s: too many failures", lock_s)
+
+    def succeeded(self, name: str) -> None:
+        """A correct login: the name's count and its lock history start over."""
+        self._names.succeeded(name)
+
+
 def _trim(times: deque[int], before_ns: int) -> None:
     while times and times[0] < before_ns:
         times.popleft()
 
 
 class IdentityService:
-    """Logins, sessions and password checks for signatures, with rate limits and the ledger."""
+    """Logins, sessions and password checks for signatures and revocations, each use with its
+    own rate limits and hash slots, and the ledger."""
 
     def __init__(
         self,
@@ -596,22 +685,38 @@ class IdentityService:
         record: Recorder,
         *,
         limits: LoginLimits | None = None,
+        signature_limits: SignatureLimits | None = None,
         sessions: SessionPolicy | None = None,
         hash_slots: int = 2,
+        signature_hash_slots: int = 1,
     ) -> None:
         self._store = store
         self._clock = clock
         self._record = record
-        self._limiter = LoginLimiter(limits or LoginLimits())
+        # Anyone can send logins for any name; signatures and revocations come from a person
+        # already logged in. Their failures are counted apart, so a stranger at the login page
+        # can lock neither a signer nor a supervisor about to revoke a lease.
+        signing = signature_limits or SignatureLimits()
+        self._limiters: dict[CredentialUse, LoginLimiter | NameLimiter] = {
+            CredentialUse.LOGIN: LoginLimiter(limits or LoginLimits()),
+            CredentialUse.SIGNATURE: NameLimiter(signing, "wrong passwords at signing"),
+            CredentialUse.REVOCATION: NameLimiter(signing, "wrong passwords at revoking"),
+        }
         self._sessions = sessions or SessionPolicy()
         # Each argon2 check takes 64 MiB and ~80 ms of a core; a flood must queue, not fan out.
-        self._hash_slots = asyncio.Semaphore(hash_slots)
+        # Signatures and revocations have slots of their own, so they never queue behind it.
+        self._hash_slots = {
+            CredentialUse.LOGIN: asyncio.Semaphore(hash_slots),
+            CredentialUse.SIGNATURE: asyncio.Semaphore(signature_hash_slots),
+            CredentialUse.REVOCATION: asyncio.Semaphore(signature_hash_slots),
+        }
         self._dummy_hash = ""
         # Housekeeping and the user-admin calls both drain the outbox; one at a time, so no
         # change is copied into the ledger twice.
         self._draining = asyncio.Lock()
         self._logins = 0
         self._failed_logins = 0
+        self._failed_checks = dict.fromkeys(CredentialUse, 0)
 
     def statistics(self) -> dict[str, int]:
         """Counters for diagnostics."""
@@ -620,6 +725,8 @@ class IdentityService:
             "sessions": self._store.session_count(),
             "logins": self._logins,
             "failed_logins": self._failed_logins,
+            "failed_signature_checks": self._failed_checks[CredentialUse.SIGNATURE],
+            "failed_revocation_checks": self._failed_checks[CredentialUse.REVOCATION],
         }
 
     # -- start-up --------------------------------------------------------------------------
@@ -677,29 +784,36 @@ class IdentityService:
 
     # -- credentials -----------------------------------------------------------------------
 
-    async def authenticate(self, username: str, password: str) -> Authentication:
-        """Check a user name and password, rate-limited; records nothing in the ledger."""
+    async def authenticate(
+        self, username: str, password: str, *, use: CredentialUse
+    ) -> Authentication:
+        """Check a user name and password for one use, rate-limited by that use's limiter and
+        hashed in that use's slots; records nothing in the ledger.
+
+        For a signature or a revocation, `username` is the person of the session that signs.
+        """
         name = normalize_user_name(username)[: MAX_USER_NAME_LENGTH + 1]
         if not self.has_users():
             return Authentication(name, AuthFailure.NO_USERS, NO_USERS)
+        limiter = self._limiters[use]
         # The lock is checked inside the hash slot, so a burst of parallel guesses cannot all
         # pass the check before the first of them is counted.
-        async with self._hash_slots:
-            wait_s = self._limiter.retry_after_s(name, self._clock.monotonic_ns())
+        async with self._hash_slots[use]:
+            lock, wait_s = limiter.lockout(name, self._clock.monotonic_ns())
             if wait_s:
-                return Authentication(
-                    name, AuthFailure.LOCKED, f"too many failed attempts, try again in {wait_s} s"
-                )
+                text = _LOCKED_TEXT[(use, lock)].format(name=name, wait_s=wait_s)
+                return Authentication(name, lock, text)
             stored = self._store.password_hash(name)
             # An unknown name costs the same hash as a known one, so timing reveals nothing.
             matches = len(password) <= MAX_PASSWORD_LENGTH and await self._verify(
                 stored or await self._dummy(), password
             )
             if stored is None or not matches:
-                self._limiter.failed(name, self._clock.monotonic_ns())
+                limiter.failed(name, self._clock.monotonic_ns())
+                self._failed_checks[use] += 1
                 failure = AuthFailure.UNKNOWN_USER if stored is None else AuthFailure.WRONG_PASSWORD
                 return Authentication(name, failure, WRONG_CREDENTIALS)
-        self._limiter.succeeded(name)
+        limiter.succeeded(name)
         user = self._store.user(name)
         if user is None:
             return Authentication(name, AuthFailure.UNKNOWN_USER, WRONG_CREDENTIALS)
@@ -751,7 +865,7 @@ class IdentityService:
     async def login(self, username: str, password: str, terminal: str) -> LoginResult:
         """Check the credentials and open a session; every outcome goes to the ledger."""
         terminal = terminal[:128]
-        auth = await self.authenticate(username, password)
+        auth = await self.authenticate(username, password, use=CredentialUse.LOGIN)
         if not auth.ok:
             self._failed_logins += 1
             if auth.failure is AuthFailure.NO_USERS:

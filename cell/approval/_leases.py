@@ -1,21 +1,26 @@
 """Cycle leases: the only way an approval turns into commands, and only while it stays valid.
 
 A lease is minted when a request is approved and is bound to it: program P, at most N cycles,
-one `run`, an expiry, and a keep-alive its holder must send at least every second. It dies on a
-safety trip, a mode change, expiry, revocation, 3 s without keep-alive, a robot fault, or when
-the N cycles are done (the service counts CellStatus.cycle_count itself and stops the cycle).
-A dead lease refuses every command; when it dies after its run the service sends a normal STOP
-through the CellCommand it holds, so a crashed holder never leaves the robot running.
+one `run`, a lifetime from the program's cycle time (N x cycle x margin + an allowance, time
+held not counted), and a keep-alive its holder must send at least every second. It dies on a
+safety trip (an unknown or stale safety state included), a mode change, expiry, revocation,
+3 s without keep-alive, a robot fault, or when the N cycles are done (the service counts
+CellStatus.cycle_count itself and stops the cycle). A dead lease refuses every command.
 
-After a safety trip no STOP is sent unless the robot still shows a running program a moment
-later: the PLC aborts the program on any safety bit drop by itself (register map, DESIGN
-§4.1), so a write would only add traffic during an e-stop, and after a lost link it could not
-arrive anyway.
+When a lease that has touched the PLC dies, the service sends a normal STOP through the
+CellCommand it holds unless the PLC positively reports the robot stopped: data that is fresh
+and trusted, showing no program running. Unknown is never "not moving": a stale, corrupt or
+missing status gets a stop at once. Only where the PLC stops the robot by itself (a safety trip
+on trusted data, a robot fault, a mode change) does the service first give the status a
+moment to show it, so an e-stop does not also bring a STOP write. A lease that expires in the
+middle of a cycle lets that cycle finish first when its program allows it (`stop_at_cycle_end`),
+and says which it did in the ledger.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import enum
 import logging
 from collections.abc import Awaitable, Callable, Coroutine
@@ -34,7 +39,6 @@ from cell._types import (
     CommandKind,
     CommandOutcome,
     CommandResult,
-    RobotMode,
     SafetySnapshot,
 )
 
@@ -43,7 +47,6 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
 SOURCE_SERVICE = "cell.approval"
-_MOVING_MODES = frozenset({RobotMode.RUNNING, RobotMode.HELD})
 
 
 class CommandPort(Protocol):
@@ -84,13 +87,27 @@ class LeasePolicy:
 
     keepalive_timeout_s: float = 3.0
     frame_deadline_s: float = 2.0
-    per_cycle_allowance_s: float = 10.0
-    expiry_margin_s: float = 60.0
+    # A cycle may take this much longer than the program says (speed override, waits for parts).
+    cycle_margin: float = 1.5
+    # Added once: selecting, starting, the first part arriving.
+    allowance_s: float = 60.0
     trip_grace_s: float = 1.0
+    # How long a stop through the gateway may take before its fate is called unknown.
+    stop_timeout_s: float = 3.0
 
-    def lifetime_s(self, runs: int, approval_expiry_s: float) -> float:
-        """How long a lease for `runs` cycles may live: max(approval expiry, runs x 10 s + 60 s)."""
-        return max(approval_expiry_s, runs * self.per_cycle_allowance_s + self.expiry_margin_s)
+    def lifetime_s(self, runs: int, cycle_s: float) -> float:
+        """How long a lease for `runs` cycles of `cycle_s` may live, time held not counted."""
+        return runs * cycle_s * self.cycle_margin + self.allowance_s
+
+
+@dataclass(frozen=True, slots=True)
+class ProgramTiming:
+    """What a lease needs to know of its program."""
+
+    cycle_s: float = 10.0
+    # A lease that expires mid-cycle lets the cycle finish (the program can stop cleanly only
+    # between cycles); otherwise it stops at once.
+    stop_at_cycle_end: bool = False
 
 
 class LeaseEnd(enum.Enum):
@@ -111,8 +128,13 @@ class LeaseEnd(enum.Enum):
 
     @property
     def always_stops(self) -> bool:
-        """Whether a STOP is sent at once when the lease ends after its run."""
-        return self not in _STOP_ONLY_IF_MOVING
+        """Whether a STOP is sent when the lease ends after its run, whatever the status says."""
+        return self in _ALWAYS_STOP
+
+    @property
+    def plc_stops_by_itself(self) -> bool:
+        """Whether the PLC stops the robot on this cause by itself (so a moment is waited)."""
+        return self in _PLC_STOPS_BY_ITSELF
 
     @property
     def refusal(self) -> CommandOutcome:
@@ -120,10 +142,14 @@ class LeaseEnd(enum.Enum):
         return _REFUSALS.get(self, CommandOutcome.REJECTED_NOT_READY)
 
 
-# The cell stopped by itself (or the PLC aborted): a STOP only if it still moves after a grace.
-_STOP_ONLY_IF_MOVING = frozenset(
-    {LeaseEnd.SAFETY_TRIP, LeaseEnd.ROBOT_FAULT, LeaseEnd.STOPPED_OUTSIDE}
+# The PLC stops the robot by itself on these: the status gets a moment to show it (when it can
+# be trusted) before a STOP is sent.
+_PLC_STOPS_BY_ITSELF = frozenset(
+    {LeaseEnd.SAFETY_TRIP, LeaseEnd.ROBOT_FAULT, LeaseEnd.STOPPED_OUTSIDE, LeaseEnd.MODE_CHANGE}
 )
+# The holder asked for the cycle to end, or the count is reached: stopped in any case.
+# A command whose fate is unknown (the gateway died mid-call) counts as having moved the robot.
+_ALWAYS_STOP = frozenset({LeaseEnd.FINISHED, LeaseEnd.CYCLE_LIMIT, LeaseEnd.COMMAND_FAILED})
 # CommandOutcome has no lease-specific member; these are the nearest in meaning.
 _REFUSALS = {
     LeaseEnd.SAFETY_TRIP: CommandOutcome.REJECTED_UNSAFE,
@@ -133,7 +159,19 @@ _REFUSALS = {
 
 
 def _moving(status: CellStatus) -> bool:
-    return status.robot_mode in _MOVING_MODES or status.program_running or status.program_paused
+    return status.moving
+
+
+def positively_stopped(safety: SafetySnapshot, status: CellStatus, since_ns: int = 0) -> bool:
+    """Whether the PLC's data, fresh and trusted, shows the robot running no program, in a
+    status read at or after `since_ns` (CLOCK_MONOTONIC)."""
+    return (
+        safety.data_trusted
+        and status.known
+        and status.link_up
+        and not status.moving
+        and status.read_at_mono_ns >= since_ns
+    )
 
 
 def cell_precondition(safety: SafetySnapshot, status: CellStatus) -> str:
@@ -186,6 +224,13 @@ class FrameIssuer:
         self._next += 1
         return seq
 
+    def renewed(self, frame: CommandFrame) -> CommandFrame:
+        """The same command decided again now: a new seq and times, nothing else changed."""
+        now_ns = self._clock.monotonic_ns()
+        return dataclasses.replace(
+            frame, seq=self._seq(), issued_ns=now_ns, deadline_ns=now_ns + self._deadline_ns
+        )
+
     def frame(
         self,
         person: str,
@@ -233,7 +278,7 @@ class CycleLease:
         record: Recorder,
         execution: ExecutionLog,
         policy: LeasePolicy,
-        approval_expiry_s: float,
+        timing: ProgramTiming | None = None,
     ) -> None:
         self._grant = grant
         self._clock = clock
@@ -249,9 +294,14 @@ class CycleLease:
         self.approval_id = grant.record.approval_id
         self.program = request.program
         self.cycles_allowed = request.runs
-        lifetime_ns = round(policy.lifetime_s(request.runs, approval_expiry_s) * 1e9)
+        self._timing = timing or ProgramTiming()
+        lifetime_ns = round(policy.lifetime_s(request.runs, self._timing.cycle_s) * 1e9)
         self._expires_mono_ns = clock.monotonic_ns() + lifetime_ns
         self._expires_wall_ns = clock.wall_ns() + lifetime_ns
+        # While held, the lifetime does not run: the expiry moves on by the time held.
+        self._held_since_ns: int | None = None
+        self._stop_note = ""
+        self._last_command_ns = 0
         self._keepalive_ns = round(policy.keepalive_timeout_s * 1e9)
         self._keepalive_deadline_ns: int | None = None
         self._lock = asyncio.Lock()  # one command sequence at a time; a STOP comes after a run
@@ -286,6 +336,22 @@ class CycleLease:
     def _touch(self) -> None:
         self._keepalive_deadline_ns = self._clock.monotonic_ns() + self._keepalive_ns
 
+    def _held_ns(self) -> int:
+        """How long the current hold has lasted; 0 when not held."""
+        if self._held_since_ns is None:
+            return 0
+        return self._clock.monotonic_ns() - self._held_since_ns
+
+    @property
+    def covers_motion(self) -> bool:
+        """Whether motion of the cell is this lease's: its run began and it has not wound down."""
+        return self._started and not self._wound_down.is_set()
+
+    @property
+    def held(self) -> bool:
+        """Whether the cycle is held through this lease (its lifetime is not running)."""
+        return self._held_since_ns is not None
+
     async def keep_alive(self) -> bool:
         """The holder lives; False once the lease is dead."""
         if not self.alive:
@@ -299,7 +365,7 @@ class CycleLease:
             alive=self.alive,
             reason=self._end_text or ("running" if self._run_accepted else "ready to run"),
             cycles_allowed=self.cycles_allowed,
-            expires_at_ns=self._expires_wall_ns,
+            expires_at_ns=self._expires_wall_ns + self._held_ns(),
             cycles_done=self._cycles_done,
             started=self._started,
             lease_id=self.lease_id,
@@ -315,7 +381,7 @@ class CycleLease:
             approval_id=self.approval_id,
             program=self.program,
             cycles_allowed=self.cycles_allowed,
-            expires_at_ns=self._expires_wall_ns,
+            expires_at_ns=self._expires_wall_ns + self._held_ns(),
             holder=holder,
             approver=self._grant.approver,
             cycles_done=self._cycles_done,
@@ -350,6 +416,9 @@ class CycleLease:
                 f"The PLC gateway could not be reached for {kind.value} ({err}); the PLC may or "
                 "may not have carried it out.",
             )
+        finally:
+            # Only a status read after this is evidence of what the command did.
+            self._last_command_ns = self._clock.monotonic_ns()
 
     async def run(self) -> CommandResult:
         """Select the approved program and start it; at most once per lease."""
@@ -433,8 +502,20 @@ class CycleLease:
                         CommandOutcome.REJECTED_NOT_READY, f"Not resumed: {why_not}; nothing sent."
                     )
             result = await self._send(kind)
+            if result.accepted:
+                self._count_held(kind)
             await self._audit(action, result.outcome.value, {"detail": result.detail})
             return result
+
+    def _count_held(self, kind: CommandKind) -> None:
+        now_ns = self._clock.monotonic_ns()
+        if kind is CommandKind.HOLD and self._held_since_ns is None:
+            self._held_since_ns = now_ns
+        elif kind is CommandKind.RESUME and self._held_since_ns is not None:
+            held_ns = now_ns - self._held_since_ns
+            self._expires_mono_ns += held_ns
+            self._expires_wall_ns += held_ns
+            self._held_since_ns = None
 
     async def finish(self) -> CommandResult:
         """Stop the cycle and end the lease; on a dead lease, stop only what still moves."""
@@ -446,9 +527,9 @@ class CycleLease:
                 CommandOutcome.ACCEPTED,
                 f"The lease had already ended ({self._end_text}); nothing more was sent.",
             )
-            if self._start_sent and _moving(self._status.latest):
+            if self._start_sent and not self._positively_stopped():
                 async with self._lock:
-                    result = await self._send(CommandKind.STOP)
+                    result = await self._send_stop()
         await self._audit("approval.lease_finish", result.outcome.value, {"detail": result.detail})
         return result
 
@@ -489,10 +570,8 @@ class CycleLease:
         stop: CommandResult | None = None
         try:
             async with self._lock:
-                if self._start_sent and (
-                    end.always_stops or await self._still_moving_after_grace()
-                ):
-                    stop = await self._send(CommandKind.STOP)
+                if self._start_sent and await self._stop_needed(end):
+                    stop = await self._send_stop()
             await self._audit(
                 "approval.lease_died",
                 end.value,
@@ -501,6 +580,7 @@ class CycleLease:
                     "cycles_done": self._cycles_done,
                     "stop_outcome": stop.outcome.value if stop else "not_sent",
                     "stop_detail": stop.detail if stop else "",
+                    "stop_when": self._stop_note,
                 },
             )
             summary = f"{self._end_text} after {self._cycles_done} of {self.cycles_allowed} cycles"
@@ -517,14 +597,81 @@ class CycleLease:
             return stop
         return CommandResult(CommandOutcome.ACCEPTED, f"The lease ended ({self._end_text}).")
 
-    async def _still_moving_after_grace(self) -> bool:
+    async def _stop_needed(self, end: LeaseEnd) -> bool:
+        """Whether a STOP must go out now that the lease has ended (called holding the lock).
+
+        Sets `_stop_note` to what the ledger entry says about when and why.
+        """
+        if end.always_stops:
+            self._stop_note = "at once"
+            return True
+        if self._positively_stopped():
+            self._stop_note = "not needed: the PLC reports the robot stopped"
+            return False
+        if end is LeaseEnd.EXPIRED and self._timing.stop_at_cycle_end and self._run_accepted:
+            if await self._cycle_ended():
+                self._stop_note = "at the end of its cycle (the program stops between cycles)"
+            else:
+                self._stop_note = "at once: the cycle did not end in time"
+            return not self._positively_stopped()
+        if end.plc_stops_by_itself and self._trusted_now():
+            if await self._stopped_within_grace():
+                self._stop_note = "not needed: the PLC stopped the robot itself"
+                return False
+            self._stop_note = f"the robot still moved {self._policy.trip_grace_s:g} s later"
+            return True
+        self._stop_note = (
+            "at once" if self._trusted_now() else "at once: the PLC's state cannot be trusted"
+        )
+        return True
+
+    def _trusted_now(self) -> bool:
+        return self._safety.latest.data_trusted and self._status.latest.known
+
+    def _positively_stopped(self) -> bool:
+        return positively_stopped(self._safety.latest, self._status.latest, self._last_command_ns)
+
+    async def _stopped_within_grace(self) -> bool:
         deadline_ns = self._clock.monotonic_ns() + round(self._policy.trip_grace_s * 1e9)
-        while _moving(self._status.latest):
-            if self._clock.monotonic_ns() >= deadline_ns:
+        while not self._positively_stopped():
+            if not self._trusted_now() or self._clock.monotonic_ns() >= deadline_ns:
                 log.warning("lease %s: the robot still moves after %s", self.lease_id, self._end)
+                return False
+            await self._clock.sleep(0.02)
+        return True
+
+    async def _cycle_ended(self) -> bool:
+        """Wait (bounded by one cycle with its margin) for the cycle under way to end."""
+        start_count = self._status.latest.cycle_count
+        limit_s = self._timing.cycle_s * self._policy.cycle_margin
+        deadline_ns = self._clock.monotonic_ns() + round(limit_s * 1e9)
+        while self._clock.monotonic_ns() < deadline_ns:
+            status = self._status.latest
+            if not self._trusted_now() or not status.moving:
+                return False
+            if status.cycle_count != start_count:
+                self._count_cycles(status)
                 return True
-            await self._clock.sleep(0.05)
+            await self._clock.sleep(0.02)
         return False
+
+    async def _send_stop(self) -> CommandResult:
+        """A STOP with a fresh frame, bounded in time: a frozen gateway must not hold the lease."""
+        try:
+            return await asyncio.wait_for(
+                self._send(CommandKind.STOP), timeout=self._policy.stop_timeout_s
+            )
+        except TimeoutError:
+            log.error(
+                "lease %s: no answer to the stop within %g s",
+                self.lease_id,
+                self._policy.stop_timeout_s,
+            )
+            return CommandResult(
+                CommandOutcome.ACK_TIMEOUT,
+                f"The PLC gateway did not answer the stop within {self._policy.stop_timeout_s:g} "
+                "s; the PLC stops the cycle itself when the supervisor heartbeat stops.",
+            )
 
     async def _audit(self, action: str, result: str, parameters: dict[str, object]) -> None:
         safety = self._safety.latest
@@ -571,7 +718,7 @@ class CycleLease:
                 self._seen_running = True
             elif self._seen_running and not self._lock.locked():
                 return LeaseEnd.STOPPED_OUTSIDE, f"the robot stopped ({status.robot_mode.value})"
-        if now_ns >= self._expires_mono_ns:
+        if self._held_since_ns is None and now_ns >= self._expires_mono_ns:
             return LeaseEnd.EXPIRED, "expired"
         if self._keepalive_deadline_ns is not None and now_ns >= self._keepalive_deadline_ns:
             timeout = self._policy.keepalive_timeout_s
@@ -617,10 +764,14 @@ class CycleLease:
                 wait.cancel()
 
     def _until_next_deadline_s(self) -> float:
-        deadline = self._expires_mono_ns
+        deadlines = []
+        if self._held_since_ns is None:
+            deadlines.append(self._expires_mono_ns)
         if self._keepalive_deadline_ns is not None:
-            deadline = min(deadline, self._keepalive_deadline_ns)
-        return max(0.0, (deadline - self._clock.monotonic_ns()) / 1e9)
+            deadlines.append(self._keepalive_deadline_ns)
+        if not deadlines:
+            return 3600.0  # held and not yet handed out: only a reading or an end wakes it
+        return max(0.0, (min(deadlines) - self._clock.monotonic_ns()) / 1e9)
 
 
 class LeaseRegistry:
@@ -653,6 +804,10 @@ class LeaseRegistry:
     def live(self) -> list[CycleLease]:
         """The leases in force."""
         return [lease for lease in self._by_id.values() if lease.alive]
+
+    def covers_motion(self) -> bool:
+        """Whether some lease's run is under way (or still winding down)."""
+        return any(lease.covers_motion for lease in self._by_id.values())
 
     async def shut_down(self) -> None:
         """End every live lease (the service is stopping), stopping their cycles."""

@@ -39,6 +39,7 @@ from cell._runtime import ServiceTasks
 from cell._types import AuditEntryDraft, CellMode, CellStatus, CommandKind, SafetySnapshot
 from cell.approval._identity import (
     LEDGER_DOWN,
+    CredentialUse,
     IdentityService,
     Recorder,
     normalize_user_name,
@@ -51,8 +52,10 @@ from cell.approval._leases import (
     LeaseGrantInfo,
     LeasePolicy,
     LeaseRegistry,
+    ProgramTiming,
     cell_precondition,
 )
+from cell.approval._motion import GuardPolicy, MotionGuard
 from cell.approval._store import ApprovalStore
 
 log = logging.getLogger(__name__)
@@ -135,6 +138,9 @@ class ApprovalService:
         expiry_s: float,
         policies: Mapping[ApprovalAction, ActionPolicy] = POLICIES,
         lease_policy: LeasePolicy | None = None,
+        timings: Mapping[int, ProgramTiming] | None = None,
+        guard_policy: GuardPolicy | None = None,
+        frames: FrameIssuer | None = None,
     ) -> None:
         self._store = store
         self._identity = identity
@@ -144,11 +150,14 @@ class ApprovalService:
         self._status = status
         self._record = record
         self._programs = frozenset(programs)
+        self._timings: dict[int, ProgramTiming] = dict(timings or {})
+        self._guard_policy = guard_policy
+        self._guard: MotionGuard | None = None
         self._expiry_ns = round(expiry_s * 1e9)
         self._expiry_s = expiry_s
         self._policies = policies
         self._lease_policy = lease_policy or LeasePolicy()
-        self._frames = FrameIssuer(
+        self._frames = frames or FrameIssuer(
             clock, store.reserve_frame_seqs, deadline_s=self._lease_policy.frame_deadline_s
         )
         # Decisions are check, ledger, store: one at a time, so two signers cannot both win.
@@ -173,6 +182,17 @@ class ApprovalService:
             await self.aclose()
             raise
         self._tasks.create_task(self._expire_forever())
+        self._guard = MotionGuard(
+            clock=self._clock,
+            port=self._port,
+            frames=self._frames,
+            safety=self._safety,
+            status=self._status,
+            covered=self._leases.covers_motion,
+            record=self._record,
+            policy=self._guard_policy,
+        )
+        self._tasks.create_task(self._guard.run())
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -194,7 +214,8 @@ class ApprovalService:
     def statistics(self) -> dict[str, int]:
         """Counters for diagnostics."""
         live = len(self._registry.live()) if self._leases is not None else 0
-        return self._counts | {"leases_live": live}
+        guarded = self._guard.statistics().stops_sent if self._guard is not None else 0
+        return self._counts | {"leases_live": live, "unleased_motion_stops": guarded}
 
     @property
     def _registry(self) -> LeaseRegistry:
@@ -444,7 +465,9 @@ class ApprovalService:
             return await refuse(
                 "comment_too_long", f"the comment is limited to {MAX_COMMENT} characters", record
             )
-        auth = await self._identity.authenticate(signature.username, signature.password)
+        auth = await self._identity.authenticate(
+            signature.username, signature.password, use=CredentialUse.SIGNATURE
+        )
         if not auth.ok:
             return await refuse(auth.failure.value, auth.reason, record)
         if not auth.roles & SIGN_ROLES:
@@ -547,7 +570,7 @@ class ApprovalService:
             record=self._record,
             execution=self,
             policy=self._lease_policy,
-            approval_expiry_s=self._expiry_s,
+            timing=self._timings.get(record.request.program),
         )
         self._registry.add(lease)
         return lease
@@ -560,7 +583,9 @@ class ApprovalService:
         if lease is None or not lease.alive:
             refusal = f"no lease in force with id {lease_id!r}"
         else:
-            auth = await self._identity.authenticate(signature.username, signature.password)
+            auth = await self._identity.authenticate(
+                signature.username, signature.password, use=CredentialUse.REVOCATION
+            )
             if not auth.ok:
                 refusal = auth.reason
             elif not auth.roles & REVOKE_ROLES and person != lease.info().approver:

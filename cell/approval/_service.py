@@ -39,6 +39,7 @@ from cell.approval._identity import (
     identity_db_path,
     sim_hasher,
 )
+from cell.approval._leases import FrameIssuer, LeasePolicy
 from cell.approval._requests import ApprovalService
 from cell.approval._store import ApprovalStore, approvals_db_path
 from cell.approval._useradmin import UserAdminService
@@ -46,15 +47,18 @@ from cell.approval._useradmin import UserAdminService
 log = logging.getLogger(__name__)
 
 HOUSEKEEPING_PERIOD_S = 2.0
+# A stop waits this long for a restarted gateway (a moving command only until its deadline).
+STOP_REGRANT_WAIT_S = 2.5
 FIRST_STATE_TIMEOUT_S = 2.0
 
 
 class _GrantedCommandPort:
     """CellCommand through the grant, re-granted once when the gateway was restarted."""
 
-    def __init__(self, grants: Grants, clock: Clock) -> None:
+    def __init__(self, grants: Grants, clock: Clock, frames: FrameIssuer) -> None:
         self._grants = grants
         self._clock = clock
+        self._frames = frames
         self._client = CellCommandClient(grants.raw("cellCommand"))
 
     async def execute(
@@ -64,15 +68,20 @@ class _GrantedCommandPort:
         try:
             return await self._client.execute(kind, frame, program)
         except CapabilityRevoked:
-            # Refused by the launcher's wrapper before it reached the gateway, so sending the same
-            # frame once more through a fresh grant cannot run the command twice. A frame whose
-            # deadline passes while the gateway comes back is rejected by the gateway as late.
+            # Refused by the launcher's wrapper before it reached the gateway, so sending it
+            # once more through a fresh grant cannot run the command twice. A moving command
+            # goes again as it was decided, so a deadline that passes while the gateway comes
+            # back gets it rejected as late; a stop is decided anew, with a fresh frame.
             remaining_s = max(0.1, (frame.deadline_ns - self._clock.monotonic_ns()) / 1e9)
+            if kind is CommandKind.STOP:
+                remaining_s = max(remaining_s, STOP_REGRANT_WAIT_S)
             try:
                 cap = await asyncio.wait_for(self._grants.regrant("cellCommand"), remaining_s)
             except TimeoutError as err:
                 raise CapabilityError("the PLC gateway is not back yet") from err
             self._client = CellCommandClient(cap)
+            if kind is CommandKind.STOP:
+                frame = self._frames.renewed(frame)
             return await self._client.execute(kind, frame, program)
 
 
@@ -114,7 +123,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     clock = context.clock
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
-    context.tasks.create_task(mirror_safety(context.grants, safety, clock))
+    context.tasks.create_task(
+        mirror_safety(context.grants, safety, clock, settings.plc_data_age_limit_ms)
+    )
     context.tasks.create_task(mirror_status(context.grants, status, clock))
     record = context.recorder()
     hasher = sim_hasher() if settings.sim else default_hasher()
@@ -127,11 +138,15 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         identity.prepare_users(sim=settings.sim)
         context.tasks.create_task(_housekeeping(identity, clock))
         await _first_state(safety, status, clock)
+        frames = FrameIssuer(
+            clock, approval_store.reserve_frame_seqs, deadline_s=LeasePolicy().frame_deadline_s
+        )
         async with ApprovalService(
             store=approval_store,
             identity=identity,
             clock=clock,
-            port=_GrantedCommandPort(context.grants, clock),
+            port=_GrantedCommandPort(context.grants, clock, frames),
+            frames=frames,
             safety=safety,
             status=status,
             record=record,

@@ -129,6 +129,8 @@ def safety_from_json(text: str) -> SafetySnapshot:
         taken_at_ns=int(values["taken_at_ns"]),
         event_counter=int(values["event_counter"]),
         link_up=bool(values["link_up"]),
+        checked_at_mono_ns=int(values.get("checked_at_mono_ns", 0)),
+        detail=str(values.get("detail", "")),
     )
 
 

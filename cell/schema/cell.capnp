@@ -49,6 +49,16 @@ struct CellStatusSnapshot {
   progSelStatus @24 :UInt16;
   # 0 idle, 1 accepted, 2 rejected-invalid, 3 rejected-not-ready, 4 busy.
   takenAtNs @25 :Int64;
+  readAtMonoNs @26 :Int64;
+  # CLOCK_MONOTONIC when the read behind these fields was sent; 0 when never read. It moves only
+  # when a field changes, so a status read after a command is evidence of what it did.
+  known @27 :Bool;
+  # The fields come from a trusted PLC image. False when the link is down, the PLC refuses the
+  # read or the image is corrupt: every field then reads as unknown, and `linkUp` says whether
+  # the PLC still answers.
+  stopUndelivered @28 :Bool;
+  # A stop could not be written to the PLC (no link) and nothing has shown the robot stopped
+  # since: stop the cell at its own panel.
 }
 
 interface CellStatusSink {

@@ -33,7 +33,7 @@ struct SafetySnapshot {
   stopCause @3 :StopCause;
   mode @4 :CellMode;
   ageMs @5 :UInt32;
-  # Age of the PLC data the snapshot was made from, at the time it was sent.
+  # Age of the PLC data the snapshot was made from, at `checkedAtMonoNs`.
   source @6 :Text;
   # Which link produced it (`modbus://127.0.0.1:5020`, `opcua://...`).
   takenAtNs @7 :Int64;
@@ -42,13 +42,21 @@ struct SafetySnapshot {
   # The PLC's SAFETY_EVENT_COUNTER, so a consumer sees transitions missed between polls.
   linkUp @9 :Bool;
   # Whether the gateway currently has a working link to the PLC.
+  checkedAtMonoNs @10 :Int64;
+  # CLOCK_MONOTONIC (one clock for the whole host) when the gateway last stood behind this
+  # snapshot. It sends the snapshot again after every poll (and every poll period while a read
+  # hangs) with this moved on; a consumer treats one older than the data-age limit as SAFETY
+  # UNKNOWN. `ageMs` is the age of the PLC data at that moment. 0 when never checked.
+  detail @11 :Text;
+  # Specifics the reasons cannot carry, in words (the Modbus exception code); may be empty.
 }
 
 interface SafetySink {
   # Holding this cap lets its holder push safety snapshots into the sink's owner; it is handed by
   # a subscriber to `SafetyState.subscribe` and grants nothing else.
   push @0 (snapshot :SafetySnapshot) -> ();
-  # Called on every change, in revision order.
+  # Called after every poll, in revision order: on a change with the new revision, otherwise
+  # with the same revision and a newer `checkedAtMonoNs`, so silence means the stream is lost.
 }
 
 interface SafetyState {
@@ -57,5 +65,5 @@ interface SafetyState {
   current @0 () -> (snapshot :SafetySnapshot);
   # The latest snapshot.
   subscribe @1 (sink :SafetySink) -> (subscription :Common.Subscription);
-  # Push the current snapshot now and every change after; dropping the handle ends it.
+  # Push the current snapshot now and again after every poll; dropping the handle ends it.
 }

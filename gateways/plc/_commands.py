@@ -6,9 +6,12 @@ unsafe, while the robot is not ready or while the link is down is rejected with 
 outcome, and nothing is written. Every accept and every reject is recorded in the ledger; a
 moving command whose record cannot be written is not executed (fail closed).
 
-Stops are different on purpose: withholding a stop is never the safe side. A stop skips the
-approval-related checks, does not wait behind a command in flight (it pre-empts it), and is
-written before it is recorded, so neither a slow command nor a slow ledger can delay it.
+Stops are different on purpose: withholding a stop is never the safe side. A stop skips every
+frame check (deadline, sequence, safety: what they would have said is recorded), does not wait
+behind a command in flight (it pre-empts it), is written at once on the link's stop lane without
+reading CMD_SEQ first when the gateway knows it, and is recorded after it is written, so neither
+a slow PLC, a slow command nor a slow ledger can delay it. Stops racing each other are one stop.
+A stop that cannot be written (no link) is logged and shown in the cell status (an alarm).
 """
 
 from __future__ import annotations
@@ -108,6 +111,14 @@ class _Verdict:
     modbus_exception_code: int = 0
 
 
+@dataclass(slots=True)
+class _StopInFlight:
+    """The newest stop: its outcome, and which write it was once written."""
+
+    outcome: asyncio.Future[_Verdict]
+    write_index: int | None = None
+
+
 @dataclass(frozen=True, slots=True)
 class _Receipt:
     """What the ledger said to one record: its seq, or why it failed."""
@@ -134,6 +145,7 @@ class CommandExecutor:
         start_timeout_s: float = DEFAULT_START_TIMEOUT_S,
         ack_poll_s: float = DEFAULT_ACK_POLL_S,
         data_age_limit_ms: int = DEFAULT_DATA_AGE_LIMIT_MS,
+        on_stop_undelivered: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self._link = link
         self._clock = clock
@@ -146,12 +158,20 @@ class CommandExecutor:
         self._last_frame_seq: dict[str, int] = {}
         # Held for a whole handshake: one moving command in flight at a time.
         self._command_lock = asyncio.Lock()
-        # Held only from reading CMD_SEQ to reading the write back (a few ms): it keeps two
-        # writers from picking the same sequence number, and it is all a stop ever waits for.
+        # Held from reading CMD_SEQ to reading the write back (a few ms): it keeps two writers
+        # from reading the same sequence number. A stop takes it only when the gateway does not
+        # know CMD_SEQ yet; otherwise it reserves the next number without waiting.
         self._seq_lock = asyncio.Lock()
         # +1 at the start of every stop; a command that sees it change gives way.
         self._stop_generation = 0
         self._last_stop_seq = -1
+        # +1 on every write of CMD_SEQ; which write a stop was, so later ones can tell.
+        self._write_index = 0
+        self._last_stop_write_index = 0
+        self._stop_job: _StopInFlight | None = None
+        # The CMD_SEQ the PLC holds, as far as this gateway knows (None: read it first).
+        self._known_cmd_seq: int | None = None
+        self._on_stop_undelivered = on_stop_undelivered or _nothing
         self._in_flight = ""
         self._commands = 0
         self._accepted = 0
@@ -172,11 +192,30 @@ class CommandExecutor:
             last_cmd_seq=self._last_cmd_seq,
         )
 
+    async def learn_cmd_seq(self) -> bool:
+        """Read CMD_SEQ when the gateway does not know it, so a stop can be written without
+        reading it first; True when it is known afterwards."""
+        if self._known_cmd_seq is not None:
+            return True
+        if not self._link.is_up:
+            return False
+        try:
+            value = (await self._link.read_back(CMD_SEQ.address, 1))[0]
+        except PlcError:
+            return False
+        if self._known_cmd_seq is None:
+            self._known_cmd_seq = value
+        return True
+
     async def execute(
         self, kind: CommandKind, frame: CommandFrame, program: int | None = None
     ) -> CommandResult:
         """Check `frame` now and, if it passes, carry the command out over the PLC handshake."""
         self._commands += 1
+        if kind is CommandKind.STOP:
+            # Never refused for its deadline, its sequence number or safety: withholding a stop
+            # is never the safe side. What the checks would have said goes into the ledger.
+            return await self._stop(frame.source, "stop command", frame)
         now_ns = self._clock.monotonic_ns()
         view = self._view()
         stop_generation = self._stop_generation
@@ -185,8 +224,6 @@ class CommandExecutor:
         )
         if verdict is not None:
             return await self._reject(kind, frame, program, verdict, view)
-        if kind is CommandKind.STOP:
-            return await self._stop(frame.source, "stop command", frame)
         if self._command_lock.locked():
             busy = _Verdict(
                 CommandOutcome.REJECTED_NOT_READY,
@@ -276,9 +313,12 @@ class CommandExecutor:
                 )
             if not safety.ok:
                 reasons = "; ".join(reason.text for reason in safety.reasons)
+                if safety.detail:
+                    reasons += f": {safety.detail}"
                 return _Verdict(
                     CommandOutcome.REJECTED_UNSAFE,
                     f"Safety is not ok ({reasons}); nothing was written.",
+                    modbus_exception_code=view.read_exception_code,
                 )
             if kind in _NEEDS_READY_ROBOT:
                 missing = _not_ready(view)
@@ -343,11 +383,19 @@ class CommandExecutor:
         return self._check_state(kind, frame, view, now_ns)
 
     async def _handshake(
-        self, kind: CommandKind, program: int | None, speed_pct: int, stop_generation: int | None
+        self,
+        kind: CommandKind,
+        program: int | None,
+        speed_pct: int,
+        stop_generation: int | None,
+        stop: _StopInFlight | None = None,
     ) -> _Verdict:
         """Write one command and follow it to the PLC's verdict (DESIGN §4.1).
 
-        `stop_generation` is None for a stop; for anything else a newer stop pre-empts it.
+        `stop_generation` is None for a stop (which comes with its `stop` record); for anything
+        else a newer stop pre-empts it. A stop does not read CMD_SEQ first when the gateway
+        knows it: it writes the next number at once on the link's stop lane, so a slow PLC
+        costs the stop one answer, not three.
         """
         code = _PLC_CODES[kind]
         name = kind.value
@@ -359,6 +407,16 @@ class CommandExecutor:
                 return CMD.address, [code, seq, speed_pct]
             return CMD.address, [code, seq]
 
+        if kind is CommandKind.STOP and self._known_cmd_seq is not None:
+            # The stop's fast path takes no lock: it reserves the next number synchronously,
+            # and every other writer reserves its own just as synchronously before writing.
+            view = self._view()
+            seq = next_cmd_seq(self._known_cmd_seq, _or(view.cmd_ack_seq, -1))
+            was_stopped = view.status.known and not view.status.moving
+            written = await self._write(kind, seq, request(seq), stop)
+            if isinstance(written, _Verdict):
+                return written
+            return await self._follow(kind, program, seq, was_stopped, written, stop_generation)
         async with self._seq_lock:
             if stop_generation is not None and stop_generation != self._stop_generation:
                 return _Verdict(
@@ -380,53 +438,93 @@ class CommandExecutor:
                     CommandOutcome.LINK_DOWN,
                     f"Reading CMD_SEQ before {name} failed ({err}); nothing was written.",
                 )
+            if stop_generation is not None and stop_generation != self._stop_generation:
+                return _Verdict(
+                    CommandOutcome.REJECTED_NOT_READY,
+                    f"A stop was requested before {name} was written; nothing was written.",
+                )
+            # A stop may have reserved a number while these reads were on their way.
+            if self._known_cmd_seq is not None and self._known_cmd_seq != current_seq:
+                current_seq = self._known_cmd_seq
             seq = next_cmd_seq(current_seq, CMD_ACK_SEQ.value(before))
-            address, values = request(seq)
-            try:
-                await self._link.write_block(address, values)
-            except PlcExceptionResponse as err:
-                return _Verdict(
-                    CommandOutcome.REFUSED_BY_PLC,
-                    f"The PLC refused the {name} write with {err.refusal_text}.",
-                    cmd_seq=seq,
-                    modbus_exception_code=err.exception_code,
-                )
-            except PlcError as err:
-                return _Verdict(
-                    CommandOutcome.LINK_DOWN,
-                    f"The link failed during the {name} write ({err}); the PLC may still run it.",
-                    cmd_seq=seq,
-                )
-            self._last_cmd_seq = seq
-            written_generation = self._stop_generation
+            written = await self._write(kind, seq, request(seq), stop)
+        if isinstance(written, _Verdict):
+            return written
+        was_stopped = _robot_stopped(before)
+        return await self._follow(kind, program, seq, was_stopped, written, stop_generation)
+
+    async def _write(
+        self,
+        kind: CommandKind,
+        seq: int,
+        write: tuple[int, list[int]],
+        stop: _StopInFlight | None,
+    ) -> _Verdict | int:
+        """Write one request and read it back; its write index, or why it failed."""
+        name = kind.value
+        address, values = write
+        # Reserved before the write goes out, with no await in between: a writer that comes
+        # next (a stop on its fast path) picks the number after this one, never the same.
+        self._known_cmd_seq = seq
+        self._write_index += 1
+        write_index = self._write_index
+        if stop is not None:
+            stop.write_index = write_index
+            self._last_stop_seq = seq
+            self._last_stop_write_index = write_index
+        try:
             if kind is CommandKind.STOP:
-                self._last_stop_seq = seq
-            try:
-                read_back = await self._link.read_back(address, len(values))
-            except PlcError as err:
-                return _Verdict(
-                    CommandOutcome.LINK_DOWN,
-                    f"{name} was written as CMD_SEQ {seq} but could not be read back ({err}); "
-                    "the PLC may still run it.",
-                    cmd_seq=seq,
-                    modbus_exception_code=_exception_code(err),
-                )
-            if list(read_back) != values:
-                return _Verdict(
-                    CommandOutcome.REFUSED_BY_PLC,
-                    f"The PLC did not keep the {name} request: wrote {values} at {address}, "
-                    f"read back {list(read_back)}.",
-                    cmd_seq=seq,
-                )
-        return await self._follow(kind, program, seq, before, written_generation, stop_generation)
+                await self._link.write_urgent(address, values)
+            else:
+                await self._link.write_block(address, values)
+        except PlcExceptionResponse as err:
+            return _Verdict(
+                CommandOutcome.REFUSED_BY_PLC,
+                f"The PLC refused the {name} write with {err.refusal_text}.",
+                cmd_seq=seq,
+                modbus_exception_code=err.exception_code,
+            )
+        except PlcError as err:
+            # Whether it arrived is unknown: read CMD_SEQ again before the next write.
+            if self._known_cmd_seq == seq:
+                self._known_cmd_seq = None
+            return _Verdict(
+                CommandOutcome.LINK_DOWN,
+                f"The link failed during the {name} write ({err}); the PLC may still run it.",
+                cmd_seq=seq,
+            )
+        self._last_cmd_seq = seq
+        try:
+            read_back = await self._link.read_back(address, len(values))
+        except PlcError as err:
+            return _Verdict(
+                CommandOutcome.LINK_DOWN,
+                f"{name} was written as CMD_SEQ {seq} but could not be read back ({err}); "
+                "the PLC may still run it.",
+                cmd_seq=seq,
+                modbus_exception_code=_exception_code(err),
+            )
+        if list(read_back) != values and not (
+            # A later writer's values there instead of ours is not a refusal of ours.
+            self._write_index > write_index
+        ):
+            if self._known_cmd_seq == seq:
+                self._known_cmd_seq = None
+            return _Verdict(
+                CommandOutcome.REFUSED_BY_PLC,
+                f"The PLC did not keep the {name} request: wrote {values} at {address}, "
+                f"read back {list(read_back)}.",
+                cmd_seq=seq,
+            )
+        return write_index
 
     async def _follow(
         self,
         kind: CommandKind,
         program: int | None,
         seq: int,
-        before: Sequence[int],
-        written_generation: int,
+        was_stopped: bool,
+        write_index: int,
         stop_generation: int | None,
     ) -> _Verdict:
         """Wait for CMD_ACK_SEQ == seq and judge CMD_RESULT (and what the command implies)."""
@@ -450,12 +548,14 @@ class CommandExecutor:
                 ack = CMD_ACK_SEQ.value(image)
                 if ack == seq:
                     break
-                superseded = self._stop_generation != written_generation
-                if superseded and stop_generation is None and ack == self._last_stop_seq:
+                # A stop written after this command: the PLC may have scanned only the newer
+                # number, so this one's echo never comes.
+                overtaken = self._last_stop_write_index > write_index
+                if overtaken and stop_generation is None and ack == self._last_stop_seq:
                     # A newer stop overtook this one before the PLC scanned: same effect.
                     seq = ack
                     break
-                if superseded and stop_generation is not None:
+                if overtaken and stop_generation is not None:
                     return _Verdict(
                         CommandOutcome.ACK_TIMEOUT,
                         f"A stop overtook {name} (CMD_SEQ {seq}) before the PLC acknowledged it.",
@@ -470,20 +570,19 @@ class CommandExecutor:
                     modbus_exception_code=exception_code,
                 )
             await self._clock.sleep(self._ack_poll_s)
-        return await self._judge(kind, program, seq, before, image, stop_generation)
+        return await self._judge(kind, program, seq, was_stopped, image, stop_generation)
 
     async def _judge(
         self,
         kind: CommandKind,
         program: int | None,
         seq: int,
-        before: Sequence[int],
+        was_stopped: bool,
         image: Sequence[int],
         stop_generation: int | None,
     ) -> _Verdict:
         name = kind.value
         result = CMD_RESULT.value(image)
-        was_stopped = _robot_stopped(before)
         if result != PlcCommandResult.OK:
             if kind is CommandKind.STOP and was_stopped:
                 return _Verdict(CommandOutcome.ACCEPTED, "The robot was already stopped.", seq)
@@ -554,17 +653,36 @@ class CommandExecutor:
         # Before anything else: any command not yet written or not yet acknowledged gives way.
         self._stop_generation += 1
         view = self._view()
-        if not self._link.is_up:
-            verdict = _Verdict(
-                CommandOutcome.LINK_DOWN, "The link to the PLC is down; the stop was not written."
-            )
+        job = self._stop_job
+        # A stop in flight covers this one when nothing was written since it was (or before it
+        # will be): two stops racing are one stop, with one outcome, never a false refusal.
+        joined = (
+            job is not None
+            and not job.outcome.done()
+            and (job.write_index is None or job.write_index == self._write_index)
+        )
+        if job is not None and joined:
+            verdict = await asyncio.shield(job.outcome)
         else:
-            verdict = await self._handshake(CommandKind.STOP, None, 0, None)
+            job = _StopInFlight(asyncio.get_running_loop().create_future())
+            self._stop_job = job
+            try:
+                verdict = await self._deliver_stop(job)
+                job.outcome.set_result(verdict)
+            finally:
+                # Cancelled or failed: whoever joined this stop must not wait for ever.
+                if not job.outcome.done():
+                    job.outcome.set_result(
+                        _Verdict(CommandOutcome.ACK_TIMEOUT, "The stop was interrupted.")
+                    )
         parameters: dict[str, object] = {"reason": reason, "source_service": actor.service}
         if actor.terminal:
             parameters["terminal"] = actor.terminal
+        if joined:
+            parameters["joined_stop_in_flight"] = True
         if frame is not None:
             parameters.update(_frame_parameters(frame, view))
+            parameters.update(self._stop_frame_notes(frame))
         entry = AuditEntryDraft(
             action="cell.command.stop",
             result=verdict.outcome.value,
@@ -577,6 +695,34 @@ class CommandExecutor:
         # Recorded after the write: a stop never waits for the ledger, and still runs without it.
         receipt = await self._ledger(entry)
         return self._result(verdict, receipt)
+
+    async def _deliver_stop(self, job: _StopInFlight) -> _Verdict:
+        """Write the stop; a stop that cannot be written is logged and alarmed, never quiet."""
+        if not self._link.is_up:
+            verdict = _Verdict(
+                CommandOutcome.LINK_DOWN,
+                "The link to the PLC is down; the stop could not be written. Stop the cell at "
+                "its own panel.",
+            )
+        else:
+            verdict = await self._handshake(CommandKind.STOP, None, 0, None, job)
+        if job.write_index is None:
+            _log.error("a stop could not be written to the PLC: %s", verdict.detail)
+            await self._on_stop_undelivered()
+        return verdict
+
+    def _stop_frame_notes(self, frame: CommandFrame) -> dict[str, object]:
+        """What the frame checks would have said; recorded, never a reason to withhold a stop."""
+        notes: dict[str, object] = {}
+        now_ns = self._clock.monotonic_ns()
+        if now_ns > frame.deadline_ns:
+            notes["frame_late_ms"] = round((now_ns - frame.deadline_ns) / 1e6, 1)
+        last_seq = self._last_frame_seq.get(frame.source.service)
+        if last_seq is not None and frame.seq <= last_seq:
+            notes["frame_seq_reused"] = True
+        else:
+            self._last_frame_seq[frame.source.service] = frame.seq
+        return notes
 
     # -- audit -----------------------------------------------------------------------------
 
@@ -660,6 +806,14 @@ class CommandExecutor:
             modbus_exception_code=verdict.modbus_exception_code,
             ledger_seq=receipt.ledger_seq,
         )
+
+
+async def _nothing() -> None:
+    return None
+
+
+def _or(value: int | None, default: int) -> int:
+    return default if value is None else value
 
 
 def _malformed(kind: CommandKind, frame: CommandFrame, program: int | None) -> str:

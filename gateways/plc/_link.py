@@ -61,6 +61,14 @@ class PlcLink(Protocol):
         """Write `values` from `address` in one FC16 request."""
         ...
 
+    async def write_urgent(self, address: int, values: Sequence[int]) -> None:
+        """Write like `write_block`, but never queued behind a poll or another request."""
+        ...
+
+
+# A stop lane that broke is tried again this often while the main connection is up.
+URGENT_RECONNECT_S = 1.0
+
 
 class ModbusPlcLink(ReconnectingLink):
     """An async context manager owning the one Modbus TCP connection to the PLC.
@@ -70,6 +78,11 @@ class ModbusPlcLink(ReconnectingLink):
     A timeout counts as a break too, because a fresh connection is the only sure way to drop a
     late reply that would otherwise answer the next request. The break is logged once (warning,
     with the cause) and the recovery once (info, with the outage duration).
+
+    Stops have a lane of their own: a second connection, so a stop written while a poll waits
+    on a slow PLC reaches it at once instead of queueing behind that poll (Modbus TCP answers
+    one request at a time per connection; PLCs take several connections). When the lane is not
+    connected a stop goes over the main connection.
     """
 
     def __init__(
@@ -103,6 +116,8 @@ class ModbusPlcLink(ReconnectingLink):
         self._reconnect_delay_max_s = reconnect_delay_max_s
         self._client: Any = None
         self._lock = asyncio.Lock()
+        self._urgent: Any = None
+        self._urgent_lock = asyncio.Lock()
 
     async def _start(self) -> None:
         self._health.starting()
@@ -112,9 +127,11 @@ class ModbusPlcLink(ReconnectingLink):
             # Not fatal: a gateway that starts before its PLC keeps trying in the background.
             self._health.down_at_start()
         self._spawn(self._health.keep_connected(self._connect), name="plc-link-reconnect")
+        self._spawn(self._keep_urgent_lane(), name="plc-link-stop-lane")
 
     async def _release(self) -> None:
         self._drop_client()
+        self._drop_urgent()
 
     async def read_status_block(self) -> tuple[int, ...]:
         """Read the whole status block (registers 0..39) in one FC3 request."""
@@ -154,6 +171,66 @@ class ModbusPlcLink(ReconnectingLink):
             return client.write_registers(address, words, device_id=device_id)
 
         await self._request(f"write of {len(words)} registers at {address}", call, False)
+
+    async def write_urgent(self, address: int, values: Sequence[int]) -> None:
+        """Write `values` on the stop lane; over the main connection when the lane is down.
+
+        A write the lane could not confirm is sent again on the main connection: the values
+        carry their own CMD_SEQ, and the PLC acts on a change of it, so a second copy of the
+        same write cannot run the command twice.
+        """
+        client = self._urgent
+        if client is None or not client.connected or not self._health.is_up:
+            await self.write_block(address, values)
+            return
+        words = [int(value) for value in values]
+        device_id = self._device_id
+        try:
+            async with self._urgent_lock:
+                response = await client.write_registers(address, words, device_id=device_id)
+        except (ModbusException, OSError, TimeoutError) as err:
+            _log.warning("PLC stop lane failed (%s); writing on the main connection", err)
+            self._drop_urgent()
+            await self.write_block(address, values)
+            return
+        if response.isError():
+            exception_code = int(getattr(response, "exception_code", 0))
+            raise PlcExceptionResponse(
+                f"write of {len(words)} registers at {address}: the PLC answered with Modbus "
+                f"exception {exception_code}",
+                function_code=int(getattr(response, "function_code", 0)),
+                exception_code=exception_code,
+            )
+
+    async def _keep_urgent_lane(self) -> None:
+        while not self._closed:
+            if self._health.is_up and (self._urgent is None or not self._urgent.connected):
+                await self._connect_urgent()
+            await self._clock.sleep(URGENT_RECONNECT_S)
+
+    async def _connect_urgent(self) -> None:
+        self._drop_urgent()
+        client = AsyncModbusTcpClient(
+            self._host,
+            port=self._port,
+            timeout=self._timeout_s,
+            retries=0,
+            reconnect_delay=self._reconnect_delay_s,
+            reconnect_delay_max=self._reconnect_delay_max_s,
+        )
+        try:
+            connected = bool(await client.connect())
+        except (ModbusException, OSError):
+            connected = False
+        if connected:
+            self._urgent = client
+        else:
+            client.close()
+
+    def _drop_urgent(self) -> None:
+        client, self._urgent = self._urgent, None
+        if client is not None:
+            client.close()
 
     async def _request(self, what: str, call: Callable[[Any], Any], probe: bool) -> Any:
         """Run one request; the one place pymodbus errors become gateway errors.

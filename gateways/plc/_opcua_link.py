@@ -243,6 +243,11 @@ class OpcUaPlcLink(ReconnectingLink):
 
     # -- internals ---------------------------------------------------------------------------
 
+    async def write_urgent(self, address: int, values: Sequence[int]) -> None:
+        """A stop's write: OPC UA answers requests of one session concurrently, so the normal
+        write never queues behind a poll."""
+        await self.write_block(address, values)
+
     def _node(self, address: int) -> ua.NodeId:
         name = _VARIABLE_AT.get(address)
         if name is None:

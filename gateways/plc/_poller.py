@@ -14,7 +14,7 @@ from cell import CellStatus, Clock, SafetyReason, SafetySnapshot
 from gateways.plc._errors import PlcError, PlcExceptionResponse, PlcImageError, PlcLinkError
 from gateways.plc._lifecycle import TaskGroupOwner
 from gateways.plc._link import PlcLink
-from gateways.plc._registers import SUP_HEARTBEAT, U16_MASK
+from gateways.plc._registers import CMD_ACK_SEQ, SUP_HEARTBEAT, U16_MASK
 from gateways.plc._safety import (
     DEFAULT_LIMITS,
     HeartbeatState,
@@ -45,6 +45,8 @@ class PlcView:
     degraded_at_revision: int
     # Monotonic time of the poll this view comes from (0 before the first poll).
     polled_at_ns: int
+    # CMD_ACK_SEQ of the newest trusted image; None when none has been read.
+    cmd_ack_seq: int | None = None
     # Why the last status read failed, "" when it worked.
     read_failure: str = ""
     # The Modbus exception code of that failure, 0 when it was not an exception response.
@@ -63,6 +65,7 @@ class PollerStatistics:
     safety_revision: int
     status_revision: int
     safety_publications: int
+    safety_changes: int
     status_publications: int
     heartbeat_writes: int
     heartbeat_failures: int
@@ -91,10 +94,11 @@ class _FailureLog:
 class PlcPoller(TaskGroupOwner):
     """An async context manager that polls the PLC and keeps SUP_HEARTBEAT moving.
 
-    Callbacks hear of every change, in revision order, and of nothing else. A failed read
-    publishes LINK_DOWN at once; a read that hangs past the data age limit publishes DATA_STALE
-    before the link's own timeout strikes; a bug in derivation publishes DATA_STALE rather than
-    leave the last snapshot standing.
+    The safety callback hears every poll, in revision order (a newer check time on the same
+    revision when nothing changed), the status callback every change and nothing else. A failed
+    read publishes LINK_DOWN at once; a read that hangs past the data age limit publishes
+    DATA_STALE before the link's own timeout strikes; a bug in derivation publishes DATA_STALE
+    rather than leave the last snapshot standing.
     """
 
     def __init__(
@@ -139,6 +143,9 @@ class PlcPoller(TaskGroupOwner):
         self._failures = 0
         self._last_poll_duration_ns = 0
         self._safety_publications = 0
+        self._safety_changes = 0
+        self._last_safety_push_ns = 0
+        self._pushes_paused = False
         self._status_publications = 0
         self._heartbeat_value = 0
         self._heartbeat_writes = 0
@@ -173,6 +180,7 @@ class PlcPoller(TaskGroupOwner):
             safety_revision=self._view.safety.revision,
             status_revision=self._view.status.revision,
             safety_publications=self._safety_publications,
+            safety_changes=self._safety_changes,
             status_publications=self._status_publications,
             heartbeat_writes=self._heartbeat_writes,
             heartbeat_failures=self._heartbeat_failures,
@@ -192,16 +200,17 @@ class PlcPoller(TaskGroupOwner):
         pass
 
     async def poll_once(self) -> None:
-        """One poll: read, derive, publish on change (the loop calls this every period)."""
+        """One poll: read, derive, publish safety (always) and status (on change)."""
         started_ns = self._clock.monotonic_ns()
         image: Sequence[int] | None = None
         failure = ""
         exception_code = 0
+        refused = ""
         self._reading_since_ns = started_ns
         try:
             image = await self._link.read_status_block()
         except PlcExceptionResponse as err:
-            failure, exception_code = str(err), err.exception_code
+            failure, exception_code, refused = str(err), err.exception_code, err.refusal_text
             self._read_log.failed(failure)
         except PlcLinkError as err:
             # The link logs its own break and recovery; logging here too would say it twice.
@@ -219,10 +228,15 @@ class PlcPoller(TaskGroupOwner):
         finally:
             self._reading_since_ns = None
         async with self._publish_lock:
-            await self._judge(image, started_ns, failure, exception_code)
+            await self._judge(image, started_ns, failure, exception_code, refused)
 
     async def _judge(
-        self, image: Sequence[int] | None, started_ns: int, failure: str, exception_code: int
+        self,
+        image: Sequence[int] | None,
+        started_ns: int,
+        failure: str,
+        exception_code: int,
+        refused: str,
     ) -> None:
         now_ns = self._clock.monotonic_ns()
         self._polls += 1
@@ -233,7 +247,8 @@ class PlcPoller(TaskGroupOwner):
             self._heartbeats = HeartbeatState()
         else:
             self._heartbeats = observe_heartbeats(self._heartbeats, image, now_ns)
-        data_link_up = image is not None
+        # A PLC that answers with an exception is reachable: the link is up, its data missing.
+        data_link_up = image is not None or bool(refused)
         wall_ns = self._clock.wall_ns()
         if data_link_up != self._data_link_up or self._link_since_ns == 0:
             self._data_link_up = data_link_up
@@ -249,6 +264,7 @@ class PlcPoller(TaskGroupOwner):
             link_up=data_link_up,
             source=self._source,
             limits=self._limits,
+            refused=refused,
         )
         status = derive_cell_status(
             image,
@@ -258,7 +274,12 @@ class PlcPoller(TaskGroupOwner):
             read_at_ns=self._last_read_at_ns,
             link_up=data_link_up,
             link_since_ns=self._link_since_ns,
+            refused=refused,
         )
+        if status.stop_undelivered and status.known and not status.moving:
+            # The robot is seen stopped: the stop that could not be written is not needed now.
+            revision = max(status.revision, previous.status.revision + 1)
+            status = dataclasses.replace(status, stop_undelivered=False, revision=revision)
         self._view = PlcView(
             safety=safety,
             status=status,
@@ -266,48 +287,97 @@ class PlcPoller(TaskGroupOwner):
             polled_at_ns=now_ns,
             read_failure=failure,
             read_exception_code=exception_code,
+            # Kept through an outage: the stop path writes the next sequence number without
+            # reading it first, and the last one seen is the best guess.
+            cmd_ack_seq=(
+                CMD_ACK_SEQ.value(image) if status.known and image else previous.cmd_ack_seq
+            ),
         )
+        # Safety goes out after every poll, changed or not: the newer check time is what tells
+        # each consumer that the gateway still stands behind it (silence means unknown).
         if safety.revision != previous.safety.revision:
-            self._safety_publications += 1
-            await self._publish(self._on_safety, safety)
+            self._safety_changes += 1
+        await self._publish_safety(safety)
         if status.revision != previous.status.revision:
             self._status_publications += 1
             await self._publish(self._on_status, status)
 
     async def check_data_age(self) -> None:
-        """Publish DATA_STALE while a status read hangs longer than the data age limit.
+        """While a status read hangs: vouch for the view every poll period, DATA_STALE once the
+        data is older than the data age limit.
 
         A silent PLC otherwise keeps the last snapshot (perhaps ok) alive until the link
         timeout; this caps how long an ok can outlive its evidence at the age limit plus one
-        poll period. Only a read in flight counts: after a stall of the gateway itself, the
-        next poll judges fresh data instead.
+        poll period, and it keeps the pushes going, so consumers can tell a slow PLC (not safe,
+        data stale) from a gateway that says nothing (safety unknown). Only a read in flight
+        counts: after a stall of the gateway itself, the next poll judges fresh data instead.
         """
         reading_since_ns, last_read_ns = self._reading_since_ns, self._last_read_at_ns
-        if reading_since_ns is None or last_read_ns is None:
+        if reading_since_ns is None:
             return
-        age_ms = (self._clock.monotonic_ns() - last_read_ns) // 1_000_000
-        if age_ms > self._limits.data_age_limit_ms:
-            await self._publish_stale(age_ms)
+        now_ns = self._clock.monotonic_ns()
+        if now_ns - self._last_safety_push_ns < self._poll_period_ns:
+            return
+        age_ms = (now_ns - (last_read_ns or reading_since_ns)) // 1_000_000
+        await self._publish_checked(age_ms, stale=last_read_ns is not None)
 
-    async def _publish_stale(self, age_ms: int) -> None:
+    async def _publish_checked(self, age_ms: int, *, stale: bool) -> None:
+        """Re-send the current view's safety stamped now; DATA_STALE first when `stale` and the
+        data is past the age limit."""
         async with self._publish_lock:
+            now_ns = self._clock.monotonic_ns()
             previous = self._view
-            if SafetyReason.DATA_STALE in previous.safety.reasons or not previous.safety.link_up:
-                return
-            found = {*previous.safety.reasons, SafetyReason.DATA_STALE}
             safety = dataclasses.replace(
                 previous.safety,
-                revision=previous.safety.revision + 1,
-                ok=False,
-                reasons=tuple(reason for reason in SafetyReason if reason in found),
                 age_ms=age_ms,
                 taken_at_ns=self._clock.wall_ns(),
+                checked_at_mono_ns=now_ns,
             )
+            too_old = stale and age_ms > self._limits.data_age_limit_ms
+            if (
+                too_old
+                and previous.safety.link_up
+                and SafetyReason.DATA_STALE not in safety.reasons
+            ):
+                found = {*previous.safety.reasons, SafetyReason.DATA_STALE}
+                safety = dataclasses.replace(
+                    safety,
+                    revision=previous.safety.revision + 1,
+                    ok=False,
+                    reasons=tuple(reason for reason in SafetyReason if reason in found),
+                )
+                self._safety_changes += 1
             self._view = dataclasses.replace(
                 previous, safety=safety, degraded_at_revision=_degraded_at(previous, safety)
             )
-            self._safety_publications += 1
+            await self._publish_safety(safety)
+
+    async def _publish_safety(self, safety: SafetySnapshot) -> None:
+        self._last_safety_push_ns = safety.checked_at_mono_ns
+        self._safety_publications += 1
+        if not self._pushes_paused:
             await self._publish(self._on_safety, safety)
+
+    async def note_stop_undelivered(self) -> None:
+        """A stop could not be written: say so in the status until the robot is seen stopped."""
+        async with self._publish_lock:
+            previous = self._view
+            if previous.status.stop_undelivered:
+                return
+            status = dataclasses.replace(
+                previous.status, stop_undelivered=True, revision=previous.status.revision + 1
+            )
+            self._view = dataclasses.replace(previous, status=status)
+            self._status_publications += 1
+            await self._publish(self._on_status, status)
+
+    def pause_pushes(self, paused: bool) -> None:
+        """Test hook: stop (or restart) sending safety, while `view()` and `current()` go on.
+
+        It exists so tests can show that every consumer notices a push stream that dies while
+        its capability still answers; the service wires it to a signal only when asked to.
+        """
+        self._pushes_paused = paused
 
     async def _publish(self, callback: Callable[[_T], Awaitable[None]], value: _T) -> None:
         try:
@@ -330,7 +400,10 @@ class PlcPoller(TaskGroupOwner):
                 # A bug must not silently freeze the last (maybe ok) snapshot: say not ok.
                 self._internal_log.failed(repr(err))
                 last_read_ns = self._last_read_at_ns or self._clock.monotonic_ns()
-                await self._publish_stale((self._clock.monotonic_ns() - last_read_ns) // 1_000_000)
+                age_ms = (self._clock.monotonic_ns() - last_read_ns) // 1_000_000
+                await self._publish_checked(
+                    max(age_ms, self._limits.data_age_limit_ms + 1), stale=True
+                )
             else:
                 self._internal_log.worked()
             if self._closed:

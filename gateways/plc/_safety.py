@@ -217,10 +217,13 @@ def derive_safety(
     link_up: bool,
     source: str,
     limits: SafetyLimits = DEFAULT_LIMITS,
+    refused: str = "",
 ) -> SafetySnapshot:
-    """The safety snapshot for one poll (DESIGN §5); `revision` +1 when anything but age changed.
+    """The safety snapshot for one poll (DESIGN §5); `revision` +1 when anything but the data's
+    age and time changed.
 
-    `image` is the status block, or None when the read failed; `read_at_ns` is the monotonic
+    `image` is the status block, or None when the read failed; `refused` is the refusal the PLC
+    answered the read with, in words ("" when it did not refuse); `read_at_ns` is the monotonic
     time the read that produced the newest image was sent (None before the first), and
     `heartbeats` must already have observed `image`.
     """
@@ -229,7 +232,12 @@ def derive_safety(
     stop_cause = StopCause.UNKNOWN
     mode = CellMode.UNKNOWN
     event_counter = previous.event_counter
-    if not link_up or image is None:
+    detail = ""
+    if image is None and link_up and refused:
+        # The PLC answers but will not serve the block: the link works, the data is missing.
+        found.add(SafetyReason.PLC_READ_REFUSED)
+        detail = f"the PLC answered the status read with {refused}"
+    elif not link_up or image is None:
         found.add(SafetyReason.LINK_DOWN)
         link_up = False
     else:
@@ -258,9 +266,15 @@ def derive_safety(
         taken_at_ns=wall_ns,
         event_counter=event_counter,
         link_up=link_up,
+        checked_at_mono_ns=now_ns,
+        detail=detail,
     )
     unchanged = candidate == dataclasses.replace(
-        previous, age_ms=age_ms, taken_at_ns=wall_ns, revision=previous.revision
+        previous,
+        age_ms=age_ms,
+        taken_at_ns=wall_ns,
+        revision=previous.revision,
+        checked_at_mono_ns=now_ns,
     )
     return (
         candidate if unchanged else dataclasses.replace(candidate, revision=previous.revision + 1)
@@ -299,11 +313,14 @@ def derive_cell_status(
     read_at_ns: int | None,
     link_up: bool,
     link_since_ns: int,
+    refused: str = "",
 ) -> CellStatus:
-    """The cell status for one poll; `revision` +1 when anything but age changed.
+    """The cell status for one poll; `revision` +1 when anything but the data's age and time
+    changed.
 
-    Without a readable image (link down, wrong size, unknown map version) every field reads as
-    unknown, because stale values such as "running" would mislead more than they inform.
+    Without a readable image (link down, read refused, wrong size, unknown map version, corrupt)
+    every field reads as unknown (`known` False), because stale values such as "running" would
+    mislead more than they inform; `link_up` then says whether the PLC still answers.
     """
     age_ms = _age_ms(now_ns, read_at_ns)
     usable = (
@@ -315,7 +332,7 @@ def derive_cell_status(
     if image is None or not usable:
         candidate = dataclasses.replace(
             CellStatus.unknown(),
-            link_up=link_up and image is not None,
+            link_up=link_up and (image is not None or bool(refused)),
             link_since_ns=link_since_ns,
         )
     else:
@@ -348,11 +365,21 @@ def derive_cell_status(
             age_ms=0,
             prog_sel_status=PROG_SEL_STATUS.value(image),
             taken_at_ns=0,
+            known=True,
         )
+    read_at_mono_ns = (read_at_ns or 0) if candidate.known else 0
     candidate = dataclasses.replace(
-        candidate, revision=previous.revision, age_ms=age_ms, taken_at_ns=wall_ns
+        candidate,
+        revision=previous.revision,
+        age_ms=age_ms,
+        taken_at_ns=wall_ns,
+        read_at_mono_ns=read_at_mono_ns,
+        stop_undelivered=previous.stop_undelivered,
     )
-    unchanged = candidate == dataclasses.replace(previous, age_ms=age_ms, taken_at_ns=wall_ns)
-    return (
-        candidate if unchanged else dataclasses.replace(candidate, revision=previous.revision + 1)
+    unchanged = candidate == dataclasses.replace(
+        previous, age_ms=age_ms, taken_at_ns=wall_ns, read_at_mono_ns=read_at_mono_ns
     )
+    if unchanged:
+        # Same fields: keep the read they were first seen in (see CellStatus.read_at_mono_ns).
+        return previous
+    return dataclasses.replace(candidate, revision=previous.revision + 1)

@@ -8,8 +8,11 @@ a fresh one is asked for once, and a command that cannot be recorded is not exec
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
+import os
+import signal
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -17,6 +20,7 @@ from cell import (
     CellCommandServer,
     CellStatus,
     CellStatusServer,
+    Clock,
     Exports,
     Feed,
     SafetySnapshot,
@@ -88,7 +92,11 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             poller.view,
             context.recorder(),
             data_age_limit_ms=limits.data_age_limit_ms,
+            on_stop_undelivered=poller.note_stop_undelivered,
         )
+        context.tasks.create_task(_keep_cmd_seq_known(executor, context.clock))
+        if settings.sim and os.environ.get(TEST_HOOKS_ENV) == "1":
+            _install_push_pause_hook(poller)
         log.info(
             "polling the PLC",
             extra={
@@ -105,6 +113,26 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                 "stop": StopServer(executor),
             }
         )
+
+
+# Test hook, honoured only in --sim with this variable set to 1: SIGUSR1 stops the safety push
+# stream while `current()` keeps answering, SIGUSR2 restarts it (tests/cell/test_freshness.py).
+TEST_HOOKS_ENV = "CELL_TEST_HOOKS"
+CMD_SEQ_RECHECK_S = 0.5
+
+
+async def _keep_cmd_seq_known(executor: CommandExecutor, clock: Clock) -> None:
+    """Keep CMD_SEQ known (at start, and again after a write whose fate was unknown)."""
+    while True:
+        await executor.learn_cmd_seq()
+        await clock.sleep(CMD_SEQ_RECHECK_S)
+
+
+def _install_push_pause_hook(poller: PlcPoller) -> None:
+    loop = asyncio.get_running_loop()
+    loop.add_signal_handler(signal.SIGUSR1, poller.pause_pushes, True)
+    loop.add_signal_handler(signal.SIGUSR2, poller.pause_pushes, False)
+    log.warning("test hook armed: SIGUSR1 pauses the safety pushes, SIGUSR2 resumes them")
 
 
 def opcua_endpoint(settings: Settings) -> str:

@@ -10,7 +10,9 @@ from mockplc import (
     MAP_VERSION_VALUE,
     PROGRAMS,
     Command,
+    CommandRecord,
     CommandResult,
+    CommandSource,
     ConveyorState,
     FieldInputs,
     GripperState,
@@ -21,6 +23,7 @@ from mockplc import (
     Reg,
     RobotMode,
     RobotStatusBit,
+    RunCounters,
     SafetyBit,
     SimulatedCell,
     StopCause,
@@ -50,6 +53,8 @@ class CellRig:
         self.beating = True
         self.status: tuple[int, ...] = ()
         self.speed_pct = 100
+        # Every command the scans reported executing, as MockPlc journals them.
+        self.executed: list[CommandRecord] = []
         self.scan()
 
     def scan(self, dt_s: float = SCAN_S) -> tuple[int, ...]:
@@ -59,7 +64,14 @@ class CellRig:
             self.requests = dataclasses.replace(self.requests, heartbeat=beat)
         result = self.cell.scan(self.now_s, self.requests, self.inputs, self.image_faults)
         self.status, self.speed_pct = result.status, result.speed_override_pct
+        self.executed.extend(result.commands)
         return self.status
+
+    def start_locally(self, program: int | None = None) -> tuple[CommandRecord, str]:
+        """Press start on the cell's own panel; the status shows it at once, as MockPlc's does."""
+        outcome = self.cell.start_locally(self.now_s, program)
+        self.status = self.cell.sense(self.now_s, self.inputs, self.image_faults).status
+        return outcome.record, outcome.refusal
 
     def run_for(self, seconds: float, step_s: float = SCAN_S) -> None:
         for _ in range(round(seconds / step_s)):
@@ -494,3 +506,201 @@ def test_safety_reset_without_a_trip_is_harmless(rig: CellRig) -> None:
     assert outcome.accepted and not outcome.was_required
     rig.scan()
     assert rig.mode() is RobotMode.IDLE
+
+
+# -- what the scan reports it executed (the journal's source) ------------------------------------
+
+
+def test_each_command_is_reported_once_with_its_seq_result_and_modes(rig: CellRig) -> None:
+    rig.select_and_start(2)
+    rig.run_for(0.5)  # scans without a new CMD_SEQ report nothing
+    assert rig.command(Command.HOLD) is CommandResult.OK
+    select, start, hold = rig.executed
+    assert select == CommandRecord(
+        CommandSource.SUPERVISOR,
+        Command.SELECT_PROGRAM,
+        CommandResult.OK,
+        RobotMode.IDLE,
+        RobotMode.IDLE,
+        seq=1,
+        program=2,
+    )
+    assert start == CommandRecord(
+        CommandSource.SUPERVISOR,
+        Command.START,
+        CommandResult.OK,
+        RobotMode.IDLE,
+        RobotMode.RUNNING,
+        seq=2,
+        program=2,
+        counters_before=RunCounters(0, 0, 0),
+    )
+    assert (hold.seq, hold.program, hold.counters_before) == (3, None, None)
+    assert (hold.mode_before, hold.mode_after) == (RobotMode.RUNNING, RobotMode.HELD)
+
+
+def test_refused_and_unknown_commands_are_reported_too(rig: CellRig) -> None:
+    rig.set_inputs(light_curtain_clear=False)
+    assert rig.command(Command.SELECT_PROGRAM, 3) is CommandResult.SAFETY_NOT_OK
+    assert rig.command(99) is CommandResult.INVALID
+    assert rig.command(Command.START, with_cmd=False) is CommandResult.INVALID
+    refused, unknown, pieced = rig.executed
+    assert (refused.command, refused.program, refused.result) == (
+        Command.SELECT_PROGRAM,
+        3,
+        CommandResult.SAFETY_NOT_OK,
+    )
+    assert refused.mode_before is refused.mode_after is RobotMode.SAFETY_STOP
+    assert (unknown.command, unknown.program, unknown.result) == (99, None, CommandResult.INVALID)
+    assert (pieced.command, pieced.program, pieced.result) == (
+        Command.START,
+        0,  # no program selected
+        CommandResult.INVALID,
+    )
+
+
+def test_each_start_reports_the_counters_the_run_before_it_ended_with(rig: CellRig) -> None:
+    rig.select_and_start(4)  # inspect: 1.5 s cycles, 2 parts each
+    ended: list[tuple[int, int, int]] = []
+    for seconds in (3.05, 4.55, 1.55):
+        rig.run_for(seconds, step_s=0.05)
+        ended.append((rig[Reg.CYCLE_COUNT], rig[Reg.PARTS_GOOD], rig[Reg.PARTS_BAD]))
+        assert rig.command(Command.STOP) is CommandResult.OK
+        assert rig.command(Command.START) is CommandResult.OK
+    starts = [record for record in rig.executed if record.command == Command.START]
+    assert [(c.cycle_count, c.parts_good, c.parts_bad) for c in _counters(starts)] == [
+        (0, 0, 0),
+        *ended,
+    ]
+    # A job's total over its runs, as a test of the supervisor would add it up.
+    runs = [counters.cycle_count for counters in _counters(starts)]
+    assert sum(runs) == 2 + 3 + 1
+
+
+def _counters(starts: list[CommandRecord]) -> list[RunCounters]:
+    counters = [record.counters_before for record in starts]
+    assert all(c is not None for c in counters)
+    return [c for c in counters if c is not None]
+
+
+# -- a hand start at the cell's own panel --------------------------------------------------------
+
+
+def test_local_start_runs_like_a_supervisor_start_without_touching_the_handshake(
+    rig: CellRig,
+) -> None:
+    rig.select_and_start(1)
+    rig.run_for(2.05)
+    assert rig.command(Command.STOP) is CommandResult.OK
+    assert rig.command(Command.SELECT_PROGRAM, 77) is CommandResult.INVALID
+    handshake = (rig[Reg.CMD_ACK_SEQ], rig[Reg.CMD_RESULT], rig[Reg.PROG_SEL_STATUS])
+    ended = RunCounters(rig[Reg.CYCLE_COUNT], rig[Reg.PARTS_GOOD], rig[Reg.PARTS_BAD])
+    assert ended.cycle_count == 2
+    record, refusal = rig.start_locally()  # no program given: the one selected now
+    assert refusal == ""
+    assert record == CommandRecord(
+        CommandSource.LOCAL,
+        Command.START,
+        CommandResult.OK,
+        RobotMode.IDLE,
+        RobotMode.RUNNING,
+        seq=None,
+        program=1,
+        counters_before=ended,
+    )
+    assert rig.mode() is RobotMode.RUNNING and RobotStatusBit.PROG_RUNNING in rig.robot
+    assert rig[Reg.CYCLE_COUNT] == 0 and rig[Reg.PARTS_GOOD] == rig[Reg.PARTS_BAD] == 0
+    assert (rig[Reg.CMD_ACK_SEQ], rig[Reg.CMD_RESULT], rig[Reg.PROG_SEL_STATUS]) == handshake
+    rig.run_for(3.05)
+    assert rig[Reg.CYCLE_COUNT] == 3
+    assert rig.command(Command.STOP) is CommandResult.OK  # the supervisor can still stop it
+    assert rig.mode() is RobotMode.IDLE
+    # The scans report the supervisor's five commands and nothing for the hand start.
+    sent = (
+        Command.SELECT_PROGRAM,
+        Command.START,
+        Command.STOP,
+        Command.SELECT_PROGRAM,
+        Command.STOP,
+    )
+    assert [(r.source, r.command) for r in rig.executed] == [
+        (CommandSource.SUPERVISOR, command) for command in sent
+    ]
+
+
+def test_local_start_selects_the_program_it_is_given_else_1(rig: CellRig) -> None:
+    record, _ = rig.start_locally(3)
+    assert record.program == 3
+    assert rig[Reg.ACTIVE_PROGRAM] == 3 and rig[Reg.PROG_SEL_ACK] == 3
+    assert rig.command(Command.STOP) is CommandResult.OK
+    rig.set_inputs(guard_doors_closed=0b10)  # a trip clears the selection
+    rig.set_inputs(guard_doors_closed=0b11)
+    assert rig.cell.press_safety_reset(rig.inputs).accepted
+    rig.scan()
+    assert rig[Reg.ACTIVE_PROGRAM] == 0
+    record, _ = rig.start_locally()
+    assert record.program == 1 and rig[Reg.ACTIVE_PROGRAM] == 1
+
+
+def test_local_start_needs_no_supervisor(rig: CellRig) -> None:
+    rig.beating = False
+    rig.run_for(0.6)
+    assert rig[Reg.COMM_WATCHDOG] == 0
+    record, _ = rig.start_locally(2)
+    assert record.result is CommandResult.OK and rig.mode() is RobotMode.RUNNING
+    rig.run_for(2.05)
+    assert rig[Reg.CYCLE_COUNT] == 1
+
+
+@pytest.mark.parametrize(
+    ("prepare", "result", "reason"),
+    [
+        (
+            lambda rig: rig.set_inputs(estop_circuits_healthy=0b110),
+            CommandResult.SAFETY_NOT_OK,
+            "safety not OK: e-stop circuit 0 pressed",
+        ),
+        (
+            lambda rig: (
+                rig.set_inputs(light_curtain_clear=False),
+                rig.set_inputs(light_curtain_clear=True),
+            ),
+            CommandResult.SAFETY_NOT_OK,
+            "safety stop latched, press safety-reset first",
+        ),
+        (
+            lambda rig: rig.set_inputs(operating_mode=OperatingMode.T2),
+            CommandResult.NOT_ALLOWED,
+            "mode selector in t2, not auto",
+        ),
+        (
+            lambda rig: rig.cell.raise_robot_fault(42),
+            CommandResult.NOT_ALLOWED,
+            "robot fault 42",
+        ),
+        (
+            lambda rig: rig.select_and_start(5),
+            CommandResult.NOT_ALLOWED,
+            "program 5 is already running",
+        ),
+        (
+            lambda rig: (rig.select_and_start(5), rig.command(Command.HOLD)),
+            CommandResult.NOT_ALLOWED,
+            "program 5 is held",
+        ),
+    ],
+)
+def test_local_start_is_refused_by_the_plc_interlocks(
+    rig: CellRig, prepare: object, result: CommandResult, reason: str
+) -> None:
+    assert callable(prepare)
+    prepare(rig)
+    rig.scan()
+    before = rig.status
+    record, refusal = rig.start_locally(2)
+    assert (record.result, refusal) == (result, reason)
+    assert record.source is CommandSource.LOCAL and record.program == 2
+    assert record.mode_before is record.mode_after is RobotMode(before[Reg.ROBOT_MODE])
+    # Nothing moved: same mode, same program, same counters.
+    for reg in (Reg.ROBOT_MODE, Reg.ACTIVE_PROGRAM, Reg.PROG_SEL_ACK, Reg.CYCLE_COUNT):
+        assert rig[reg] == before[reg]

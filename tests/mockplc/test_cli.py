@@ -121,6 +121,33 @@ def test_serve_inject_status_clear_and_stop(served: ServedMock) -> None:
     assert not served.control.exists()
 
 
+def test_local_start_and_the_journal(served: ServedMock) -> None:
+    control = str(served.control)
+    started = mockplc("inject", "local-start", "--control", control)
+    assert started.returncode == 0, started.stderr
+    assert started.stdout.strip() == "ok: local-start program=1"  # nothing selected: 1
+    with served.client() as client:
+        mode = client.read_holding_registers(Reg.ROBOT_MODE, count=1, device_id=1)
+        assert mode.registers == [RobotMode.RUNNING]
+    refused = mockplc("inject", "local-start", "4", "--control", control)
+    assert refused.returncode == 1
+    assert refused.stderr == "mockplc: error: local start refused: program 1 is already running\n"
+
+    journal = mockplc("journal", "--control", control)
+    assert journal.returncode == 0, journal.stderr
+    entries = [json.loads(line) for line in journal.stdout.splitlines()]
+    assert [(e["index"], e["source"], e["program"], e["result"]) for e in entries] == [
+        (1, "local", 1, "OK"),
+        (2, "local", 4, "NOT_ALLOWED"),
+    ]
+    since = mockplc("journal", "--since", "1", "--control", control)
+    assert [json.loads(line) for line in since.stdout.splitlines()] == entries[1:]
+    assert mockplc("journal", "--since", "2", "--control", control).stdout == ""
+
+    status = json.loads(mockplc("status", "--control", control).stdout)
+    assert status["journal"] == {"total": 2, "newest": entries}
+
+
 def test_no_mock_running_is_one_clear_line(control_path: Path) -> None:
     result = mockplc("inject", "estop", "--control", str(control_path))
     assert result.returncode == 2
@@ -138,6 +165,10 @@ def test_no_mock_running_is_one_clear_line(control_path: Path) -> None:
         (["inject", "modbus-exception", "99"], "code must be one of"),
         (["clear"], "clear takes one fault kind or --all"),
         (["clear", "meteor"], "unknown fault kind 'meteor'"),
+        (["clear", "local-start"], "local-start is a momentary button press"),
+        (["inject", "local-start", "6"], "program must be in 1..5"),
+        (["journal", "--since", "-1"], "must be 0 or more"),
+        (["journal", "--since", "latest"], "must be a journal index"),
         (["serve", "--port", "70000"], "port must be 0..65535"),
         (["launch"], "invalid choice: 'launch'"),
     ],
@@ -156,5 +187,6 @@ def test_kinds_and_docs(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["kinds"]) == 0
     kinds = capsys.readouterr().out
     assert "chatter door|part-sensor|light-curtain [FREQUENCY_HZ]" in kinds
+    assert "local-start [PROGRAM]" in kinds
     assert main(["docs"]) == 0
     assert capsys.readouterr().out == render_reference()

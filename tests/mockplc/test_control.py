@@ -7,21 +7,33 @@ import json
 import os
 import socket
 import stat
+import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from mockplc import (
+    JOURNAL_CAPACITY,
+    Command,
+    CommandJournal,
+    CommandRecord,
+    CommandResult,
+    CommandSource,
     ControlPathError,
     ControlUnavailableError,
     MockPlc,
     MockPlcConfig,
     Reg,
+    RobotMode,
+    RunCounters,
     SafetyBit,
     default_control_path,
     request_control,
 )
+from mockplc._control import ControlServer
+from tests.mockplc_client import MockPlc as MockPlcClient
 
 from .conftest import UNIT, wait_until
 
@@ -84,6 +96,73 @@ async def test_inject_status_clear(
     await wait_until(reset_done, what="SAFETY_RESET_REQUIRED cleared")
 
 
+async def test_journal_and_status_show_the_commands_executed(
+    mock_plc: MockPlc, control_path: Path
+) -> None:
+    assert await ask(control_path, {"op": "journal"}) == {"ok": True, "entries": [], "next": 0}
+    started = await ask(control_path, {"op": "inject", "kind": "local-start", "args": {}})
+    assert started == {"ok": True, "program": 1, "index": 1}
+    again = await ask(control_path, {"op": "inject", "kind": "local-start", "args": {}})
+    assert again["ok"] is False and again["refused"] is True
+    assert again["error"] == "local start refused: program 1 is already running"
+
+    journal = await ask(control_path, {"op": "journal", "since": 0})
+    assert journal["next"] == 2
+    entries = journal["entries"]
+    assert isinstance(entries, list)
+    assert [(e["index"], e["source"], e["command_name"], e["result"]) for e in entries] == [
+        (1, "local", "START", "OK"),
+        (2, "local", "START", "NOT_ALLOWED"),
+    ]
+    assert entries[0]["mode_before"] == "IDLE" and entries[0]["mode_after"] == "RUNNING"
+    assert entries[1]["counters_before"] == {"cycle_count": 0, "parts_good": 0, "parts_bad": 0}
+    assert await ask(control_path, {"op": "journal", "since": 1}) == {
+        "ok": True,
+        "entries": entries[1:],
+        "next": 2,
+    }
+    assert (await ask(control_path, {"op": "journal", "since": 2}))["entries"] == []
+    status = await ask(control_path, {"op": "status"})
+    assert status["journal"] == {"total": 2, "newest": entries}
+
+
+async def test_the_tests_client_reads_the_journal(mock_plc: MockPlc, control_path: Path) -> None:
+    cell_plc = MockPlcClient(str(control_path), *mock_plc.modbus_address)
+    await asyncio.to_thread(cell_plc.inject, "local-start", program=4)
+    (entry,) = await asyncio.to_thread(cell_plc.journal)
+    assert (entry["index"], entry["source"], entry["program"]) == (1, "local", 4)
+    assert await asyncio.to_thread(cell_plc.journal, 1) == []
+
+
+async def test_a_full_journal_fits_in_one_reply_to_the_command_line_client(
+    control_path: Path,
+) -> None:
+    journal = CommandJournal()
+    stop = CommandRecord(
+        CommandSource.SUPERVISOR,
+        Command.STOP,
+        CommandResult.NOT_ALLOWED,
+        RobotMode.SAFETY_STOP,
+        RobotMode.SAFETY_STOP,
+        seq=65535,
+        counters_before=RunCounters(65535, 65535, 65535),
+    )
+    for _ in range(JOURNAL_CAPACITY):
+        journal.record(stop, wall_time_ns=time.time_ns(), monotonic_ns=time.monotonic_ns())
+    entries = [entry.to_json() for entry in journal.since(0)]
+
+    async def answer(request: Mapping[str, object]) -> dict[str, object]:
+        return {"ok": True, "entries": entries, "next": journal.total}
+
+    server = ControlServer(control_path, answer)
+    await server.start()
+    try:
+        reply = await ask(control_path, {"op": "journal"})  # several MiB on one line
+    finally:
+        await server.aclose()
+    assert reply["entries"] == entries and reply["next"] == JOURNAL_CAPACITY
+
+
 @pytest.mark.parametrize(
     ("request_line", "error"),
     [
@@ -95,6 +174,9 @@ async def test_inject_status_clear(
         (b'{"op": "inject", "kind": "estop", "args": [1]}\n', "'args' must be a JSON object"),
         (b'{"op": "clear"}\n', "clear needs a string 'kind' or all=true"),
         (b'{"op": "clear", "kind": "safety-reset"}\n', "nothing to clear"),
+        (b'{"op": "journal", "since": -1}\n', "'since' must be a non-negative integer"),
+        (b'{"op": "journal", "since": "3"}\n', "'since' must be a non-negative integer"),
+        (b'{"op": "journal", "since": true}\n', "'since' must be a non-negative integer"),
     ],
 )
 async def test_bad_requests_get_an_error_and_the_mock_lives_on(

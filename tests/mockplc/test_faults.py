@@ -28,6 +28,9 @@ def test_every_kind_has_a_spec() -> None:
         ("mode", ["t1"], {"mode": "t1"}),
         ("safety-reset", [], {}),
         ("truncate", [], {"cut_bytes": 4}),
+        ("local-start", [], {}),  # the mock chooses: the program selected then, else 1
+        ("local-start", ["3"], {"program": 3}),
+        ("local-start", ["program=5"], {"program": 5}),
     ],
 )
 def test_command_line_words_become_named_arguments(
@@ -50,6 +53,8 @@ def test_command_line_words_become_named_arguments(
         ("mode", ["t3"], "must be one of auto, t1, t2"),
         ("light-curtain", ["1"], "too many arguments"),
         ("estop", ["speed=3"], "unknown argument 'speed'"),
+        ("local-start", ["0"], "must be in 1..5"),
+        ("local-start", ["1", "2"], "too many arguments"),
     ],
 )
 def test_bad_arguments_are_refused_with_the_reason(

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from mockplc import (
     Command,
     CommandResult,
+    CommandSource,
     FaultError,
     MockPlc,
+    MockPlcConfig,
     PartSensor,
     Reg,
     RobotMode,
@@ -244,6 +248,10 @@ async def test_bad_injections_raise(mock_plc: MockPlc) -> None:
         await mock_plc.inject("latency")
     with pytest.raises(FaultError, match="nothing to clear"):
         await mock_plc.clear("safety-reset")
+    with pytest.raises(FaultError, match="nothing to clear"):
+        await mock_plc.clear("local-start")
+    with pytest.raises(FaultError, match=r"program must be in 1\.\.5"):
+        await mock_plc.inject("local-start", program=6)
 
 
 async def test_status_and_statistics(mock_plc: MockPlc, client: AsyncModbusTcpClient) -> None:
@@ -258,3 +266,89 @@ async def test_status_and_statistics(mock_plc: MockPlc, client: AsyncModbusTcpCl
     assert isinstance(registers, dict) and registers["MAP_VERSION"] == 0x0100
     stats = mock_plc.statistics()
     assert stats.scans > 0 and stats.writes_refused == 1 and stats.connections_open == 1
+
+
+async def test_journal_records_supervisor_commands_on_the_host_clocks(
+    mock_plc: MockPlc, supervisor: Supervisor
+) -> None:
+    monotonic_before, wall_before = time.monotonic_ns(), time.time_ns()
+    await supervisor.select_and_start(2)
+    await supervisor.command(Command.STOP)
+    monotonic_after, wall_after = time.monotonic_ns(), time.time_ns()
+    entries = mock_plc.journal()
+    assert [(e.index, e.record.command, e.record.seq, e.record.result) for e in entries] == [
+        (1, Command.SELECT_PROGRAM, 1, CommandResult.OK),
+        (2, Command.START, 2, CommandResult.OK),
+        (3, Command.STOP, 3, CommandResult.OK),
+    ]
+    assert {e.record.source for e in entries} == {CommandSource.SUPERVISOR}
+    assert [(e.record.mode_before, e.record.mode_after) for e in entries] == [
+        (RobotMode.IDLE, RobotMode.IDLE),
+        (RobotMode.IDLE, RobotMode.RUNNING),
+        (RobotMode.RUNNING, RobotMode.IDLE),
+    ]
+    # The same clocks as any process on the host: a supervisor can compare its own stamps.
+    stamps = [e.monotonic_ns for e in entries]
+    assert monotonic_before <= stamps[0] < stamps[1] < stamps[2] <= monotonic_after
+    assert all(wall_before <= e.wall_time_ns <= wall_after for e in entries)
+    assert [e.index for e in mock_plc.journal(since=2)] == [3]
+    journal = mock_plc.status()["journal"]
+    assert isinstance(journal, dict) and journal["total"] == 3
+    assert journal["newest"] == [e.to_json() for e in entries]
+
+
+async def test_local_start_runs_the_cell_without_a_supervisor_command(
+    mock_plc: MockPlc, supervisor: Supervisor
+) -> None:
+    await supervisor.select_and_start(1)
+    await supervisor.command(Command.STOP)
+    await supervisor.beat()
+    before = await supervisor.status()
+    request_block = mock_plc.registers()[Reg.SUP_HEARTBEAT : Reg.SPEED_OVERRIDE_PCT + 1]
+
+    reply = await mock_plc.inject("local-start", program=3)
+    assert reply.ok and reply.detail == {"program": 3, "index": 4}  # after select, start, stop
+    status = await supervisor.status()  # no scan needed: the next read shows it
+    assert status[Reg.ROBOT_MODE] == RobotMode.RUNNING and status[Reg.ACTIVE_PROGRAM] == 3
+    assert status[Reg.CYCLE_COUNT] == 0
+    for reg in (Reg.CMD_ACK_SEQ, Reg.CMD_RESULT, Reg.PROG_SEL_STATUS):
+        assert status[reg] == before[reg]
+    assert mock_plc.registers()[Reg.SUP_HEARTBEAT : Reg.SPEED_OVERRIDE_PCT + 1] == request_block
+    local = mock_plc.journal(since=3)
+    assert [(e.record.source, e.record.command, e.record.seq, e.record.program) for e in local] == [
+        (CommandSource.LOCAL, Command.START, None, 3)
+    ]
+
+    stopped = await supervisor.command(Command.STOP)
+    assert stopped[Reg.ROBOT_MODE] == RobotMode.IDLE
+    assert stopped[Reg.CMD_ACK_SEQ] == before[Reg.CMD_ACK_SEQ] + 1
+    assert mock_plc.journal(since=4)[0].record.mode_before is RobotMode.RUNNING
+
+
+async def test_local_start_refused_by_an_interlock_is_reported_and_journaled(
+    mock_plc: MockPlc, client: AsyncModbusTcpClient
+) -> None:
+    await mock_plc.inject("estop", circuit=2)
+    refused = await mock_plc.inject("local-start")
+    assert not refused.ok
+    assert refused.error == "local start refused: safety not OK: e-stop circuit 2 pressed"
+    assert refused.detail == {"refused": True, "result": "SAFETY_NOT_OK", "program": 1, "index": 1}
+    assert (await read_status(client))[Reg.ROBOT_MODE] == RobotMode.SAFETY_STOP
+    (entry,) = mock_plc.journal()
+    assert entry.record.source is CommandSource.LOCAL
+    assert entry.record.result is CommandResult.SAFETY_NOT_OK
+
+
+async def test_journal_keeps_the_newest_entries_stamped_by_the_injected_clocks() -> None:
+    config = MockPlcConfig(port=0, journal_capacity=60)
+    async with MockPlc(config, monotonic=lambda: 5000.0, wall_clock_ns=lambda: 1234) as plc:
+        await plc.inject("robot-fault", code=7)
+        for _ in range(62):
+            assert (await plc.inject("local-start")).error == "local start refused: robot fault 7"
+        assert [e.index for e in plc.journal()] == list(range(3, 63))
+        assert {(e.monotonic_ns, e.wall_time_ns) for e in plc.journal()} == {
+            (5_000_000_000_000, 1234)
+        }
+        journal = plc.status()["journal"]
+        assert isinstance(journal, dict) and journal["total"] == 62
+        assert [e["index"] for e in journal["newest"]] == list(range(13, 63))  # the last 50

@@ -41,12 +41,14 @@ async def test_status_of_a_safe_running_cell(viewer: LoggedIn, feeds: Feeds) -> 
     assert response.json() == {
         "safety": {
             "ok": True,
+            "unknown": False,
             "reasons": [],
             "reason_texts": [],
             "revision": 7,
             "stop_cause": "none",
             "mode": "auto",
             "age_ms": 12,
+            "detail": "",
         },
         "cell": {
             "robot_mode": "running",
@@ -72,6 +74,7 @@ async def test_status_of_an_estop_names_every_reason(viewer: LoggedIn, feeds: Fe
 
     assert body["safety"] == {
         "ok": False,
+        "unknown": False,
         "reasons": ["estop", "safety_reset_required", "safe_outputs_off"],
         "reason_texts": [
             "Emergency stop pressed",
@@ -82,9 +85,38 @@ async def test_status_of_an_estop_names_every_reason(viewer: LoggedIn, feeds: Fe
         "stop_cause": "estop",
         "mode": "t1",
         "age_ms": 12,
+        "detail": "",
     }
     assert body["cell"]["robot_mode"] == "safety_stop"
     assert body["cell"]["program"] == 0
+
+
+async def test_the_age_is_the_live_age_and_grows_while_nothing_new_arrives(
+    viewer: LoggedIn, feeds: Feeds, services: Services
+) -> None:
+    await services.clock.advance(1.0)
+    checked = services.clock.monotonic_ns()
+    await feeds.safety.publish(
+        dataclasses.replace(safe_snapshot(revision=7), checked_at_mono_ns=checked)
+    )
+    assert (await viewer.get("/api/status")).json()["safety"]["age_ms"] == 12
+    await services.clock.advance(0.3)
+    assert (await viewer.get("/api/status")).json()["safety"]["age_ms"] == 312
+
+
+async def test_a_console_without_current_safety_says_unknown_not_just_not_safe(
+    viewer: LoggedIn, feeds: Feeds
+) -> None:
+    from cell._mirror import stream_lost
+
+    await feeds.safety.publish(stream_lost(safe_snapshot(revision=7), 0, "nothing for 612 ms"))
+
+    safety = (await viewer.get("/api/status")).json()["safety"]
+
+    assert safety["ok"] is False and safety["unknown"] is True
+    assert safety["reasons"] == ["safety_stream_lost"]
+    assert safety["reason_texts"] == ["No current safety state from the PLC gateway"]
+    assert safety["detail"] == "nothing for 612 ms"
 
 
 async def test_link_down_shows_down_when_either_feed_says_so(

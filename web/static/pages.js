@@ -98,11 +98,18 @@
       byId("banner-reasons").textContent = "No live data: the console has lost its connection";
       return;
     }
-    banner.dataset.ok = String(safety.ok);
-    byId("banner-state").textContent = safety.ok ? "SAFE" : "NOT SAFE";
+    banner.dataset.ok = safety.unknown ? "unknown" : String(safety.ok);
+    byId("banner-state").textContent = safety.unknown
+      ? "SAFETY UNKNOWN"
+      : safety.ok
+        ? "SAFE"
+        : "NOT SAFE";
     const texts = safety.reasons.map(
       (name, i) => safety.reason_texts?.[i] ?? labels.reason?.[name] ?? name,
     );
+    if (safety.detail) {
+      texts.push(safety.detail);
+    }
     byId("banner-reasons").textContent = safety.ok
       ? "No safety reason stops the cell"
       : texts.join("; ");

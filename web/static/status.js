@@ -51,11 +51,18 @@
 
   function render(status) {
     const safety = status.safety;
-    byId("safety").dataset.ok = String(safety.ok);
-    setText("safety-state", safety.ok ? "SAFE" : "NOT SAFE");
-    setReasons(
-      safety.reasons.map((name, i) => [name, safety.reason_texts[i] ?? labels.reason[name] ?? name]),
-    );
+    // The console's own copy can be out of date (the PLC gateway froze or is restarting):
+    // then the state is unknown, which is not the same as a known NOT SAFE.
+    byId("safety").dataset.ok = safety.unknown ? "unknown" : String(safety.ok);
+    setText("safety-state", safety.unknown ? "UNKNOWN" : safety.ok ? "SAFE" : "NOT SAFE");
+    const reasons = safety.reasons.map((name, i) => [
+      name,
+      safety.reason_texts[i] ?? labels.reason[name] ?? name,
+    ]);
+    if (safety.detail) {
+      reasons.push(["detail", safety.detail]);
+    }
+    setReasons(reasons);
     setValue(
       "stop-cause",
       labels.stop_cause[safety.stop_cause] ?? safety.stop_cause,

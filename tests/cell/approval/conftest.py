@@ -42,6 +42,7 @@ from cell.approval import (
     IdentityStore,
     LeasePolicy,
     LoginLimits,
+    ProgramTiming,
 )
 
 PROGRAMS = (1, 2, 3, 4, 5)
@@ -61,6 +62,8 @@ def safe_snapshot(revision: int = 1, mode: CellMode = CellMode.AUTO) -> SafetySn
         taken_at_ns=1_700_000_000_000_000_000,
         event_counter=1,
         link_up=True,
+        # Checked by the gateway (the feed here stands for a consumer's live copy).
+        checked_at_mono_ns=1,
     )
 
 
@@ -91,6 +94,7 @@ def ready_status(**changes: object) -> CellStatus:
         sys_ready=True,
         motors_on=True,
         comm_watchdog_ok=True,
+        known=True,
     )
     return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
 
@@ -130,11 +134,17 @@ class FakePort:
     the status feed show the robot running, as the PLC would).
     """
 
-    def __init__(self, status: Feed[CellStatus]) -> None:
+    def __init__(self, status: Feed[CellStatus], clock: FakeClock | None = None) -> None:
         self.calls: list[tuple[CommandKind, CommandFrame, int | None]] = []
         self.answers: dict[CommandKind, CommandResult] = {}
         self.raises: dict[CommandKind, Exception] = {}
         self._status = status
+        self._clock = clock
+
+    async def _show(self, status: CellStatus) -> None:
+        # A status the PLC would show after the command: read now.
+        now_ns = self._clock.monotonic_ns() if self._clock is not None else 0
+        await self._status.publish(dataclasses.replace(status, read_at_mono_ns=now_ns))
 
     @property
     def kinds(self) -> list[CommandKind]:
@@ -151,13 +161,13 @@ class FakePort:
         if result.accepted:
             latest = self._status.latest
             if kind is CommandKind.SELECT_PROGRAM:
-                await self._status.publish(
+                await self._show(
                     dataclasses.replace(
                         latest, revision=latest.revision + 1, active_program=program or 0
                     )
                 )
             elif kind is CommandKind.START:
-                await self._status.publish(
+                await self._show(
                     dataclasses.replace(
                         latest,
                         revision=latest.revision + 1,
@@ -167,7 +177,7 @@ class FakePort:
                     )
                 )
             elif kind is CommandKind.STOP:
-                await self._status.publish(
+                await self._show(
                     dataclasses.replace(
                         latest,
                         revision=latest.revision + 1,
@@ -201,6 +211,7 @@ class Cell:
                 revision=latest.revision + 1,
                 robot_mode=RobotMode.SAFETY_STOP,
                 program_running=False,
+                read_at_mono_ns=self.clock.monotonic_ns(),
             )
         )
         await settle()
@@ -209,7 +220,12 @@ class Cell:
         """The robot completes cycles up to `count`."""
         latest = self.status.latest
         await self.status.publish(
-            dataclasses.replace(latest, revision=latest.revision + 1, cycle_count=count)
+            dataclasses.replace(
+                latest,
+                revision=latest.revision + 1,
+                cycle_count=count,
+                read_at_mono_ns=self.clock.monotonic_ns(),
+            )
         )
         await settle()
 
@@ -248,7 +264,7 @@ def identity(
 @pytest.fixture
 async def cell(clock: FakeClock, ledger: FakeLedger, tmp_path: Path) -> Cell:
     status: Feed[CellStatus] = Feed(ready_status())
-    return Cell(clock, ledger, Feed(safe_snapshot()), status, FakePort(status), tmp_path)
+    return Cell(clock, ledger, Feed(safe_snapshot()), status, FakePort(status, clock), tmp_path)
 
 
 def open_approvals(
@@ -257,6 +273,7 @@ def open_approvals(
     *,
     expiry_s: float = EXPIRY_S,
     policies: Mapping[ApprovalAction, ActionPolicy] = POLICIES,
+    timings: Mapping[int, ProgramTiming] | None = None,
 ) -> ApprovalService:
     """An approval service over the cell's fakes and the approvals database in its folder."""
     return ApprovalService(
@@ -271,6 +288,7 @@ def open_approvals(
         expiry_s=expiry_s,
         policies=policies,
         lease_policy=LeasePolicy(),
+        timings=timings,
     )
 
 

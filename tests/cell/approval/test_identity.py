@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import asyncio
 import sqlite3
+import threading
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Literal
 
-from argon2 import Type
+import pytest
+from argon2 import PasswordHasher, Type
 
 from cell import FakeClock, Role
 from cell.approval import (
     NO_USERS,
     WRONG_CREDENTIALS,
+    AuthFailure,
     IdentityService,
     IdentityStore,
     LoginLimits,
@@ -19,6 +24,7 @@ from cell.approval import (
     default_hasher,
     sim_hasher,
 )
+from cell.approval._identity import CredentialUse
 from tests.cell.approval.conftest import FakeLedger, cheap_hasher
 
 
@@ -97,7 +103,7 @@ async def test_five_failures_lock_the_name_for_a_growing_time_even_with_the_righ
         assert (await identity.login("op1", "guess", "t")).reason == WRONG_CREDENTIALS
     locked = await identity.login("op1", "op1-sim", "t")
     assert not locked.ok
-    assert locked.reason == "too many failed attempts, try again in 30 s"
+    assert locked.reason == "too many failed logins for this user name; try again in 30 s"
     assert ledger.last("identity.login_failed").parameters["reason"] == "locked"
     await clock.advance(20)
     assert (await identity.login("op1", "op1-sim", "t")).reason.endswith("try again in 10 s")
@@ -117,7 +123,9 @@ async def test_unknown_names_are_locked_too_so_locking_reveals_nothing(
 ) -> None:
     for _ in range(5):
         await identity.login("ghost", "guess", "t")
-    assert (await identity.login("ghost", "guess", "t")).reason.startswith("too many failed")
+    assert (await identity.login("ghost", "guess", "t")).reason == (
+        "too many failed logins for this user name; try again in 30 s"
+    )
 
 
 async def test_too_many_failures_overall_lock_every_name(
@@ -130,7 +138,10 @@ async def test_too_many_failures_overall_lock_every_name(
     for n in range(10):
         await identity.login(f"spray{n}", "guess", "t")
     refused = await identity.login("op1", "op1-sim", "t")
-    assert refused.reason == "too many failed attempts, try again in 60 s"
+    assert refused.reason == (
+        "too many failed logins on this cell, so every login is refused; try again in 60 s"
+    )
+    assert ledger.last("identity.login_failed").parameters["reason"] == "locked_overall"
     await clock.advance(60)
     assert (await identity.login("op1", "op1-sim", "t")).ok
 
@@ -308,3 +319,139 @@ async def test_account_roles_are_those_of_an_enabled_account_only(
     identity_store.set_disabled("op1", True)
     assert await identity.account_roles("op1") == frozenset()
     assert await identity.account_roles("nobody") == frozenset()
+
+
+# -- each use of a password has its own limits and hash slots ---------------------------------
+
+SIGNING_USES = (CredentialUse.SIGNATURE, CredentialUse.REVOCATION)
+# How each signing use names itself when it locks a person out.
+LOCKED_AT = {CredentialUse.SIGNATURE: "signing", CredentialUse.REVOCATION: "revoking"}
+
+
+async def test_failed_logins_do_not_lock_signing_or_revoking(identity: IdentityService) -> None:
+    for _ in range(5):
+        await identity.login("sup1", "guess", "t")
+    login = await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.LOGIN)
+    assert login.failure is AuthFailure.LOCKED
+    for use in SIGNING_USES:
+        assert (await identity.authenticate("sup1", "sup1-sim", use=use)).ok
+    # Nor does a right password at signing lift the login lock: the counts are apart.
+    assert (await identity.login("sup1", "sup1-sim", "t")).reason.startswith(
+        "too many failed logins for this user name"
+    )
+
+
+async def test_the_overall_login_lock_does_not_touch_signing_or_revoking(
+    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+) -> None:
+    identity = IdentityService(
+        identity_store, clock, ledger, limits=LoginLimits(overall_max_failures=10)
+    )
+    identity.ensure_sim_users()
+    for n in range(10):
+        await identity.login(f"spray{n}", "guess", "t")
+    assert not (await identity.login("op2", "op2-sim", "t")).ok
+    assert (await identity.authenticate("op2", "op2-sim", use=CredentialUse.SIGNATURE)).ok
+    assert (await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.REVOCATION)).ok
+
+
+@pytest.mark.parametrize("use", SIGNING_USES, ids=lambda use: use.value)
+async def test_wrong_passwords_at_signing_lock_only_that_use_for_that_person(
+    identity: IdentityService, clock: FakeClock, use: CredentialUse
+) -> None:
+    for _ in range(5):
+        wrong = await identity.authenticate("op2", "guess", use=use)
+        assert wrong.failure is AuthFailure.WRONG_PASSWORD and wrong.reason == WRONG_CREDENTIALS
+    # A stolen session cannot go on guessing: even the right password waits now.
+    locked = await identity.authenticate("op2", "op2-sim", use=use)
+    assert locked.failure is AuthFailure.LOCKED
+    assert locked.reason == (
+        f"too many wrong passwords at {LOCKED_AT[use]}, so {LOCKED_AT[use]} is locked for op2; "
+        "try again in 30 s"
+    )
+    other_use = next(other for other in SIGNING_USES if other is not use)
+    assert (await identity.authenticate("op2", "op2-sim", use=other_use)).ok
+    assert (await identity.login("op2", "op2-sim", "t")).ok
+    assert (await identity.authenticate("op1", "op1-sim", use=use)).ok  # other people sign on
+    await clock.advance(30)
+    assert (await identity.authenticate("op2", "op2-sim", use=use)).ok
+
+
+@pytest.mark.parametrize("use", SIGNING_USES, ids=lambda use: use.value)
+async def test_signing_has_no_overall_lock_a_spray_of_names_could_set_off(
+    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger, use: CredentialUse
+) -> None:
+    identity = IdentityService(identity_store, clock, ledger)  # the default limits
+    identity.ensure_sim_users()
+    for n in range(200):
+        await identity.authenticate(f"made-up-{n}", "guess", use=use)
+    assert (await identity.authenticate("sup1", "sup1-sim", use=use)).ok
+
+
+class _GatedHasher(PasswordHasher):
+    """The cheap test hasher, counting its checks; a check of a password that starts with
+    "flood" holds its thread until the gate opens (an argon2 check that takes long)."""
+
+    def __init__(self) -> None:
+        super().__init__(time_cost=1, memory_cost=8, parallelism=1)
+        self.gate = threading.Event()
+        self.checks = 0
+
+    def verify(self, hash: str | bytes, password: str | bytes) -> Literal[True]:
+        self.checks += 1
+        if str(password).startswith("flood"):
+            self.gate.wait(10)
+        return super().verify(hash, password)
+
+
+@pytest.fixture
+def gated(tmp_path: Path, clock: FakeClock) -> Iterator[tuple[_GatedHasher, IdentityStore]]:
+    hasher = _GatedHasher()
+    store = IdentityStore(tmp_path / "gated.sqlite3", hasher, clock.wall_ns, "test")
+    try:
+        yield hasher, store
+    finally:
+        hasher.gate.set()
+        store.close()
+
+
+async def test_a_login_flood_never_makes_a_signature_or_a_revocation_wait(
+    gated: tuple[_GatedHasher, IdentityStore], clock: FakeClock, ledger: FakeLedger
+) -> None:
+    hasher, store = gated
+    identity = IdentityService(store, clock, ledger)
+    identity.prepare_users(sim=True)
+    flood = [
+        asyncio.ensure_future(identity.login("sup1", f"flood{n}", "attacker")) for n in range(50)
+    ]
+    await asyncio.sleep(0.05)
+    assert not any(login.done() for login in flood), "the login slots are taken and queued"
+    async with asyncio.timeout(2):
+        assert (await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.REVOCATION)).ok
+        assert (await identity.authenticate("op2", "op2-sim", use=CredentialUse.SIGNATURE)).ok
+    hasher.gate.set()
+    results = await asyncio.gather(*flood)
+    assert not any(result.ok for result in results)
+    assert not (await identity.login("sup1", "sup1-sim", "t")).ok  # the flood locked the login
+    assert (await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.REVOCATION)).ok
+
+
+@pytest.mark.parametrize("use", list(CredentialUse), ids=lambda use: use.value)
+async def test_an_unknown_name_costs_a_hash_for_every_use(
+    gated: tuple[_GatedHasher, IdentityStore],
+    clock: FakeClock,
+    ledger: FakeLedger,
+    use: CredentialUse,
+) -> None:
+    hasher, store = gated
+    identity = IdentityService(store, clock, ledger)
+    identity.prepare_users(sim=True)
+    before = hasher.checks
+    unknown = await identity.authenticate("nobody", "guess", use=use)
+    known = await identity.authenticate("op1", "guess", use=use)
+    assert hasher.checks == before + 2, "an unknown name is hashed like a known one"
+    assert unknown.reason == known.reason == WRONG_CREDENTIALS
+    assert (unknown.failure, known.failure) == (
+        AuthFailure.UNKNOWN_USER,
+        AuthFailure.WRONG_PASSWORD,
+    )

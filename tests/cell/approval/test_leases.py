@@ -10,15 +10,24 @@ import pytest
 from cell import (
     ApprovalState,
     CellMode,
+    CellStatus,
     CommandFrame,
     CommandKind,
     CommandOutcome,
     CommandResult,
     RemoteFailure,
     RobotMode,
+    SafetyReason,
     Signature,
 )
-from cell.approval import ApprovalService, ApprovalStore, CycleLease, IdentityService
+from cell.approval import (
+    ApprovalService,
+    ApprovalStore,
+    CycleLease,
+    IdentityService,
+    IdentityStore,
+    ProgramTiming,
+)
 from tests.cell.approval.conftest import (
     Cell,
     approve,
@@ -180,7 +189,7 @@ async def test_after_a_trip_a_robot_that_still_runs_is_stopped(
     assert cell.port.kinds == [CommandKind.SELECT_PROGRAM, CommandKind.START, CommandKind.STOP]
 
 
-async def test_a_mode_change_kills_the_lease_and_stops_the_cycle(
+async def test_a_mode_change_kills_the_lease_and_stops_a_cycle_the_plc_left_running(
     approvals: ApprovalService, cell: Cell
 ) -> None:
     lease = await _lease(approvals)
@@ -189,7 +198,12 @@ async def test_a_mode_change_kills_the_lease_and_stops_the_cycle(
     await settle()
     state = await lease.state()
     assert not state.alive and state.reason == "mode changed (auto to t1)"
+    # The PLC aborts the program on a mode change by itself; it gets a moment to show that.
+    await cell.clock.advance(1.1)
+    await settle()
     assert cell.port.kinds[-1] is CommandKind.STOP
+    died = cell.ledger.last("approval.lease_died")
+    assert died.parameters["stop_when"] == "the robot still moved 1 s later"
     assert (await lease.run()).outcome is CommandOutcome.REJECTED_REPLAYED
 
 
@@ -207,18 +221,83 @@ async def test_a_mode_change_before_the_run_voids_the_approval(
     assert record.reason == "mode changed (auto to t2)"
 
 
-async def test_a_lease_expires(cell: Cell, identity: IdentityService) -> None:
-    # Lifetime max(30 s, 3 x 10 s + 60 s) = 90 s.
-    async with open_approvals(cell, identity, expiry_s=30.0) as approvals:
+async def test_a_lease_lives_from_its_program_cycle_time_and_expires(
+    cell: Cell, identity: IdentityService
+) -> None:
+    # Lifetime 3 runs x 20 s x 1.5 + 60 s = 150 s, whatever the approval's own expiry.
+    timings = {2: ProgramTiming(cycle_s=20.0)}
+    async with open_approvals(cell, identity, expiry_s=30.0, timings=timings) as approvals:
         lease = await _lease(approvals, runs=3)
         assert (await lease.run()).accepted
-        await _live(cell, lease, 89)
+        await _live(cell, lease, 149)
         assert lease.alive
         await _live(cell, lease, 1)
         state = await lease.state()
         assert not state.alive and state.reason == "expired"
         assert cell.port.kinds[-1] is CommandKind.STOP
+        assert cell.ledger.last("approval.lease_died").parameters["stop_when"] == "at once"
         assert (await lease.hold()).outcome is CommandOutcome.REJECTED_LATE
+
+
+async def test_time_held_does_not_count_against_the_lease(
+    cell: Cell, identity: IdentityService
+) -> None:
+    # 30 s cycles, 3 runs: 195 s of lifetime; a 60 s hold in the middle must not cost any of it.
+    timings = {2: ProgramTiming(cycle_s=30.0)}
+    async with open_approvals(cell, identity, timings=timings) as approvals:
+        lease = await _lease(approvals, runs=3)
+        assert (await lease.run()).accepted
+        await _live(cell, lease, 100)
+        expires_before = (await lease.state()).expires_at_ns
+        assert (await lease.hold()).accepted and lease.held
+        await _live(cell, lease, 60)
+        assert (await lease.state()).expires_at_ns == expires_before + 60 * 10**9
+        assert (await lease.resume()).accepted and not lease.held
+        await _live(cell, lease, 94)
+        assert lease.alive, "the minute held was not counted"
+        await _live(cell, lease, 1)
+        assert not lease.alive and (await lease.state()).reason == "expired"
+
+
+async def test_a_lease_expiring_mid_cycle_lets_the_cycle_finish_when_the_program_allows(
+    cell: Cell, identity: IdentityService
+) -> None:
+    timings = {2: ProgramTiming(cycle_s=10.0, stop_at_cycle_end=True)}
+    async with open_approvals(cell, identity, timings=timings) as approvals:
+        lease = await _lease(approvals, runs=2)  # 2 x 10 x 1.5 + 60 = 90 s
+        assert (await lease.run()).accepted
+        await cell.cycles(1)
+        await _live(cell, lease, 90)
+        assert not lease.alive and (await lease.state()).reason == "expired"
+        assert cell.port.kinds[-1] is CommandKind.START, "the cycle under way is not cut"
+        await cell.clock.advance(5)
+        await cell.cycles(2)  # the cycle ends
+        await cell.clock.advance(0.1)
+        await settle()
+        assert cell.port.kinds[-1] is CommandKind.STOP
+        died = cell.ledger.last("approval.lease_died")
+        assert died.parameters["stop_when"].startswith("at the end of its cycle")
+
+
+async def test_a_lease_that_dies_on_untrusted_data_stops_at_once(
+    approvals: ApprovalService, cell: Cell
+) -> None:
+    lease = await _lease(approvals)
+    assert (await lease.run()).accepted
+    # A corrupt image: the gateway cannot tell what the robot does; unknown is not stopped.
+    corrupt = dataclasses.replace(safe_snapshot(9), ok=False, reasons=(SafetyReason.IMAGE_CORRUPT,))
+    await cell.safety.publish(corrupt)
+    latest = cell.status.latest
+    await cell.status.publish(
+        dataclasses.replace(
+            CellStatus.unknown(), revision=latest.revision + 1, link_up=True, known=False
+        )
+    )
+    await settle()
+    assert not lease.alive
+    assert cell.port.kinds[-1] is CommandKind.STOP  # no grace: nothing proves it stopped
+    died = cell.ledger.last("approval.lease_died")
+    assert died.parameters["stop_when"] == "at once: the PLC's state cannot be trusted"
 
 
 async def test_a_holder_that_stops_sending_keep_alives_loses_the_lease_and_the_cycle_stops(
@@ -290,6 +369,52 @@ async def test_the_approver_may_revoke_their_lease(approvals: ApprovalService) -
     done, _ = await approvals.revoke_lease(lease.lease_id, Signature("op2", "op2-sim", "revoke"))
     assert done and not lease.alive
     assert await _state(approvals, lease) is ApprovalState.FAILED
+
+
+async def test_failed_logins_never_block_a_revocation(
+    identity_store: IdentityStore, cell: Cell
+) -> None:
+    # The default login limits: 5 per name, and 50 anywhere lock every login.
+    identity = IdentityService(identity_store, cell.clock, cell.ledger)
+    identity.ensure_sim_users()
+    async with open_approvals(cell, identity) as approvals:
+        lease = await _lease(approvals)
+        assert (await lease.run()).accepted
+        for n in range(5):
+            await identity.login("sup1", f"guess{n}", "login page")
+        for n in range(50):
+            await identity.login(f"stranger{n}", "guess", "login page")
+        assert not (await identity.login("sup1", "sup1-sim", "console-3")).ok
+        done, reason = await approvals.revoke_lease(
+            lease.lease_id, Signature("sup1", "sup1-sim", "revoke", "login flood", "console-3")
+        )
+        assert done, reason
+        assert not lease.alive and cell.port.kinds[-1] is CommandKind.STOP
+
+
+async def test_wrong_passwords_at_revoking_lock_revoking_for_that_person_only(
+    approvals: ApprovalService, identity: IdentityService, cell: Cell
+) -> None:
+    lease = await _lease(approvals)
+    for n in range(5):
+        done, reason = await approvals.revoke_lease(
+            lease.lease_id, Signature("sup1", f"guess{n}", "revoke")
+        )
+        assert not done and reason == "wrong user name or password"
+    done, reason = await approvals.revoke_lease(
+        lease.lease_id, Signature("sup1", "sup1-sim", "revoke")
+    )
+    assert not done
+    assert reason == (
+        "too many wrong passwords at revoking, so revoking is locked for sup1; try again in 30 s"
+    )
+    assert cell.ledger.last("approval.lease_revoke_refused").parameters["reason"] == reason
+    assert lease.alive
+    assert (await identity.login("sup1", "sup1-sim", "t")).ok, "logging in is not locked"
+    done, reason = await approvals.revoke_lease(
+        lease.lease_id, Signature("admin", "admin-sim", "revoke", "sup1 is locked out")
+    )
+    assert done, reason
 
 
 async def test_hold_resume_and_finish(approvals: ApprovalService, cell: Cell) -> None:

@@ -199,15 +199,42 @@ async def test_a_wrong_password_is_refused_and_recorded(
     assert all(e.approval_id == approval_id for e in refusals)
 
 
-async def test_wrong_passwords_at_signing_count_towards_the_login_lock(
-    approvals: ApprovalService, identity: IdentityService
+async def test_wrong_passwords_at_signing_lock_signing_for_that_person_only(
+    approvals: ApprovalService, identity: IdentityService, cell: Cell
 ) -> None:
     approval_id = await _asked(approvals)
     for _ in range(5):
         await approvals.sign(approval_id, approve("op2", password="guess"))
     locked = await approvals.sign(approval_id, approve("op2"))
-    assert not locked.accepted and locked.reason.startswith("too many failed attempts")
-    assert not (await identity.login("op2", "op2-sim", "t")).ok
+    assert not locked.accepted
+    assert locked.reason == (
+        "too many wrong passwords at signing, so signing is locked for op2; try again in 30 s"
+    )
+    entry = cell.ledger.last("approval.sign_refused")
+    assert (entry.person, entry.result, entry.parameters["detail"]) == (
+        "op2",
+        "locked",
+        locked.reason,
+    )
+    assert (await identity.login("op2", "op2-sim", "t")).ok, "logging in is not locked"
+    by_sup1 = await approvals.sign(approval_id, approve("sup1"))
+    assert by_sup1.accepted, "another person signs as ever"
+
+
+async def test_failed_logins_never_lock_a_signer(identity_store: IdentityStore, cell: Cell) -> None:
+    # The default login limits: 5 per name, and 50 anywhere lock every login.
+    identity = IdentityService(identity_store, cell.clock, cell.ledger)
+    identity.ensure_sim_users()
+    async with open_approvals(cell, identity) as approvals:
+        approval_id = await _asked(approvals)
+        for n in range(5):
+            await identity.login("op2", f"guess{n}", "login page")
+        for n in range(50):
+            await identity.login(f"stranger{n}", "guess", "login page")
+        refused = await identity.login("op2", "op2-sim", "console-2")
+        assert not refused.ok and "every login is refused" in refused.reason
+        decision = await approvals.sign(approval_id, approve("op2"))
+        assert decision.accepted, decision.reason
 
 
 async def test_a_reject_needs_a_comment_and_tells_the_requester(

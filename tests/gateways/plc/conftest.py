@@ -246,7 +246,9 @@ async def gateway(mock_plc: MockPlcProcess) -> AsyncIterator[Gateway]:
     status: list[CellStatus] = []
 
     async def on_safety(snapshot: SafetySnapshot) -> None:
-        safety.append((time.monotonic_ns(), snapshot))
+        # The gateway sends safety after every poll; keep the changes (new revisions).
+        if not safety or safety[-1][1].revision != snapshot.revision:
+            safety.append((time.monotonic_ns(), snapshot))
 
     async def on_status(value: CellStatus) -> None:
         status.append(value)

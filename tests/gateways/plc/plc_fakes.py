@@ -141,6 +141,8 @@ class FakePlc:
     # Addresses of life counters that stop moving (a frozen PLC or safety CPU).
     frozen: set[int] = field(default_factory=set)
     writes: list[tuple[int, list[int]]] = field(default_factory=list)
+    # How many writes went through the stop lane.
+    urgent_writes: int = 0
     reads: int = 0
     # While set, status reads hang until it is cleared (a silent PLC, a blackholed link).
     hang: asyncio.Event | None = None
@@ -186,6 +188,10 @@ class FakePlc:
         self.registers[address : address + len(values)] = values
         if self.registers[CMD_SEQ.address] != old_seq:
             self._execute()
+
+    async def write_urgent(self, address: int, values: Sequence[int]) -> None:
+        self.urgent_writes += 1
+        await self.write_block(address, values)
 
     @property
     def command_writes(self) -> list[tuple[int, list[int]]]:

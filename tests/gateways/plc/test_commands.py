@@ -428,3 +428,69 @@ async def test_statistics(rig: Rig) -> None:
     stats = rig.executor.statistics()
     assert (stats.commands, stats.accepted, stats.rejected) == (2, 1, 1)
     assert stats.last_cmd_seq == 1 and stats.in_flight == ""
+
+
+async def test_a_late_stop_frame_with_a_reused_seq_is_still_executed(rig: Rig) -> None:
+    assert (await rig.executor.execute(CommandKind.HOME, rig.frame(seq=7))).accepted
+    unsafe = dataclasses.replace(ok_snapshot(), ok=False, reasons=(SafetyReason.ESTOP,))
+    rig.view.view = fresh_view(rig.clock.monotonic_ns(), safety=unsafe)
+    now = rig.clock.monotonic_ns()
+    stale = rig.frame(seq=3, issued_ns=now - 5 * SECOND, deadline_ns=now - 4 * SECOND)
+    result = await rig.executor.execute(CommandKind.STOP, stale)
+    assert result.accepted, result.detail
+    assert rig.plc.command_writes[-1] == (102, [2, 2])
+    entry = rig.ledger.entries[-1]
+    assert (entry.action, entry.result) == ("cell.command.stop", "accepted")
+    # What the frame checks would have said is on record; it withheld nothing.
+    assert entry.parameters["frame_late_ms"] == 4000.0
+    assert entry.parameters["frame_seq_reused"] is True
+
+
+async def test_a_known_cmd_seq_lets_a_stop_go_out_while_a_poll_hangs(rig: Rig) -> None:
+    assert await rig.executor.learn_cmd_seq()
+    rig.plc.registers[ROBOT_MODE.address] = 3
+    rig.plc.hang = asyncio.Event()  # every status read now waits on a silent PLC
+    stop = asyncio.ensure_future(rig.executor.stop(APPROVER, "operator"))
+    await asyncio.sleep(0)
+    # Written at once, on the stop lane, with no read of CMD_SEQ first.
+    assert rig.plc.command_writes == [(102, [2, 1])]
+    assert rig.plc.urgent_writes == 1
+    assert not stop.done()
+    rig.plc.hang.set()
+    assert (await rig.drive(stop)).accepted
+
+
+async def test_two_stops_racing_are_one_stop_with_one_outcome(rig: Rig) -> None:
+    rig.plc.registers[ROBOT_MODE.address] = 3
+    rig.plc.ack_commands = set()  # the PLC takes its time to scan the stop
+    first = asyncio.ensure_future(rig.executor.stop(APPROVER, "operator"))
+    await asyncio.sleep(0)
+    second = asyncio.ensure_future(rig.executor.stop(Actor("jobs"), "job stopped"))
+    await rig.clock.advance(0.02)
+    rig.plc.ack()
+    results = [await rig.drive(first), await rig.drive(second)]
+    assert [r.outcome for r in results] == [CommandOutcome.ACCEPTED] * 2
+    assert len(rig.plc.command_writes) == 1  # written once
+    joined = [e.parameters.get("joined_stop_in_flight", False) for e in rig.ledger.entries]
+    assert joined == [False, True]
+    assert {e.result for e in rig.ledger.entries} == {"accepted"}  # no false refusal
+
+
+async def test_a_stop_that_cannot_be_written_is_logged_and_reported(
+    rig: Rig, caplog: pytest.LogCaptureFixture
+) -> None:
+    reported: list[bool] = []
+
+    async def undelivered() -> None:
+        reported.append(True)
+
+    executor = CommandExecutor(
+        rig.plc, rig.clock, rig.view, rig.ledger, on_stop_undelivered=undelivered
+    )
+    rig.plc.is_up = False
+    result = await executor.stop(APPROVER, "operator")
+    assert result.outcome is CommandOutcome.LINK_DOWN
+    assert "Stop the cell at its own panel" in result.detail
+    assert reported == [True]
+    assert any("could not be written" in r.getMessage() for r in caplog.records)
+    assert rig.ledger.results == [("cell.command.stop", "link_down")]

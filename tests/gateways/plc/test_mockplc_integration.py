@@ -121,7 +121,7 @@ async def test_drop_link_is_link_down_logged_once_and_recovers(
     assert sum(not s.link_up for _, s in gateway.safety) == 1
 
 
-async def test_modbus_exception_is_a_link_problem_and_commands_carry_the_code(
+async def test_modbus_exception_is_named_as_such_and_commands_carry_the_code(
     gateway: Gateway, mock_plc: MockPlcProcess
 ) -> None:
     await gateway.until_safety(lambda s: s.ok, timeout_s=1.0, what="ok")
@@ -129,10 +129,14 @@ async def test_modbus_exception_is_a_link_problem_and_commands_carry_the_code(
     snapshot = await gateway.until_safety(
         lambda s: not s.ok, timeout_s=1.0, what="not ok on exceptions"
     )
-    assert snapshot.reasons == (SafetyReason.LINK_DOWN,)
+    # The PLC answers, refusing: not "no link", and the exception is named.
+    assert snapshot.reasons == (SafetyReason.PLC_READ_REFUSED,)
+    assert snapshot.link_up
+    assert "Modbus exception 4 (server device failure)" in snapshot.detail
     assert gateway.poller.view().read_exception_code == 4
     start = await gateway.executor.execute(CommandKind.START, gateway.frame())
-    assert start.outcome is CommandOutcome.LINK_DOWN
+    assert start.outcome is CommandOutcome.REJECTED_UNSAFE
+    assert "PLC refuses the status read" in start.detail
     assert start.modbus_exception_code == 4
     # A stop is still tried (withholding it is never safer) and the PLC's refusal is reported.
     stop = await gateway.executor.stop(OPERATOR, "operator")

@@ -4,6 +4,7 @@ heartbeat staleness in poller time, SUP_HEARTBEAT, degradation tracking, lifecyc
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
@@ -36,11 +37,16 @@ class Subscriber:
     """Collects what the poller publishes, with the fake time it arrived."""
 
     clock: FakeClock
+    # Each change (a new revision), with the fake time it arrived.
     safety: list[tuple[int, SafetySnapshot]] = field(default_factory=list)
+    # Every push: the changes and the re-confirmations of an unchanged snapshot.
+    pushes: list[SafetySnapshot] = field(default_factory=list)
     status: list[CellStatus] = field(default_factory=list)
 
     async def on_safety(self, snapshot: SafetySnapshot) -> None:
-        self.safety.append((self.clock.monotonic_ns(), snapshot))
+        self.pushes.append(snapshot)
+        if not self.safety or self.safety[-1][1].revision != snapshot.revision:
+            self.safety.append((self.clock.monotonic_ns(), snapshot))
 
     async def on_status(self, status: CellStatus) -> None:
         self.status.append(status)
@@ -81,8 +87,15 @@ async def rig() -> AsyncIterator[Rig]:
         yield Rig(clock, plc, subscriber, poller)
 
 
-async def test_publishes_on_change_only(rig: Rig) -> None:
+async def test_safety_goes_out_every_poll_and_changes_only_on_news(rig: Rig) -> None:
     await rig.run_for(1.0)
+    pushes = rig.subscriber.pushes
+    # Every poll vouches for the snapshot anew: the check time moves, the revision does not.
+    assert len(pushes) == 51
+    checks = [push.checked_at_mono_ns for push in pushes]
+    assert checks == sorted(checks) and len(set(checks)) == 51
+    assert pushes[-1].checked_at_mono_ns == rig.clock.monotonic_ns()
+    assert {push.revision for push in pushes[2:]} == {2}
     snapshots = rig.subscriber.snapshots
     # The first poll cannot prove the heartbeats alive yet; the second can; then nothing new.
     assert [s.ok for s in snapshots] == [False, True]
@@ -96,7 +109,7 @@ async def test_publishes_on_change_only(rig: Rig) -> None:
     assert rig.subscriber.status[0].robot_mode is RobotMode.IDLE
     stats = rig.poller.statistics()
     assert stats.polls == 51 and stats.failures == 0 and stats.link_up
-    assert stats.safety_publications == 2
+    assert stats.safety_changes == 2 and stats.safety_publications == 51
     assert rig.poller.view().polled_at_ns == rig.clock.monotonic_ns()
 
 
@@ -118,7 +131,7 @@ async def test_link_loss_is_published_at_once_and_only_once(rig: Rig) -> None:
     assert rig.subscriber.status[-1].link_up
 
 
-async def test_a_modbus_exception_on_the_status_read_is_a_link_problem(
+async def test_a_modbus_exception_on_the_status_read_says_so_not_link_down(
     rig: Rig, caplog: pytest.LogCaptureFixture
 ) -> None:
     await rig.run_for(0.1)
@@ -126,7 +139,11 @@ async def test_a_modbus_exception_on_the_status_read_is_a_link_problem(
     rig.plc.fail = PlcExceptionResponse("refused", function_code=0x83, exception_code=4)
     await rig.run_for(0.5)
     view = rig.poller.view()
-    assert view.safety.reasons == (SafetyReason.LINK_DOWN,)
+    # The PLC answers: the link is up, and the words name the exception, not a lost link.
+    assert view.safety.reasons == (SafetyReason.PLC_READ_REFUSED,)
+    assert view.safety.link_up and not view.safety.ok
+    assert "Modbus exception 4 (server device failure)" in view.safety.detail
+    assert view.status.link_up and not view.status.known
     assert view.read_exception_code == 4
     rig.plc.fail = None
     await rig.run_for(0.1)
@@ -214,8 +231,9 @@ async def test_a_failing_subscriber_does_not_stop_the_poll(rig: Rig) -> None:
         rig.plc.registers[ROBOT_MODE.address] = 3
         rig.plc.is_up = False
         await rig.run_for(0.1)
-    assert calls == 3
-    assert poller.statistics().polls >= 10
+    stats = poller.statistics()
+    assert stats.polls >= 10
+    assert calls == stats.safety_publications == stats.polls  # each poll tried it, none stopped
 
 
 async def test_aclose_is_idempotent(rig: Rig) -> None:
@@ -248,7 +266,7 @@ async def test_an_internal_error_publishes_not_ok_instead_of_freezing_ok(
     await rig.run_for(0.1)
     snapshot = rig.poller.safety
     assert not snapshot.ok and snapshot.reasons == (SafetyReason.DATA_STALE,)
-    assert rig.subscriber.snapshots[-1] == snapshot
+    assert rig.subscriber.pushes[-1] == snapshot
     assert rig.poller.view().degraded_at_revision == snapshot.revision
     assert sum(not s.ok for s in rig.subscriber.snapshots[2:]) == 1  # published once
 
@@ -268,6 +286,12 @@ async def test_a_hanging_read_turns_ok_into_data_stale_before_the_link_times_out
     limit_ns = SafetyLimits().data_age_limit_ms * 1_000_000
     assert limit_ns < when_ns - last_read_ns <= limit_ns + POLL_S * 1e9
     assert rig.poller.view().degraded_at_revision == snapshot.revision
+    # All the while the gateway kept vouching, once a poll period: its consumers can tell a
+    # slow PLC (data stale, not safe) from a gateway that went silent (safety unknown).
+    hanging = [p for p in rig.subscriber.pushes if p.checked_at_mono_ns > last_read_ns]
+    gaps = [b.checked_at_mono_ns - a.checked_at_mono_ns for a, b in itertools.pairwise(hanging)]
+    assert len(hanging) >= 12 and max(gaps) <= 2 * POLL_S * 1e9
+    assert hanging[-1].age_ms >= 260
     rig.plc.fail = PlcLinkError("timed out")  # what the link says when its timeout strikes
     rig.plc.hang.set()
     await rig.run_for(0.04)

@@ -1,7 +1,7 @@
 """The alarms service: ISA-18.2 alarm engine, journal and KPIs."""
 
 from alarms._definitions import DEFINITIONS, AlarmDefinition, AlarmInputs, apply_overrides
-from alarms._engine import AlarmEngine, EngineSettings, may_act
+from alarms._engine import AlarmEngine, EngineSettings, PointSnapshot, ShelveSnapshot, may_act
 from alarms._journal import AlarmJournal, JournalStatistics, journal_path, open_journal
 from alarms._kpis import compute_kpis
 from alarms._service import AlarmService, build
@@ -15,6 +15,8 @@ __all__ = [
     "AlarmService",
     "EngineSettings",
     "JournalStatistics",
+    "PointSnapshot",
+    "ShelveSnapshot",
     "apply_overrides",
     "build",
     "compute_kpis",

@@ -5,10 +5,15 @@ ReturnedUnack), with the overlays Shelved, Suppressed-by-design and Out-of-servi
 overlaid point is not annunciated: it shows Normal while its condition is still followed, and
 is re-evaluated against the current condition when the overlay ends. Every transition comes
 back as a journal entry; the engine does no I/O.
+
+What a point must carry across a restart of the alarm service (state, activation time, latch,
+ack and silence, first-out, detail, shelve, out of service) is a `PointSnapshot`: the service
+stores the snapshots beside the journal and hands them back to `restore` when it starts again.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import deque
 from collections.abc import Iterable
@@ -65,6 +70,57 @@ def may_act(roles: Iterable[Role], action: AlarmAction) -> bool:
     return rank >= _NEEDED_RANK[action]
 
 
+@dataclass(frozen=True, slots=True)
+class ShelveSnapshot:
+    """A shelve as it is stored: one-shot, or timed until a wall-clock time."""
+
+    one_shot: bool
+    until_wall_ns: int
+    # A one-shot shelve ends when the alarm next returns to normal, once it has been active.
+    seen_active: bool
+
+
+@dataclass(frozen=True, slots=True)
+class PointSnapshot:
+    """What one alarm point carries across a restart of the alarm service.
+
+    Times are wall-clock (the monotonic clock starts again with the machine). `condition` is
+    the debounced condition as of the point's last transition: under an overlay or a held latch
+    it may have changed since without a transition, and the first reading after a restart says
+    what it is now.
+    """
+
+    key: str
+    state: AlarmState = AlarmState.NORMAL
+    since_ns: int = 0
+    # The latch is held: the alarm stays active until a person resets it.
+    latched: bool = False
+    condition: bool = False
+    silenced: bool = False
+    first_out: bool = False
+    detail: str = ""
+    shelve: ShelveSnapshot | None = None
+    suppressed: bool = False
+    out_of_service: bool = False
+    chattering: bool = False
+
+    @property
+    def standing(self) -> bool:
+        """Something to carry over: not Normal, latched, overlaid or chattering."""
+        return (
+            self.state is not AlarmState.NORMAL
+            or self.latched
+            or self.shelve is not None
+            or self.suppressed
+            or self.out_of_service
+            or self.chattering
+        )
+
+    def same_standing(self, other: PointSnapshot) -> bool:
+        """True when the two differ at most in the condition (which needs no write alone)."""
+        return dataclasses.replace(self, condition=other.condition) == other
+
+
 @dataclass(slots=True)
 class _Shelve:
     one_shot: bool
@@ -90,8 +146,12 @@ class _Point:
     out_of_service: bool = False
     first_out: bool = False
     chattering: bool = False
+    # A chattering flag carried over a restart (its edges were not kept) holds until then.
+    chatter_hold_until_ns: int = 0
     detail: str = ""
     rises_ns: deque[int] = field(default_factory=deque)
+    # Carried over a restart and not read since: the first reading replaces its condition.
+    restored: bool = False
 
     @property
     def hidden(self) -> bool:
@@ -121,6 +181,7 @@ class AlarmEngine:
         self._mode = CellMode.UNKNOWN
         self._cascade_start_ns: int | None = None
         self._out: list[JournalEntry] = []
+        self._readings = 0
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -133,8 +194,14 @@ class AlarmEngine:
         """Take a new reading; returns the transitions it caused."""
         now = self._clock.monotonic_ns()
         self._mode = inputs.safety.mode
+        self._readings += 1
         for point in self._points.values():
             raw = self._evaluate(point, inputs)
+            if point.restored:
+                # A stored condition is no live signal whose bounces the off-delay must ride
+                # through: one the first reading after a restart finds gone is gone now.
+                point.restored = False
+                point.condition = point.condition and raw
             if raw != point.raw:
                 point.raw = raw
                 point.raw_since_ns = now
@@ -175,7 +242,94 @@ class AlarmEngine:
                 due.append(p.shelve.until_mono_ns)
             if p.rises_ns:
                 due.append(p.rises_ns[0] + int(self._settings.chatter_window_s * _NS))
+            if p.chatter_hold_until_ns:
+                due.append(p.chatter_hold_until_ns)
         return min(due, default=None)
+
+    # ------------------------------------------------------------------ restarts
+
+    def snapshots(self) -> list[PointSnapshot]:
+        """Every point as it would be carried over a restart, in table order."""
+        return [self._snapshot(p) for p in self._points.values()]
+
+    def restore(self, snapshots: Iterable[PointSnapshot]) -> list[JournalEntry]:
+        """Take back the points a previous run left standing, before the first reading.
+
+        Activation times, latches, ack and silence, first-out, detail and overlays come back as
+        they were, with one `restored` entry per point and no activation: the next readings
+        carry on from there. A timed shelve keeps its wall-clock end. A key that no longer
+        exists is ignored, and a latch whose definition no longer latches is dropped.
+        """
+        if self._readings:
+            raise RuntimeError("points can be restored only before the first reading")
+        now = self._clock.monotonic_ns()
+        wall = self._clock.wall_ns()
+        unknown: list[str] = []
+        for snap in snapshots:
+            p = self._points.get(snap.key)
+            if p is None:
+                unknown.append(snap.key)
+                continue
+            if not snap.standing:
+                continue
+            if snap.latched and not p.definition.latched:
+                log.info("alarm %s no longer latches; its latch is not restored", snap.key)
+            p.state = snap.state
+            p.since_ns = snap.since_ns
+            p.latch_held = snap.latched and p.definition.latched
+            p.raw = p.condition = snap.condition
+            p.raw_since_ns = now
+            p.restored = True
+            p.silenced = snap.silenced
+            p.first_out = snap.first_out
+            p.detail = snap.detail
+            p.suppressed = snap.suppressed
+            p.out_of_service = snap.out_of_service
+            p.chattering = snap.chattering
+            if snap.chattering:
+                p.chatter_hold_until_ns = now + int(self._settings.chatter_window_s * _NS)
+            if snap.shelve is not None:
+                p.shelve = self._restored_shelve(snap.shelve, now, wall)
+            if p.first_out and p.state in (AlarmState.UNACK_ACTIVE, AlarmState.ACK_ACTIVE):
+                # A trip cascade still under way keeps its first-out across the restart.
+                started = now - max(0, wall - p.since_ns)
+                self._cascade_start_ns = max(self._cascade_start_ns or started, started)
+            self._emit(p, "restored", _restored_value(p))
+        if unknown:
+            log.warning(
+                "stored alarm points with no definition now are ignored: %s",
+                ", ".join(sorted(unknown)),
+            )
+        out, self._out = self._out, []
+        return out
+
+    def _restored_shelve(self, shelve: ShelveSnapshot, now: int, wall: int) -> _Shelve:
+        if shelve.one_shot:
+            return _Shelve(True, now, 0, shelve.seen_active)
+        # Wall time left, converted to this run's monotonic clock; one that ended while the
+        # service was down ends at the next tick, and a wall clock set back cannot lengthen it
+        # past the longest shelve allowed.
+        left_ns = min(shelve.until_wall_ns - wall, int(self._settings.shelve_max_s * _NS))
+        return _Shelve(False, now + left_ns, wall + left_ns, shelve.seen_active)
+
+    def _snapshot(self, p: _Point) -> PointSnapshot:
+        shelve = None
+        if p.shelve is not None:
+            shelve = ShelveSnapshot(p.shelve.one_shot, p.shelve.until_wall_ns, p.shelve.seen_active)
+        return PointSnapshot(
+            key=p.definition.key,
+            state=p.state,
+            since_ns=p.since_ns,
+            latched=p.latch_held,
+            condition=p.condition,
+            silenced=p.silenced,
+            first_out=p.first_out,
+            detail=p.detail,
+            shelve=shelve,
+            suppressed=p.suppressed,
+            out_of_service=p.out_of_service,
+            chattering=p.chattering,
+        )
 
     # ------------------------------------------------------------------ views
 
@@ -258,6 +412,10 @@ class AlarmEngine:
             return ActionResult.refused(ActionRefusal.NOT_LATCHED, "this alarm does not latch")
         if not p.latch_held:
             return ActionResult.refused(ActionRefusal.NOTHING_TO_RESET, "nothing to reset")
+        if not self._readings:
+            # A latch carried over a restart: whether its cause is gone is not known yet.
+            reason = "the alarm service has not read the cell since it started; try again"
+            return ActionResult.refused(ActionRefusal.UNAVAILABLE, reason)
         if p.raw or p.condition:
             reason = "the condition is still present; clear it at the cell first"
             return ActionResult.refused(ActionRefusal.CONDITION_PRESENT, reason)
@@ -336,7 +494,11 @@ class AlarmEngine:
         window_ns = int(self._settings.chatter_window_s * _NS)
         while p.rises_ns and p.rises_ns[0] <= now - window_ns:
             p.rises_ns.popleft()
-        chattering = len(p.rises_ns) >= self._settings.chatter_activations
+        if p.chatter_hold_until_ns and now >= p.chatter_hold_until_ns:
+            p.chatter_hold_until_ns = 0
+        chattering = (
+            len(p.rises_ns) >= self._settings.chatter_activations or p.chatter_hold_until_ns > 0
+        )
         if chattering != p.chattering:
             p.chattering = chattering
             self._emit(p, "chattering" if chattering else "chattering_ended")
@@ -434,3 +596,21 @@ def _safe_detail(definition: AlarmDefinition, inputs: AlarmInputs) -> str:
     except Exception:
         log.exception("alarm detail %s failed", definition.key)
         return ""
+
+
+def _restored_value(p: _Point) -> str:
+    # What came back, in words, for the journal reader.
+    words = [
+        word
+        for word, held in (
+            ("latched", p.latch_held),
+            ("silenced", p.silenced),
+            ("first out", p.first_out),
+            ("shelved", p.shelve is not None),
+            ("suppressed", p.suppressed),
+            ("out of service", p.out_of_service),
+            ("chattering", p.chattering),
+        )
+        if held
+    ]
+    return ", ".join(words)

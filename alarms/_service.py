@@ -1,5 +1,10 @@
 """The alarms service process: the engine fed from the mirrored safety and status feeds, its
-journal, the ledger record of every operator action, and the AlarmView/AlarmActions caps."""
+journal, the ledger record of every operator action, and the AlarmView/AlarmActions caps.
+
+At start the service takes back from the journal the points a previous run left standing
+(latched, unacknowledged, shelved, out of service) and judges them on the first reading that
+comes from the PLC, so that its own not-yet-connected feeds do not clear or re-raise them.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,7 @@ import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 
 from alarms._definitions import DEFINITIONS, AlarmDefinition, AlarmInputs, apply_overrides
-from alarms._engine import AlarmEngine, EngineSettings
+from alarms._engine import AlarmEngine, EngineSettings, PointSnapshot
 from alarms._journal import QUERY_LIMIT_MAX, AlarmJournal, journal_path, open_journal
 from alarms._kpis import compute_kpis
 from cell import (
@@ -48,6 +53,9 @@ Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
 _DAY_NS = 24 * 3600 * 1_000_000_000
 # Rows this far before a KPI window still count for the stale figure (an alarm standing since).
 STALE_LOOKBACK_NS = 7 * _DAY_NS
+# How long the first reading waits at start for data from the PLC (the mirrors connect in
+# milliseconds); past it the engine judges what it has, as it does when the link is lost.
+START_SETTLE_S = 2.0
 
 
 class AlarmService:
@@ -60,14 +68,21 @@ class AlarmService:
         clock: Clock,
         record: Recorder | None,
         settings: EngineSettings | None = None,
+        *,
+        events_told: bool = False,
     ) -> None:
+        """`events_told`: a launcher tells the supervisor events in force as soon as the
+        service is up (it always does), and the first reading waits for them."""
         self._engine = AlarmEngine(definitions, clock, settings)
         self._journal = journal
         self._clock = clock
         self._record = record
         self._wake = asyncio.Event()
         self._events: frozenset[str] = frozenset()
+        self._events_known = not events_told
         self._safety: Feed[SafetySnapshot] = Feed(unknown_safety())
+        # Each point as last queued for the journal's `points` table (only standing ones).
+        self._stored: dict[str, PointSnapshot] = {}
         self.alarms: Feed[ActiveAlarms] = Feed(())
 
     @property
@@ -75,12 +90,29 @@ class AlarmService:
         """The engine, for diagnostics and tests."""
         return self._engine
 
+    async def restore(self) -> None:
+        """Take back what the journal says was standing when the service last stopped.
+
+        Call it once, before `run` and before serving anyone.
+        """
+        standing = await self._journal.standing()
+        self._stored = {point.key: point for point in standing}
+        entries = self._engine.restore(standing)
+        # A key with no definition now is forgotten, so that it cannot come back stale.
+        gone = [PointSnapshot(key) for key in self._stored if key not in self._engine.keys]
+        for point in gone:
+            del self._stored[point.key]
+        await self._commit(entries, gone)
+        if entries:
+            log.info("alarms carried over from the last run", extra={"alarms": len(entries)})
+
     async def run(self, safety: Feed[SafetySnapshot], status: Feed[CellStatus]) -> None:
         """Feed every reading and every due timer to the engine, for the service's life."""
         self._safety = safety
         async with asyncio.TaskGroup() as group:
             group.create_task(self._watch(safety))
             group.create_task(self._watch(status))
+            await self._first_reading(safety, status)
             while True:
                 self._wake.clear()
                 inputs = AlarmInputs(safety.latest, status.latest, self._events)
@@ -90,6 +122,7 @@ class AlarmService:
     async def set_events(self, events: frozenset[str]) -> None:
         """The supervisor events in force (restarts, verify failures, drive EMCY)."""
         self._events = events
+        self._events_known = True
         self._wake.set()
 
     async def act(
@@ -113,7 +146,8 @@ class AlarmService:
             result, entries = self._engine.act(
                 key, action, actor.person, roles, comment, float(duration_s)
             )
-            await self._commit(entries)
+            # "Done" means on disk: a restart right after it does not undo what the person did.
+            await self._commit(entries, durable=True)
             self._wake.set()  # a shelve timer may have started or ended
         return await self._recorded(key, action, actor, comment, duration_s, result)
 
@@ -136,11 +170,19 @@ class AlarmService:
         )
         return compute_kpis(rows, from_ns, to_ns)
 
-    async def _commit(self, entries: list[JournalEntry]) -> None:
-        if not entries:
+    async def _commit(
+        self,
+        entries: list[JournalEntry],
+        forget: Iterable[PointSnapshot] = (),
+        *,
+        durable: bool = False,
+    ) -> None:
+        points = [*self._changed_points(entries), *forget]
+        if not entries and not points:
             return
-        # Waits when the journal's queue is full: the engine slows down, no row is lost.
-        await self._journal.append_many(entries)
+        # Queued before any await, so the journal stores steps in the engine's order; waits
+        # when the journal's queue is full: the engine slows down, no row is lost.
+        await self._journal.append_many(entries, points, durable=durable)
         for entry in entries:
             if entry.event in ("activate", "clear", "reset"):
                 log.info(
@@ -150,6 +192,23 @@ class AlarmService:
                     extra={"priority": entry.priority.value, "state": entry.state.value},
                 )
         await self.alarms.publish(tuple(self._engine.active()))
+
+    def _changed_points(self, entries: list[JournalEntry]) -> list[PointSnapshot]:
+        # The snapshot of every point with a transition, or whose standing changed without one
+        # (a detail, a one-shot shelve seeing its alarm); a change of the condition alone under
+        # an overlay or a held latch is not worth a write.
+        touched = {entry.key for entry in entries}
+        changed: list[PointSnapshot] = []
+        for point in self._engine.snapshots():
+            stored = self._stored.get(point.key)
+            if not point.standing:
+                if stored is not None:
+                    del self._stored[point.key]
+                    changed.append(point)
+            elif stored is None or point.key in touched or not point.same_standing(stored):
+                self._stored[point.key] = point
+                changed.append(point)
+        return changed
 
     async def _recorded(
         self,
@@ -185,6 +244,27 @@ class AlarmService:
             note = "not recorded in the audit ledger (unavailable); kept in the alarm journal"
             return ActionResult(result.done, f"{result.reason} {note}".strip(), result.refusal)
         return result
+
+    async def _first_reading(self, safety: Feed[SafetySnapshot], status: Feed[CellStatus]) -> None:
+        # Until the mirrors are connected the feeds hold "unknown", and until the launcher has
+        # spoken no supervisor event is known: judged on that, alarms carried over the restart
+        # would clear and come back, and a suppressed one re-raise.
+        deadline_ns = self._clock.monotonic_ns() + int(START_SETTLE_S * 1e9)
+        while not (safety.latest.link_up and status.latest.link_up and self._events_known):
+            left_s = (deadline_ns - self._clock.monotonic_ns()) / 1e9
+            if left_s <= 0:
+                log.info(
+                    "no data from the PLC or the launcher yet; alarms are judged on what is known"
+                )
+                return
+            self._wake.clear()
+            wake = asyncio.ensure_future(self._wait_wake())
+            timer = asyncio.ensure_future(self._clock.sleep(left_s))
+            try:
+                await asyncio.wait([wake, timer], return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                wake.cancel()
+                timer.cancel()
 
     async def _watch(self, feed: Feed[SafetySnapshot] | Feed[CellStatus]) -> None:
         async for _ in feed.follow():
@@ -230,7 +310,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Mirror safety and status, run the engine and its journal, serve the alarm caps."""
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
-    context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
+    context.tasks.create_task(
+        mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
+    )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
     async with open_journal(journal_path(context.settings.state_path)) as journal:
         definitions = DEFINITIONS
@@ -239,7 +321,10 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             overrides = json.loads(context.settings.alarm_overrides_json)
             definitions = apply_overrides(DEFINITIONS, overrides)
             log.info("alarm definitions overridden", extra={"alarms": sorted(overrides)})
-        service = AlarmService(definitions, journal, context.clock, context.recorder())
+        service = AlarmService(
+            definitions, journal, context.clock, context.recorder(), events_told=True
+        )
+        await service.restore()
         context.tasks.create_task(service.run(safety, status))
         yield Exports(
             servers={

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import AsyncIterator, Iterator, Sequence
+from collections.abc import AsyncIterator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -202,10 +202,13 @@ def cell_run_command(settings: Settings) -> list[str]:
 
 @contextlib.contextmanager
 def start_cell(
-    settings: Settings, log_path: Path, extra_args: Sequence[str] = ()
+    settings: Settings,
+    log_path: Path,
+    extra_args: Sequence[str] = (),
+    env: Mapping[str, str] | None = None,
 ) -> Iterator[RunningCell]:
-    """Start `cell run --sim` (with `extra_args`, e.g. `--config FILE`), wait until it is
-    ready, and SIGTERM it on the way out."""
+    """Start `cell run --sim` (with `extra_args`, e.g. `--config FILE`, and `env` added to the
+    environment), wait until it is ready, and SIGTERM it on the way out."""
     with log_path.open("w") as log:
         process = subprocess.Popen(
             [*cell_run_command(settings), *extra_args],
@@ -213,6 +216,7 @@ def start_cell(
             stderr=subprocess.STDOUT,
             text=True,
             cwd=ROOT,
+            env={**os.environ, **env} if env else None,
         )
     cell = RunningCell(process, settings, log_path)
     try:

@@ -9,7 +9,7 @@ JobOrderList, the JobOrderResponseList and the status events (DESIGN §9).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from asyncua import ua
@@ -104,6 +104,15 @@ def _ns(moment: object) -> int:
 
 def _datetime(ns: int) -> datetime | None:
     return datetime.fromtimestamp(ns / 1_000_000_000, UTC) if ns > 0 else None
+
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
+
+
+def event_time(ns: int) -> datetime | None:
+    """An event's Time from wall-clock ns, exact to the microsecond (a float of seconds since
+    1970 is not); None for no time, which the event generator reads as now."""
+    return _EPOCH + timedelta(microseconds=ns // 1000) if ns > 0 else None
 
 
 def _runs_planned(value: object) -> int | OrderProblem:

@@ -11,9 +11,11 @@ is the actor the jobs service records. StoreAndStart and Start make the jobs ser
 operator's approval; nothing here moves the cell, and this process never
 talks to the PLC: the vendor Stop goes through the `stop` capability.
 
-JobOrderList and JobOrderResponseList follow the job store by polling it; every new entry of a
-job's history becomes an ISA95JobOrderStatusEventType, emitted from the Server object (asyncua
-does not propagate events to it: notes §3.3), and so does a job's removal (Cancel, Clear).
+JobOrderList, JobOrderResponseList and the ISA95JobOrderStatusEventType events (one per new
+entry of a job's history, its removal by Cancel or Clear included) come from the JobOrders
+subscription, reconciled with a listing whenever it ends (gateways/mes/_jobfeed.py); the events
+are emitted from the Server object (asyncua does not propagate events to it: notes §3.3), their
+Time the moment of the change in the jobs service.
 Alarm conditions (events from the Server object too, Acknowledge, ConditionRefresh) are
 gateways/mes/_conditions.py's, given the `alarms` port.
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
@@ -39,7 +42,6 @@ from cell import (
     CommandResult,
     Feed,
     JobOrder,
-    JobState,
     JobStatus,
     RobotMode,
     SafetySnapshot,
@@ -56,6 +58,7 @@ from gateways.mes._addressspace import (
     set_state,
 )
 from gateways.mes._conditions import AlarmsPort, ConditionManager
+from gateways.mes._jobfeed import JobEvent, JobFeed, JobFeedPort
 from gateways.mes._nodesets import import_nodesets
 from gateways.mes._security import (
     IdentityPort,
@@ -76,9 +79,9 @@ CALL_TIMEOUT_S = 0.05
 LATE_ANSWER_S = 10.0
 # Calls still waiting in the background beyond which new ones are refused at once.
 LATE_CALLS_MAX = 32
-POLL_PERIOD_S = 0.25
-POLL_TIMEOUT_S = 1.0
 STOP_TIMEOUT_S = 0.08
+# The vendor object's data age is written at least this often when nothing else changes.
+CELL_REFRESH_S = 1.0
 
 _TRANSITIONS = {
     "Start": Transition.START,
@@ -92,8 +95,9 @@ _TRANSITIONS = {
 }
 
 
-class JobsPort(Protocol):
-    """The jobs service as the MES server uses it (JobOrders and JobResults)."""
+class JobsPort(JobFeedPort, Protocol):
+    """The jobs service as the MES server uses it (JobOrders and JobResults; its list and
+    subscription are the job feed's)."""
 
     async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
         """Store or StoreAndStart."""
@@ -107,10 +111,6 @@ class JobsPort(Protocol):
         self, actor: Actor, job_order_id: str, transition: Transition, reason: str
     ) -> TransitionResult:
         """Any other transition."""
-        ...
-
-    async def list(self) -> list[JobStatus]:
-        """The job order list."""
         ...
 
     async def results(self, job_order_id: str) -> JobStatus | None:
@@ -272,7 +272,7 @@ class MesServer:
         self._server = model.server if model is not None else Server()
         self._nodes: MesNodes | None = None
         self._late: set[asyncio.Task[Any]] = set()
-        self._known: dict[str, JobStatus] | None = None
+        self._feed = JobFeed(jobs, self, clock)
         self._event: Any = None
         self._alarms = alarms
         self._conditions: ConditionManager | None = None
@@ -420,19 +420,6 @@ class MesServer:
         watcher.add_done_callback(self._late.discard)
         raise TimeoutError(what)
 
-    async def _within(self, seconds: float, call: Coroutine[Any, Any, T]) -> T:
-        """`call`'s answer, or TimeoutError (the call cancelled) after `seconds` on the clock."""
-        task = asyncio.ensure_future(call)
-        timer = asyncio.ensure_future(self._clock.sleep(seconds))
-        try:
-            await asyncio.wait([task, timer], return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            timer.cancel()
-        if not task.done():
-            task.cancel()
-            raise TimeoutError(f"no answer within {seconds} s")
-        return task.result()
-
     async def _late_answer(self, what: str, task: asyncio.Future[Any]) -> None:
         """Wait up to LATE_ANSWER_S for a call already answered UNCERTAIN; log its outcome."""
         timer = asyncio.ensure_future(self._clock.sleep(LATE_ANSWER_S))
@@ -577,98 +564,75 @@ class MesServer:
             ua.Variant(result.detail or result.outcome.value, ua.VariantType.String),
         ]
 
-    # -- following the job store ------------------------------------------------------------
+    # -- the job feed's output ---------------------------------------------------------------
+
+    @property
+    def job_feed(self) -> JobFeed:
+        """What follows the jobs service for the lists and the status events."""
+        return self._feed
 
     async def follow_jobs(self) -> None:
-        """Poll the job store; update the lists on change and emit a status event per change."""
-        failing = False
-        while True:
-            try:
-                jobs = await self._within(POLL_TIMEOUT_S, self._jobs.list())
-            except (CapabilityError, TimeoutError) as err:
-                if not failing:
-                    log.warning("cannot read the job order list: %s", err or "no answer in time")
-                    failing = True
-                await self._clock.sleep(POLL_PERIOD_S)
-                continue
-            if failing:
-                log.info("the job order list is readable again")
-                failing = False
-            await self.show_jobs(jobs)
-            await self._clock.sleep(POLL_PERIOD_S)
+        """Keep JobOrderList, JobOrderResponseList and the status events in step with the jobs
+        service, for the service's life."""
+        await self._feed.run()
 
     async def show_jobs(self, jobs: list[JobStatus]) -> None:
-        """Bring the lists and events up to date with one reading of the job store."""
-        current = {job.order.job_order_id: job for job in jobs if not job.removed}
-        previous = self._known
-        if previous is not None and current == previous:
-            return
+        """Write JobOrderList and JobOrderResponseList (the job feed calls this)."""
         nodes = self.nodes
         isa95_ns = nodes.ns.isa95
-        listed = [isa95.job_to_isa95(job, isa95_ns) for job in current.values()]
+        listed = [isa95.job_to_isa95(job, isa95_ns) for job in jobs]
         responses = [
-            isa95.response_to_isa95(job, isa95_ns)
-            for job in current.values()
-            if isa95.has_response(job)
+            isa95.response_to_isa95(job, isa95_ns) for job in jobs if isa95.has_response(job)
         ]
         await nodes.job_order_list.write_value(ua.Variant(listed, ua.VariantType.ExtensionObject))
         await nodes.job_order_response_list.write_value(
             ua.Variant(responses, ua.VariantType.ExtensionObject)
         )
-        self._known = current
-        if previous is not None:
-            await self._emit_changes(previous, current)
 
-    async def _emit_changes(
-        self, before: dict[str, JobStatus], after: dict[str, JobStatus]
-    ) -> None:
-        pending: list[tuple[int, int, JobStatus, JobState, Any, str]] = []
-        order = 0
-        for job_id, job in after.items():
-            seen = len(before[job_id].history) if job_id in before else 0
-            for change in job.history[seen:]:
-                message = f"{job_id} -> {change.state.value}"
-                if change.reason:
-                    message += f" ({change.reason})"
-                pending.append((change.at_ns, order, job, change.state, change.substate, message))
-                order += 1
-        for job_id, job in before.items():
-            if job_id not in after:
-                pending.append(
-                    (
-                        self._clock.wall_ns(),
-                        order,
-                        job,
-                        job.state,
-                        job.substate,
-                        f"{job_id} removed from the job order list",
-                    )
-                )
-                order += 1
-        for _, _, job, state, substate, message in sorted(pending, key=lambda p: (p[0], p[1])):
-            await self._emit(job, state, substate, message)
-
-    async def _emit(self, job: JobStatus, state: JobState, substate: Any, message: str) -> None:
+    async def emit_job_event(self, event: JobEvent) -> None:
+        """Emit one ISA95JobOrderStatusEventType from the Server object (the job feed calls
+        this); its Time is when the change happened in the jobs service."""
         isa95_ns = self.nodes.ns.isa95
-        event = self._event.event
-        event.JobOrder = isa95.order_to_isa95(job.order)
-        event.JobState = isa95.state_to_isa95(state, substate, isa95_ns)
-        event.JobResponse = (
+        job = event.job
+        fields = self._event.event
+        fields.JobOrder = isa95.order_to_isa95(job.order)
+        fields.JobState = isa95.state_to_isa95(event.state, event.substate, isa95_ns)
+        fields.JobResponse = (
             isa95.response_to_isa95(job, isa95_ns) if isa95.has_response(job) else None
         )
-        await self._event.trigger(message=message)
+        await self._event.trigger(time_attr=isa95.event_time(event.at_ns), message=event.message)
 
     # -- cell state -------------------------------------------------------------------------
 
     async def follow_cell(self, status: Feed[CellStatus], safety: Feed[SafetySnapshot]) -> None:
-        """Keep MachineryItemState, MachineryOperationMode and the vendor object current."""
+        """Keep MachineryItemState, MachineryOperationMode and the vendor object current: at
+        once on every change of either feed, and the data age at least once a second."""
+        changed = asyncio.Event()
+
+        async def watch(feed: Feed[Any]) -> None:
+            async for _ in feed.follow():
+                changed.set()
+
         shown: tuple[CellStatus, SafetySnapshot] | None = None
-        while True:
-            now = (status.latest, safety.latest)
-            if now != shown:
-                await self.show_cell(*now)
-                shown = now
-            await self._clock.sleep(0.1)
+        last_write_ns = 0
+        async with asyncio.TaskGroup() as group:
+            group.create_task(watch(status))
+            group.create_task(watch(safety))
+            while True:
+                changed.clear()
+                # A newer check of the same snapshot is not news; the age is refreshed below.
+                now = (status.latest, _content(safety.latest))
+                stale_s = (self._clock.monotonic_ns() - last_write_ns) / 1e9
+                if now != shown or stale_s >= CELL_REFRESH_S:
+                    await self.show_cell(status.latest, safety.latest)
+                    shown, last_write_ns = now, self._clock.monotonic_ns()
+                waiter = asyncio.ensure_future(changed.wait())
+                timer = asyncio.ensure_future(self._clock.sleep(CELL_REFRESH_S))
+                try:
+                    await asyncio.wait({waiter, timer}, return_when=asyncio.FIRST_COMPLETED)
+                finally:
+                    waiter.cancel()
+                    timer.cancel()
 
     async def show_cell(self, status: CellStatus, safety: SafetySnapshot) -> None:
         """Write one reading of the cell's status and safety."""
@@ -679,6 +643,8 @@ class MesServer:
         mode = operation_mode_of(safety.mode)
         await set_state(nodes.operation_mode, nodes.operation_mode_type, mode, machinery)
         vendor = nodes.supervisor_nodes
+        # The live age of the PLC data: what the snapshot said, plus the time since it was said.
+        age_ms = safety.age_ms_at(self._clock.monotonic_ns())
         writes: list[tuple[Node, ua.Variant]] = [
             (vendor.cell_state, ua.Variant(item_state, ua.VariantType.String)),
             (vendor.robot_mode, ua.Variant(status.robot_mode.value, ua.VariantType.String)),
@@ -696,11 +662,16 @@ class MesServer:
             (vendor.plc_link_up, ua.Variant(status.link_up, ua.VariantType.Boolean)),
             (
                 vendor.plc_data_age_ms,
-                ua.Variant(min(max(status.age_ms, 0), 0xFFFF_FFFF), ua.VariantType.UInt32),
+                ua.Variant(min(max(age_ms, 0), 0xFFFF_FFFF), ua.VariantType.UInt32),
             ),
         ]
         for node, value in writes:
             await node.write_value(value)
+
+
+def _content(safety: SafetySnapshot) -> SafetySnapshot:
+    """The snapshot without when it was checked: what a change of it means."""
+    return dataclasses.replace(safety, checked_at_mono_ns=0, age_ms=0, taken_at_ns=0)
 
 
 def item_state_of(status: CellStatus, safety: SafetySnapshot) -> str:

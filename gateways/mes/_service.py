@@ -8,10 +8,11 @@ server listens on settings.opcua_host:opcua_port and is stopped with the service
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import functools
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 
 from cell import (
@@ -20,6 +21,7 @@ from cell import (
     CellStatus,
     Exports,
     Feed,
+    FeedSubscription,
     IdentityClient,
     JobOrdersClient,
     JobResultsClient,
@@ -43,18 +45,59 @@ from gateways.mes._server import MesModel, MesServer, load_model
 log = logging.getLogger(__name__)
 
 
+class _JobsSubscription:
+    """A JobOrders subscription made through one jobOrders grant; it has ended once that grant
+    is revoked (the jobs service died: nothing more comes through it)."""
+
+    def __init__(
+        self,
+        subscription: FeedSubscription,
+        grant: FreshGrant[JobOrdersClient],
+        client: JobOrdersClient,
+        revoked: asyncio.Event,
+    ) -> None:
+        self._subscription = subscription
+        self._grant = grant
+        self._client = client
+        self._revoked = revoked
+
+    async def ended(self) -> None:
+        """Return once the grant it came through is revoked (or already replaced)."""
+        # The event is cleared by the regrant that replaces the client, so a revocation that
+        # came and went before this wait shows as a client replaced.
+        if self._grant.client is self._client:
+            await self._revoked.wait()
+
+    async def cancel(self) -> None:
+        """End it; safe twice and on a dead service."""
+        await self._subscription.cancel()
+
+
 class _Jobs(JobOrdersRelay):
     """The JobsPort over the current jobOrders and jobResults grants."""
 
     def __init__(
-        self, orders: FreshGrant[JobOrdersClient], results: FreshGrant[JobResultsClient]
+        self,
+        orders: FreshGrant[JobOrdersClient],
+        results: FreshGrant[JobResultsClient],
+        orders_revoked: asyncio.Event,
     ) -> None:
         super().__init__(orders)
+        self._orders_grant = orders
         self._results = results
+        self._orders_revoked = orders_revoked
 
     async def results(self, job_order_id: str) -> JobStatus | None:
         """Relay."""
         return await self._results.client.results(job_order_id)
+
+    async def subscribe(
+        self, on_change: Callable[[JobStatus], Awaitable[None]]
+    ) -> _JobsSubscription:
+        """Subscribe through the current jobOrders grant."""
+        client = self._orders_grant.client
+        subscription = await client.subscribe(on_change)
+        return _JobsSubscription(subscription, self._orders_grant, client, self._orders_revoked)
 
 
 async def prepare(settings: Settings) -> BuildService:
@@ -81,7 +124,9 @@ async def build(context: ServiceContext, model: MesModel | None = None) -> Async
     folder = _nodeset_folder()
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
-    context.tasks.create_task(mirror_safety(context.grants, safety, context.clock))
+    context.tasks.create_task(
+        mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
+    )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
     orders = FreshGrant(context, "jobOrders", JobOrdersClient)
     results = FreshGrant(context, "jobResults", JobResultsClient)
@@ -95,7 +140,7 @@ async def build(context: ServiceContext, model: MesModel | None = None) -> Async
     accounts = IdentityRelay(identity)
     server = MesServer(
         settings,
-        _Jobs(orders, results),
+        _Jobs(orders, results, context.grants.revoked("jobOrders")),
         StopRelay(stop),
         context.clock,
         folder,

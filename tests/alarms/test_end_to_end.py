@@ -1,7 +1,10 @@
-"""Alarms end to end: mock PLC fault → gateway → alarms → web → the operator's HTTP API."""
+"""Alarms end to end: mock PLC fault → gateway → alarms → web → the operator's HTTP API; and a
+latched alarm across a killed alarm service and a restarted cell."""
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -9,8 +12,9 @@ from typing import Any
 import httpx
 import pytest
 
+from cell import Settings
 from cell.audit import ledger_paths, search
-from tests.conftest import RunningCell, wait_for
+from tests.conftest import RunningCell, start_cell, wait_for
 
 pytestmark = pytest.mark.timeout(120)
 ESTOP = "safety.estop"
@@ -137,3 +141,97 @@ def test_a_dropped_link_raises_the_link_alarm_and_returns(shared_cell: RunningCe
     ]
     lines_after = len(log.read_text().splitlines()) if log.exists() else 0
     assert lines_after - lines_before < 20, "no log flood from the alarms service"
+
+
+# ---------------------------------------------------------------------- across restarts
+
+# What an operator sees of an alarm that must survive a restart unchanged.
+_KEPT = ("state", "latched", "first_out", "since", "text", "priority", "silenced")
+
+
+def _alarms_answering(client: httpx.Client) -> dict[str, dict[str, Any]] | None:
+    """The alarm list, or None while the alarm service is not answering."""
+    response = client.get("/api/alarms")
+    if response.status_code != 200:
+        return None
+    return {alarm["key"]: alarm for alarm in response.json()}
+
+
+def _estop_latched_with_only_the_console_reset_left(cell: RunningCell) -> dict[str, Any]:
+    """Trip the e-stop, release it and press the physical reset; the latched alarm as shown."""
+    _safe_again(cell)
+    op = cell.client("op1", "op1-sim")
+    assert cell.mockplc("inject", "estop").returncode == 0
+    tripped = wait_for(lambda: _alarms(op).get(ESTOP), 5, what="the e-stop alarm")
+    assert tripped["state"] == "unack_active" and tripped["latched"]
+    _safe_again(cell)  # e-stop released and the physical reset pressed: the cell is safe
+    standing: dict[str, Any] = _alarms(op)[ESTOP]
+    assert {k: standing[k] for k in _KEPT} == {k: tripped[k] for k in _KEPT}
+    return standing
+
+
+def _reset_answered(op: httpx.Client) -> httpx.Response | None:
+    """The console reset's answer; None while the restarted service has not read the cell yet
+    (until then it cannot tell whether the cause is gone, and says so with a 503)."""
+    response = op.post(f"/api/alarms/{ESTOP}/reset", json={"comment": "inspected"})
+    return None if response.status_code == 503 else response
+
+
+def _reset_from_the_console(cell: RunningCell, expect_state: str) -> None:
+    op = cell.client("op1", "op1-sim")
+    assert op.post("/api/seat/take").status_code == 200
+    reset = wait_for(lambda: _reset_answered(op), 5, interval_s=0.1, what="the reset answered")
+    assert reset.status_code == 200, reset.text
+    alarm = reset.json()["alarm"]
+    assert (alarm["state"] if alarm else "normal") == expect_state
+    if expect_state == "returned_unack":
+        assert op.post(f"/api/alarms/{ESTOP}/ack", json={}).status_code == 200
+    assert op.post("/api/seat/release").status_code == 200
+    assert ESTOP not in _alarms(op)
+
+
+def _estop_events(cell: RunningCell) -> list[str]:
+    return [e["event"] for e in _journal(cell.client("op1", "op1-sim"), ESTOP)]
+
+
+def test_a_latched_estop_survives_a_killed_alarm_service(running_cell: RunningCell) -> None:
+    before = _estop_latched_with_only_the_console_reset_left(running_cell)
+    alarms = running_cell.run_info()["services"]["alarms"]  # type: ignore[index]
+    os.kill(alarms["pid"], signal.SIGKILL)
+
+    wait_for(
+        lambda: running_cell.run_info()["services"]["alarms"]["generation"] == 2,  # type: ignore[index]
+        30,
+        interval_s=0.1,
+        what="the launcher restarting the alarm service",
+    )
+    op = running_cell.client("op1", "op1-sim")
+    after = wait_for(lambda: _alarms_answering(op), 10, what="the alarm service answering")
+    assert ESTOP in after, "the latched e-stop alarm is gone after the restart"
+    assert {k: after[ESTOP][k] for k in _KEPT} == {k: before[k] for k in _KEPT}
+    assert after[ESTOP]["state"] == "unack_active" and after[ESTOP]["latched"]
+    # One activation, carried over by a row of its own; nothing doubled.
+    assert _estop_events(running_cell).count("activate") == 1
+    assert _estop_events(running_cell)[-1] == "restored"
+
+    _reset_from_the_console(running_cell, expect_state="returned_unack")
+
+
+@pytest.mark.timeout(240)  # two starts and stops of a whole cell (each start 10-20 s on CI)
+def test_a_latched_estop_survives_a_restart_of_the_whole_cell(
+    sim_settings: Settings, tmp_path: Path
+) -> None:
+    with start_cell(sim_settings, tmp_path / "first-run.log") as cell:
+        _estop_latched_with_only_the_console_reset_left(cell)
+        op = cell.client("op1", "op1-sim")
+        assert op.post(f"/api/alarms/{ESTOP}/ack", json={"comment": "seen"}).status_code == 200
+        before = _alarms(op)[ESTOP]
+        assert before["state"] == "ack_active" and before["latched"]
+
+    with start_cell(sim_settings, tmp_path / "second-run.log") as cell:
+        after = wait_for(
+            lambda: _alarms(cell.client("op1", "op1-sim")).get(ESTOP), 5, what="the e-stop alarm"
+        )
+        assert {k: after[k] for k in _KEPT} == {k: before[k] for k in _KEPT}
+        assert _estop_events(cell).count("activate") == 1
+        _reset_from_the_console(cell, expect_state="normal")

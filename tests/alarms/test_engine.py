@@ -1,11 +1,16 @@
-"""The ISA-18.2 engine on a fake clock: states, latching, delays, overlays, chatter, first-out."""
+"""The ISA-18.2 engine on a fake clock: states, latching, delays, overlays, chatter, first-out,
+and what a point carries over a restart."""
 
 from __future__ import annotations
 
-from alarms._engine import AlarmEngine
+import pytest
+
+from alarms._definitions import DEFINITIONS, apply_overrides
+from alarms._engine import AlarmEngine, PointSnapshot
 from cell import (
     ActionRefusal,
     AlarmAction,
+    AlarmInfo,
     AlarmState,
     CellMode,
     FakeClock,
@@ -168,7 +173,8 @@ def test_door_open_is_suppressed_in_manual_mode_and_returns_in_auto() -> None:
     assert "activate" not in events(entries, DOOR) and "suppress" in events(entries, DOOR)
     info = engine.info(DOOR)
     assert info is not None and info.suppressed and info.state is AlarmState.NORMAL
-    assert [a.key for a in engine.active()] == [DOOR]  # listed as suppressed, not annunciated
+    # The door is listed as suppressed, not annunciated; T1 itself is a low alarm of its own.
+    assert [a.key for a in engine.active()] == [DOOR, "cell.manual_mode"]
     engine.update(inputs(R.GUARD_DOOR_OPEN, mode=CellMode.AUTO))
     assert state(engine, DOOR) is AlarmState.UNACK_ACTIVE
 
@@ -258,3 +264,214 @@ def test_the_list_is_sorted_by_priority_then_time() -> None:
     engine.update(inputs(R.MUTING_ACTIVE))
     engine.update(inputs(R.MUTING_ACTIVE, R.ESTOP, R.IMAGE_CORRUPT))
     assert [a.priority.value for a in engine.active()] == ["critical", "high", "low"]
+
+
+# ---------------------------------------------------------------------- across a restart
+
+_S = 1_000_000_000
+
+
+def restarted(
+    engine: AlarmEngine, clock: FakeClock, down_s: float
+) -> tuple[AlarmEngine, FakeClock, list[str]]:
+    """A new engine on a new machine clock `down_s` later (its monotonic time starts again),
+    restored from the old one's snapshots; with the events the restore journalled, by key."""
+    later = FakeClock(wall_ns=clock.wall_ns() + int(down_s * _S), monotonic_ns=7 * _S)
+    fresh = engine_on(later)
+    entries = fresh.restore(engine.snapshots())
+    return fresh, later, [f"{e.key} {e.event}" for e in entries]
+
+
+def shown(engine: AlarmEngine, key: str) -> AlarmInfo:
+    """One point as the console shows it."""
+    info = engine.info(key)
+    assert info is not None
+    return info
+
+
+def test_a_latched_unacked_estop_comes_back_as_it_was_and_still_needs_its_reset() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.ESTOP))
+    engine.update(inputs())  # released at the cell; the latch holds
+    before = shown(engine, ESTOP)
+
+    after, _, journalled = restarted(engine, clock, down_s=30)
+
+    assert journalled == [f"{ESTOP} restored"]  # no second activation
+    assert shown(after, ESTOP) == before
+    assert before.state is AlarmState.UNACK_ACTIVE and before.latched and before.first_out
+    unread, _ = after.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR, "inspected")
+    assert unread.refusal is ActionRefusal.UNAVAILABLE, "no reset before a reading says why"
+    assert after.update(inputs()) == []
+    done, entries = after.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR, "inspected")
+    assert done.done and events(entries, ESTOP) == ["reset"]
+    assert shown(after, ESTOP).state is AlarmState.RETURNED_UNACK
+
+
+def test_a_condition_still_present_after_a_restart_is_not_a_second_activation() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.IMAGE_CORRUPT, faulted=True, robot_fault_code=42))
+    engine.act(IMAGE, AlarmAction.ACK, "op1", OPERATOR, "seen")
+    engine.act("robot.fault", AlarmAction.SILENCE, "op1", OPERATOR)
+    before = {key: shown(engine, key) for key in (IMAGE, "robot.fault")}
+
+    after, _, _ = restarted(engine, clock, down_s=5)
+
+    assert after.update(inputs(R.IMAGE_CORRUPT, faulted=True, robot_fault_code=42)) == []
+    assert {key: shown(after, key) for key in before} == before
+    assert shown(after, "robot.fault").text == "Robot fault (code 42)"
+    assert shown(after, "robot.fault").silenced
+
+
+async def test_a_condition_gone_while_the_service_was_down_clears_as_usual() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.IMAGE_CORRUPT, R.GUARD_DOOR_OPEN))
+    engine.act(DOOR, AlarmAction.ACK, "op1", OPERATOR)
+    engine.act(IMAGE, AlarmAction.ACK, "op1", OPERATOR)
+
+    after, _, _ = restarted(engine, clock, down_s=5)
+    entries = after.update(inputs())
+
+    assert events(entries, IMAGE) == ["clear"]
+    assert IMAGE not in [a.key for a in after.active()]
+    # The door latches: it stays acknowledged and active until someone resets it.
+    assert events(entries, DOOR) == []
+    assert shown(after, DOOR).state is AlarmState.ACK_ACTIVE and shown(after, DOOR).latched
+
+
+async def test_a_timed_shelve_keeps_its_wall_clock_end_across_a_restart() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    engine.act(IMAGE, AlarmAction.SHELVE, "sup1", SUPERVISOR, "PLC swap", 600)
+    until_ns = shown(engine, IMAGE).shelved_until_ns
+
+    after, later, _ = restarted(engine, clock, down_s=100)
+    assert after.update(inputs(R.IMAGE_CORRUPT)) == []
+    assert shown(after, IMAGE).shelved and shown(after, IMAGE).shelved_until_ns == until_ns
+    await later.advance(499)
+    assert after.tick() == []
+    await later.advance(1)
+    assert events(after.tick(), IMAGE) == ["shelve_expired", "activate", "first_out"]
+    assert shown(after, IMAGE).state is AlarmState.UNACK_ACTIVE
+
+
+def test_a_shelve_that_ended_while_the_service_was_down_ends_at_once() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.IMAGE_CORRUPT))
+    engine.act(IMAGE, AlarmAction.SHELVE, "sup1", SUPERVISOR, "PLC swap", 60)
+
+    after, _, _ = restarted(engine, clock, down_s=61)
+
+    assert shown(after, IMAGE).shelved  # until the first reading
+    assert events(after.update(inputs(R.IMAGE_CORRUPT)), IMAGE) == [
+        "shelve_expired",
+        "activate",
+        "first_out",
+    ]
+
+
+async def test_a_stored_condition_found_gone_is_not_held_by_the_off_delay() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.LINK_DOWN))
+    await clock.advance(1)  # its on-delay
+    engine.update(inputs(R.LINK_DOWN))
+    engine.act(LINK, AlarmAction.SHELVE, "sup1", SUPERVISOR, "switch swap", 60)
+
+    after, _, _ = restarted(engine, clock, down_s=61)
+
+    # The link came back while the service was down: the expired shelve finds nothing to show.
+    assert events(after.update(inputs()), LINK) == ["shelve_expired"]
+    assert shown(after, LINK).state is AlarmState.NORMAL
+
+
+def test_out_of_service_and_one_shot_shelves_come_back() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.IMAGE_CORRUPT, R.MUTING_ACTIVE))
+    engine.act(IMAGE, AlarmAction.OUT_OF_SERVICE, "admin", ADMIN, "sensor swap")
+    engine.act("safety.muting_active", AlarmAction.SHELVE, "sup1", SUPERVISOR, "known", 0)
+
+    after, _, journalled = restarted(engine, clock, down_s=5)
+
+    assert sorted(journalled) == [f"{IMAGE} restored", "safety.muting_active restored"]
+    assert after.update(inputs(R.IMAGE_CORRUPT, R.MUTING_ACTIVE)) == []
+    assert shown(after, IMAGE).out_of_service
+    assert shown(after, "safety.muting_active").shelved
+    # The one-shot shelve still ends when its alarm next returns to normal.
+    assert events(after.update(inputs(R.IMAGE_CORRUPT)), "safety.muting_active") == ["shelve_ended"]
+    back, entries = after.act(IMAGE, AlarmAction.RETURN_TO_SERVICE, "admin", ADMIN)
+    assert back.done and events(entries, IMAGE) == ["return_to_service", "activate", "first_out"]
+
+
+def test_a_suppressed_door_stays_suppressed_without_a_second_suppress_row() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.GUARD_DOOR_OPEN, mode=CellMode.T1))
+
+    in_t1, _, _ = restarted(engine, clock, down_s=5)
+    assert events(in_t1.update(inputs(R.GUARD_DOOR_OPEN, mode=CellMode.T1)), DOOR) == []
+    assert shown(in_t1, DOOR).suppressed
+
+    in_auto, _, _ = restarted(engine, clock, down_s=5)
+    entries = in_auto.update(inputs(R.GUARD_DOOR_OPEN, mode=CellMode.AUTO))
+    assert events(entries, DOOR) == ["unsuppress", "activate", "first_out"]
+
+
+async def test_a_restored_first_out_keeps_its_cascade_and_chattering_decays() -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    for _ in range(3):
+        engine.update(inputs(R.IMAGE_CORRUPT))
+        await clock.advance(0.1)
+        engine.update(inputs())
+        await clock.advance(0.1)
+    await clock.advance(3)  # past the chatter's own cascade
+    engine.update(inputs(R.ESTOP))
+    assert shown(engine, IMAGE).chattering and shown(engine, ESTOP).first_out
+
+    after, later, _ = restarted(engine, clock, down_s=0.5)
+    # Half a second into the e-stop's cascade: what follows is not a first-out of its own.
+    after.update(inputs(R.ESTOP, R.SAFE_OUTPUTS_OFF))
+    assert shown(after, ESTOP).first_out
+    assert not shown(after, "safety.safe_outputs_off").first_out
+    assert shown(after, IMAGE).chattering
+    # Its edges were not kept: the flag holds for one chatter window after the restart.
+    await later.advance(59.9)
+    assert after.tick() == []
+    await later.advance(0.1)
+    assert events(after.tick(), IMAGE) == ["chattering_ended"]
+
+
+def test_a_removed_key_is_ignored_and_a_latch_no_longer_defined_is_dropped(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    clock = FakeClock()
+    engine = engine_on(clock)
+    engine.update(inputs(R.ESTOP))
+    engine.update(inputs())
+    stored = [*engine.snapshots(), PointSnapshot("safety.retired", AlarmState.UNACK_ACTIVE)]
+    unlatched = apply_overrides(DEFINITIONS, {ESTOP: {"latched": False}})
+    later = FakeClock(wall_ns=clock.wall_ns() + 5 * _S)
+    after = AlarmEngine(unlatched, later)
+
+    journalled = after.restore(stored)
+
+    assert [e.key for e in journalled] == [ESTOP]
+    assert after.info("safety.retired") is None
+    assert "safety.retired" in caplog.text
+    assert not shown(after, ESTOP).latched
+    assert events(after.update(inputs()), ESTOP) == ["clear"]
+    assert shown(after, ESTOP).state is AlarmState.RETURNED_UNACK
+
+
+def test_restore_comes_before_the_first_reading() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs())
+    with pytest.raises(RuntimeError, match="before the first reading"):
+        engine.restore([PointSnapshot(ESTOP, AlarmState.UNACK_ACTIVE, latched=True)])

@@ -1,4 +1,5 @@
-"""The journal: a burst loses no row, searches filter, CSV exports, the file is WAL + FULL."""
+"""The journal: a burst loses no row, searches filter, CSV exports, the file is WAL + FULL, and
+the standing points are stored with their transitions and read back after a restart."""
 
 from __future__ import annotations
 
@@ -7,9 +8,11 @@ import sqlite3
 import time
 from pathlib import Path
 
+import pytest
+
 from alarms._definitions import AlarmDefinition, AlarmInputs
-from alarms._engine import AlarmEngine
-from alarms._journal import journal_path, open_journal
+from alarms._engine import AlarmEngine, PointSnapshot, ShelveSnapshot
+from alarms._journal import SCHEMA_VERSION, journal_path, open_journal
 from cell import AlarmPriority, AlarmState, FakeClock, JournalEntry, JournalQuery
 from tests.alarms.alarm_support import running_status, snapshot
 
@@ -104,3 +107,118 @@ async def test_search_by_time_key_priority_state_and_export_csv(tmp_path: Path) 
     db.close()
     async with open_journal(path) as reopened:
         assert await reopened.count() == 3
+
+
+ESTOP = PointSnapshot(
+    "safety.estop",
+    AlarmState.UNACK_ACTIVE,
+    since_ns=1_700_000_000_123_456_789,
+    latched=True,
+    first_out=True,
+)
+SHELVED = PointSnapshot(
+    "robot.fault",
+    AlarmState.NORMAL,
+    since_ns=1_700_000_001_000_000_000,
+    condition=True,
+    detail="code 42",
+    shelve=ShelveSnapshot(
+        one_shot=False, until_wall_ns=1_700_000_601_000_000_000, seen_active=True
+    ),
+    chattering=True,
+)
+OUT = PointSnapshot(
+    "safety.muting_active",
+    AlarmState.ACK_ACTIVE,
+    since_ns=5,
+    silenced=True,
+    shelve=ShelveSnapshot(one_shot=True, until_wall_ns=0, seen_active=False),
+    suppressed=True,
+    out_of_service=True,
+)
+
+
+def _stored(path: Path) -> tuple[int, int]:
+    """(transitions, points) as another connection sees them, without any flush."""
+    db = sqlite3.connect(path)
+    try:
+        counts = tuple(
+            db.execute(f"SELECT count(*) FROM {table}").fetchone()[0]
+            for table in ("transitions", "points")
+        )
+    finally:
+        db.close()
+    return counts  # type: ignore[return-value]
+
+
+async def test_standing_points_come_back_after_a_reopen_and_normal_ones_go(tmp_path: Path) -> None:
+    path = journal_path(tmp_path)
+    activate = _e(10, "safety.estop", AlarmPriority.CRITICAL, AlarmState.UNACK_ACTIVE)
+    async with open_journal(path) as journal:
+        await journal.append_many([activate], [ESTOP, SHELVED, OUT])
+        # Later steps of the same point win, in the order they were queued.
+        acked = PointSnapshot("safety.estop", AlarmState.ACK_ACTIVE, ESTOP.since_ns, latched=True)
+        await journal.append_many([], [acked])
+        await journal.append_many([], [PointSnapshot("safety.muting_active")])
+    async with open_journal(path) as reopened:
+        assert await reopened.standing() == [SHELVED, acked]
+        assert await reopened.count() == 1
+
+
+async def test_a_durable_step_is_on_disk_rows_and_points_together(tmp_path: Path) -> None:
+    path = journal_path(tmp_path)
+    ack = JournalEntry(20, "safety.estop", AlarmPriority.CRITICAL, AlarmState.ACK_ACTIVE, "ack")
+    async with open_journal(path) as journal:
+        await journal.append_many([ack], [ESTOP], durable=True)
+        assert _stored(path) == (1, 1)
+        assert journal.statistics().points_written == 1
+
+
+async def test_a_version_1_journal_keeps_its_rows_and_gains_the_points_table(
+    tmp_path: Path,
+) -> None:
+    path = journal_path(tmp_path)
+    path.parent.mkdir(parents=True)
+    db = sqlite3.connect(path)
+    db.executescript(
+        """
+        CREATE TABLE transitions (id INTEGER PRIMARY KEY, at_ns INTEGER NOT NULL,
+            key TEXT NOT NULL, priority TEXT NOT NULL, state TEXT NOT NULL, event TEXT NOT NULL,
+            value TEXT NOT NULL, person TEXT NOT NULL, comment TEXT NOT NULL);
+        INSERT INTO transitions VALUES (1, 10, 'safety.estop', 'critical', 'unack_active',
+            'activate', '', '', '');
+        PRAGMA user_version = 1;
+        """
+    )
+    db.close()
+    async with open_journal(path) as journal:
+        assert await journal.count() == 1
+        assert await journal.standing() == []
+        await journal.append_many([], [ESTOP])
+    assert _stored(path) == (1, 1)
+    db = sqlite3.connect(path)
+    assert db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    db.close()
+
+
+async def test_a_newer_journal_is_refused_untouched(tmp_path: Path) -> None:
+    path = journal_path(tmp_path)
+    path.parent.mkdir(parents=True)
+    db = sqlite3.connect(path)
+    db.execute("PRAGMA user_version = 9")
+    db.close()
+    with pytest.raises(RuntimeError, match="journal schema 9"):
+        async with open_journal(path):
+            pass
+
+
+async def test_an_unreadable_point_row_is_skipped_not_fatal(tmp_path: Path) -> None:
+    path = journal_path(tmp_path)
+    async with open_journal(path) as journal:
+        await journal.append_many([], [ESTOP, SHELVED])
+    db = sqlite3.connect(path)
+    db.execute("UPDATE points SET state = 'exploded' WHERE key = 'robot.fault'")
+    db.commit()
+    db.close()
+    async with open_journal(path) as journal:
+        assert await journal.standing() == [ESTOP]

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Awaitable, Callable
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import httpx
@@ -19,6 +21,7 @@ from tests.conftest import RunningCell, wait_for
 from tests.gateways.mes.mes_support import (
     RS_INVALID_REQUEST,
     RS_INVALID_STATE,
+    RS_NO_ANSWER_IN_TIME,
     RS_OK,
     RS_UNKNOWN_ID,
     Mes,
@@ -99,6 +102,14 @@ async def test_a_job_stored_over_opc_ua_runs_after_an_operator_approves(
         responses = await mes.response_list()
         assert [r.JobOrderID for r in responses if r.JobOrderID == "MES-1"] == ["MES-1"]
 
+        # One event per entry of the job's history, stamped with the entry's own time.
+        history = shared_cell.client().get("/api/jobs/MES-1").json()["history"]
+        await eventually(
+            lambda: _count_is(mes.events, "MES-1", len(history)), 5, "an event per entry", 0.05
+        )
+        for event, entry in zip(_events_of(mes.events, "MES-1"), history, strict=True):
+            assert abs(_utc(event.Time) - _utc(entry["at"])) < timedelta(microseconds=2), entry
+
         cleared = await mes.control_call("Clear", "MES-1")
         assert cleared.StatusCode.is_good() and return_status(cleared) == RS_OK
         await eventually(lambda: _gone(mes, "MES-1"), 5, "MES-1 removed")
@@ -135,6 +146,97 @@ async def _removal_seen(events: list[Any], job_id: str) -> bool:
     return any(
         e.JobOrder.JobOrderID == job_id and "removed" in (e.Message.Text or "") for e in events
     )
+
+
+def _events_of(events: list[Any], job_id: str) -> list[Any]:
+    return [e for e in events if e.JobOrder is not None and e.JobOrder.JobOrderID == job_id]
+
+
+async def _count_is(events: list[Any], job_id: str, count: int) -> bool:
+    return len(_events_of(events, job_id)) == count
+
+
+def _utc(moment: datetime | str) -> datetime:
+    if isinstance(moment, str):
+        moment = datetime.fromisoformat(moment.replace("Z", "+00:00"))
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+
+
+def _removal_probe(mes: Mes, job_id: str) -> Callable[[], Awaitable[bool]]:
+    return lambda: _removal_seen(mes.events, job_id)
+
+
+async def _cancel_when_listed(mes: Mes, job_id: str) -> None:
+    """Leave no job behind after an attempt that went wrong: a late Store still lands."""
+    await asyncio.sleep(1.0)
+    if await mes.state_of(job_id) is not None:
+        assert return_status(await mes.control_call("Cancel", job_id)) == RS_OK
+
+
+# Pairs of Store and Cancel checked; attempts at most (one is not counted when the Cancel
+# overtakes the Store on its way in, or the jobs service answers one of them late).
+QUICK_PAIRS = 3
+QUICK_ATTEMPTS = 8
+# The period at which the gateway used to poll the job list: two changes of a job closer than
+# this showed as no event at all when the job was gone by the next poll.
+OLD_POLL_PERIOD_MS = 250.0
+
+
+async def test_a_job_stored_and_cancelled_at_once_shows_both_events_once_in_order(
+    shared_cell: RunningCell,
+) -> None:
+    """A Store and a Cancel sent together on two sessions, neither waiting for the other's
+    answer: the MES sees the Store and the removal, in order, each once, and the job is gone.
+
+    How close the two changes were is read from the events: their Time is the jobs service's
+    own time of each change. It cannot be held under 1 ms from outside: the jobs service makes
+    the Store durable (SQLite WAL, synchronous=FULL) before it takes the Cancel, and an fsync
+    on the test machine takes 1.5 ms at the median, so the pairs land 1.3 to 6 ms apart. The
+    test asserts the gap is under the old poll period, which is the case that lost events, and
+    prints it; the stream itself has no timing in it, and tests/gateways/mes/test_jobfeed.py
+    shows a pair one microsecond apart.
+    """
+    async with connect(shared_cell, events=True) as mes, connect(shared_cell) as second:
+        store_method = (await mes.method(mes.control, "Store")).nodeid
+        cancel_method = (await second.method(second.control, "Cancel")).nodeid
+        gaps_ms: list[float] = []
+        for attempt in range(QUICK_ATTEMPTS):
+            if len(gaps_ms) == QUICK_PAIRS:
+                break
+            job_id = f"QUICK-{attempt}"
+            store = ua.CallMethodRequest(
+                ObjectId=mes.control.nodeid,
+                MethodId=store_method,
+                InputArguments=[ua.Variant(job_order(job_id)), comments()],
+            )
+            cancel = ua.CallMethodRequest(
+                ObjectId=second.control.nodeid,
+                MethodId=cancel_method,
+                InputArguments=[ua.Variant(job_id), comments("at once")],
+            )
+            storing = asyncio.ensure_future(mes.client.uaclient.call([store]))
+            cancelling = asyncio.ensure_future(second.client.uaclient.call([cancel]))
+            stored, cancelled = (await storing)[0], (await cancelling)[0]
+            if return_status(stored) != RS_OK or return_status(cancelled) != RS_OK:
+                bits = (return_status(stored), return_status(cancelled))
+                print(f"{job_id} not counted: Store {bits[0]:#x}, Cancel {bits[1]:#x}")
+                await _cancel_when_listed(mes, job_id)
+                continue
+
+            await eventually(_removal_probe(mes, job_id), 5, f"{job_id} removed", 0.02)
+            await asyncio.sleep(0.5)  # time for a duplicate to show, were there one
+            seen = _events_of(mes.events, job_id)
+            assert [e.Message.Text for e in seen] == [
+                f"{job_id} -> NotAllowedToStart (stored)",
+                f"{job_id} removed from the job order list (at once)",
+            ]
+            assert all(e.JobState[0].StateText.Text == "NotAllowedToStart" for e in seen)
+            assert await mes.state_of(job_id) is None
+            gap_ms = (seen[1].Time - seen[0].Time).total_seconds() * 1000
+            assert 0 <= gap_ms < OLD_POLL_PERIOD_MS, f"{job_id}: {gap_ms} ms apart"
+            gaps_ms.append(gap_ms)
+        print(f"Store to Cancel in the jobs service: {[round(g, 2) for g in gaps_ms]} ms")
+        assert len(gaps_ms) == QUICK_PAIRS, f"only {len(gaps_ms)} pairs in {QUICK_ATTEMPTS} tries"
 
 
 ID_METHODS = ("Start", "RevokeStart", "Pause", "Resume", "Stop", "Abort", "Cancel", "Clear")
@@ -214,7 +316,7 @@ async def test_wrong_arguments_get_the_call_service_answers_and_change_nothing(
         no_program.WorkMasterID = []
         assert return_status(await mes.store(no_program)) == RS_INVALID_REQUEST
 
-        await asyncio.sleep(0.6)  # two polls of the job store
+        await asyncio.sleep(0.6)  # time for a change to show, were there one
         assert await mes.job_list() == before
 
         # Wrong state: a stored, not started job cannot be paused, resumed or stopped.
@@ -264,3 +366,61 @@ async def test_reads_are_not_held_up_by_a_stuck_jobs_service(shared_cell: Runnin
         # The request was not withdrawn: once the jobs service runs again it is stored.
         await eventually(lambda: _is(mes, "LATE-1", "NotAllowedToStart"), 10, "LATE-1 stored")
         assert return_status(await mes.control_call("Cancel", "LATE-1")) == RS_OK
+
+
+async def _stored(mes: Mes, job_id: str) -> None:
+    """Store a job order; an answer late for a loaded machine is good once the job is listed."""
+    bits = return_status(await mes.store(job_order(job_id)))
+    assert bits == RS_OK or bits & RS_NO_ANSWER_IN_TIME, f"{job_id}: {bits:#x}"
+    await eventually(lambda: _is(mes, job_id, "NotAllowedToStart"), 10, f"{job_id} listed")
+
+
+async def _until_done(mes: Mes, name: str, job_id: str) -> int:
+    """Call `name` until the jobs service takes it (it may be coming back after a restart);
+    the ReturnStatus of the last answer (unknown id: a call answered late took effect)."""
+    deadline = time.monotonic() + 20
+    while True:
+        bits = return_status(await mes.control_call(name, job_id))
+        if bits in (RS_OK, RS_UNKNOWN_ID) or time.monotonic() > deadline:
+            return bits
+        await asyncio.sleep(0.1)
+
+
+async def test_after_a_restart_of_the_jobs_service_events_go_on_without_repeats(
+    shared_cell: RunningCell,
+) -> None:
+    """SIGKILL the jobs service: its grants are revoked and granted afresh, the gateway
+    subscribes again and relists. A job stored before goes on with its removal only (its Store
+    is not sent again), and a job stored and cancelled afterwards shows both events."""
+    import os
+    import signal
+
+    def jobs_service() -> dict[str, Any]:
+        return dict(shared_cell.run_info()["services"]["jobs"])  # type: ignore[call-overload]
+
+    async with connect(shared_cell, events=True) as mes:
+        await _stored(mes, "RESTART-1")
+        before = jobs_service()
+        os.kill(int(before["pid"]), signal.SIGKILL)
+
+        async def back() -> bool:
+            now = jobs_service()
+            return bool(now["generation"] > before["generation"] and now["up"])
+
+        await eventually(back, 30, "the jobs service back")
+        assert await _until_done(mes, "Cancel", "RESTART-1") in (RS_OK, RS_UNKNOWN_ID)
+        await eventually(_removal_probe(mes, "RESTART-1"), 5, "RESTART-1 removed", 0.02)
+
+        await _stored(mes, "RESTART-2")
+        assert await _until_done(mes, "Cancel", "RESTART-2") in (RS_OK, RS_UNKNOWN_ID)
+        await eventually(_removal_probe(mes, "RESTART-2"), 5, "RESTART-2 removed", 0.02)
+        await asyncio.sleep(0.5)  # time for a duplicate to show, were there one
+
+        first = [e.Message.Text for e in _events_of(mes.events, "RESTART-1")]
+        assert first[0] == "RESTART-1 -> NotAllowedToStart (stored)"
+        assert len(first) == 2 and first[1].startswith("RESTART-1 removed from the job order list")
+        assert [e.Message.Text for e in _events_of(mes.events, "RESTART-2")] == [
+            "RESTART-2 -> NotAllowedToStart (stored)",
+            "RESTART-2 removed from the job order list (from the test)",
+        ]
+        assert await mes.state_of("RESTART-1") is None

@@ -275,6 +275,10 @@ class JobOrdersHandler(Protocol):
         """Every later change, in order; ends (raises) when the follower falls too far behind."""
         ...
 
+    async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
+        """The cell was stopped from outside (the console's cell Stop); say so in the job."""
+        ...
+
 
 class JobResultsHandler(Protocol):
     """What a JobResults server delegates to."""
@@ -349,6 +353,11 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
         _context.results.found = job is not None
         if job is not None:
             status_to_wire(job, _context.results.init("job"))
+
+    async def cellStopped(self, actor: Any, reason: str, _context: Any, **_: Any) -> None:
+        """The cell was stopped from outside the jobs service."""
+        result = await self._handler.cell_stopped(wire.actor_from_wire(actor), str(reason)[:200])
+        result_to_wire(result, _context.results.init("result"))
 
     async def subscribe(self, sink: Any, _context: Any, **_: Any) -> None:
         """Push every later change to the sink until cancelled."""
@@ -458,6 +467,18 @@ class JobOrdersClient:
         """One job of the list, or None when the list has none by that id."""
         response = await self._cap.get(job_order_id)
         return status_from_wire(response.job) if response.found else None
+
+    @rpc_call
+    async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
+        """Tell the jobs service that the cell was stopped from outside it."""
+        problem = actor_problem(actor)
+        if problem is not None:
+            return problem
+        request = self._cap.cellStopped_request()
+        wire.actor_to_wire(actor, request.actor)
+        request.reason = reason[:200]
+        response = await request.send()
+        return result_from_wire(response.result)
 
     @rpc_call
     async def subscribe(

@@ -54,6 +54,10 @@ class JobOrdersRelay:
         """Relay."""
         return await self._orders.client.get(job_order_id)
 
+    async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
+        """Relay."""
+        return await self._orders.client.cell_stopped(actor, reason)
+
 
 class AlarmsRelay:
     """Reads alarms and relays people's alarm actions through the current alarmView and

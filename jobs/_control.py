@@ -94,6 +94,15 @@ class JobOrderControl:
         """Every later change, in order."""
         return self._book.follow()
 
+    async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
+        """The cell was stopped from outside (the console's cell Stop): the job it ran says so."""
+        problem = validate_actor(actor)
+        if problem.ok:
+            problem = validate_reason(reason)
+        if not problem.ok:
+            return problem
+        return await self._sequencer.cell_stopped(actor, reason)
+
     def results(self, job_order_id: str) -> JobStatus | None:
         """One job's results, cleared ones included; None for an id never stored."""
         record = self._book.find(job_order_id)

@@ -319,6 +319,38 @@ class Sequencer:
         outcome = await self._stop_cell(_relayed(actor), reason or f"job {job_order_id} aborted")
         return TransitionResult(Refusal.NONE, f"job {job_order_id} is Aborted; cell stop {outcome}")
 
+    async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
+        """The cell was stopped from outside: the job that occupied it is Interrupted/Suspended.
+
+        The stop itself has gone out already (through the caller's own Stop). The run's lease is
+        finished by the main loop, so resuming the job needs a fresh approval.
+        """
+        record = next(
+            (r for r in self._book.live_records() if r.state is JobState.RUNNING), None
+        ) or next(
+            (
+                r
+                for r in self._book.live_records()
+                if r.state is JobState.INTERRUPTED and r.substate is JobSubstate.HELD
+            ),
+            None,
+        )
+        who = actor.person or actor.service
+        if record is None:
+            return TransitionResult(Refusal.NONE, "no job was running; nothing to record")
+        job_order_id = record.job_order_id
+        # The main loop sees the job Suspended and finishes the run's lease.
+        self._book.move(
+            job_order_id,
+            CellMove.SUSPENDED,
+            f"the cell was stopped by {who} via {actor.service}"
+            + (f": {reason}" if reason else "")
+            + "; resuming needs a fresh approval",
+            cause=InterruptCause.PROGRAM_STOPPED,
+        )
+        self._wake.set()
+        return TransitionResult(Refusal.NONE, f"job {job_order_id} is Interrupted (Suspended)")
+
     def _run_for(self, job_order_id: str) -> _Run | None:
         run = self._active
         return run if run is not None and run.job_order_id == job_order_id else None

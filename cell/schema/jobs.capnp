@@ -159,6 +159,10 @@ interface JobOrders {
   subscribe @5 (sink :JobSink) -> (subscription :Common.Subscription);
   # Push every later change, in order, until the subscription is cancelled or dropped. A sink
   # that falls far behind is cut off (the subscription ends); list again to catch up.
+  cellStopped @6 (actor :Common.Actor, reason :Text) -> (result :TransitionResult);
+  # The cell was stopped from outside the jobs service (the console's cell Stop, sent through
+  # the holder's own Stop): a job that was running or held is no longer moving, and resuming it
+  # needs a fresh approval. Tells the jobs service what happened; commands nothing.
 }
 
 interface JobResults {

@@ -115,6 +115,12 @@ def _manual_mode_detail(inputs: AlarmInputs) -> str:
     return inputs.safety.mode.value.upper()
 
 
+def _restarted_services(inputs: AlarmInputs) -> str:
+    prefix = "supervisor.service_restarted:"
+    names = sorted(e.removeprefix(prefix) for e in inputs.events if e.startswith(prefix))
+    return ", ".join(names)
+
+
 def _stop_undelivered(inputs: AlarmInputs) -> bool:
     return inputs.status.stop_undelivered
 
@@ -324,6 +330,7 @@ DEFINITIONS: tuple[AlarmDefinition, ...] = (
         priority=_P.MEDIUM,
         text="A supervisor service restarted",
         action="Read the service log; repeated restarts need maintenance.",
+        detail=_restarted_services,
     ),
     AlarmDefinition(
         key="supervisor.ledger_verify_failed",

@@ -36,6 +36,8 @@ from cell import (
 log = logging.getLogger(__name__)
 
 _NS = 1_000_000_000
+# Alarm points fed by the PLC's safety data (see alarms._definitions).
+SAFETY_PREFIX = "safety."
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +181,7 @@ class AlarmEngine:
                 raise ValueError(f"two alarm definitions with the key {definition.key!r}")
             self._points[definition.key] = _Point(definition, order)
         self._mode = CellMode.UNKNOWN
+        self._safety_trusted = False
         self._cascade_start_ns: int | None = None
         self._out: list[JournalEntry] = []
         self._readings = 0
@@ -194,6 +197,7 @@ class AlarmEngine:
         """Take a new reading; returns the transitions it caused."""
         now = self._clock.monotonic_ns()
         self._mode = inputs.safety.mode
+        self._safety_trusted = inputs.safety.data_trusted
         self._readings += 1
         for point in self._points.values():
             raw = self._evaluate(point, inputs)
@@ -418,6 +422,11 @@ class AlarmEngine:
             return ActionResult.refused(ActionRefusal.UNAVAILABLE, reason)
         if p.raw or p.condition:
             reason = "the condition is still present; clear it at the cell first"
+            return ActionResult.refused(ActionRefusal.CONDITION_PRESENT, reason)
+        if p.definition.key.startswith(SAFETY_PREFIX) and not self._safety_trusted:
+            # With the PLC's data lost, stale or corrupt, a safety cause reads as absent: that
+            # proves nothing, so the latch stays until the cell can be read again.
+            reason = "the PLC's safety state cannot be read now, so the cause is not known gone"
             return ActionResult.refused(ActionRefusal.CONDITION_PRESENT, reason)
         p.latch_held = False
         if p.state is AlarmState.UNACK_ACTIVE:

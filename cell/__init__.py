@@ -86,7 +86,7 @@ from cell._caps import (
     StopServer,
 )
 from cell._clock import Clock, FakeClock, SystemClock
-from cell._config import ConfigError, Settings, load_settings
+from cell._config import ConfigError, ProgramSpec, Settings, load_settings
 from cell._errors import CapabilityError, CapabilityRevoked, RemoteFailure, ServiceUnavailable
 from cell._feed import Feed
 from cell._jobcaps import (
@@ -215,6 +215,7 @@ __all__ = [
     "LeaseState",
     "LoginResult",
     "PendingApprovals",
+    "ProgramSpec",
     "Refusal",
     "RemoteFailure",
     "RobotMode",

@@ -158,6 +158,7 @@ def lease_info_to_wire(info: LeaseInfo, msg: Any) -> None:
     msg.approver = info.approver
     msg.cyclesDone = info.cycles_done
     msg.started = info.started
+    msg.held = info.held
 
 
 def lease_info_from_wire(msg: Any) -> LeaseInfo:
@@ -172,6 +173,7 @@ def lease_info_from_wire(msg: Any) -> LeaseInfo:
         approver=str(msg.approver),
         cycles_done=int(msg.cyclesDone),
         started=bool(msg.started),
+        held=bool(msg.held),
     )
 
 

@@ -129,6 +129,8 @@ class LeaseInfo:
     approver: str = ""
     cycles_done: int = 0
     started: bool = False
+    # Held through the lease: the lifetime stands still and `expires_at_ns` moves on.
+    held: bool = False
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,10 +13,16 @@ LAUNCHER = "launcher"
 
 @dataclass(frozen=True, slots=True)
 class Grant:
-    """One capability a service receives: the field name and the service that serves it."""
+    """One capability a service receives: the field name and the service that serves it.
+
+    A `late` grant does not order the start: its holder starts before the issuer and gets the
+    capability once the issuer is up (until then it reads as revoked, so the holder fails
+    closed). It lets a service hold a capability of one that itself depends on it.
+    """
 
     capability: str
     issuer: str
+    late: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,11 +39,11 @@ class ServiceSpec:
     @property
     def depends_on(self) -> frozenset[str]:
         """The services whose capabilities this one needs before it can start."""
-        return frozenset(g.issuer for g in self.holds if g.issuer != LAUNCHER)
+        return frozenset(g.issuer for g in self.holds if g.issuer != LAUNCHER and not g.late)
 
 
-def _g(capability: str, issuer: str) -> Grant:
-    return Grant(capability, issuer)
+def _g(capability: str, issuer: str, *, late: bool = False) -> Grant:
+    return Grant(capability, issuer, late)
 
 
 AUDIT = "cell.audit"
@@ -77,6 +83,8 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("cellCommand", PLC),
             _g("safetyState", PLC),
             _g("cellStatus", PLC),
+            # Latched alarms hold the cell (DESIGN §7). Late: alarms holds identity from here.
+            _g("alarmView", ALARMS, late=True),
             _g("auditWriter", AUDIT),
         ),
         serves=("approvalDesk", "approvalRequests", "identity", "userAdmin"),
@@ -191,7 +199,12 @@ def render_markdown() -> str:
         "|---|---|---|---|---|",
     ]
     for spec in start_order():
-        holds = ", ".join(f"`{g.capability}` ← {g.issuer}" for g in spec.holds) or "—"
+        holds = (
+            ", ".join(
+                f"`{g.capability}` ← {g.issuer}" + (" (late)" if g.late else "") for g in spec.holds
+            )
+            or "—"
+        )
         serves = ", ".join(f"`{c}`" for c in spec.serves) or "—"
         lines.append(
             f"| `{spec.name}` ({spec.purpose}) | `{spec.module}` | {holds} | {serves} | "

@@ -18,6 +18,40 @@ class ConfigError(Exception):
 
 
 @dataclass(frozen=True, slots=True)
+class ProgramSpec:
+    """One robot program of the cell: its number on the PLC, its name for people, its cycle.
+
+    The cycle time sets how long a cycle lease for it lives (runs x cycle_s x margin + an
+    allowance); `stop_at_cycle_end` lets a cycle under way finish when its lease expires, for a
+    program that can stop cleanly only between cycles.
+    """
+
+    number: int
+    name: str
+    cycle_s: float
+    stop_at_cycle_end: bool = False
+
+
+# A program that gives no cycle time (and every program of the old `programs = [1, 2]` form).
+DEFAULT_CYCLE_S = 60.0
+MAX_CYCLE_S = 86_400.0
+PROGRAM_NAME_MAX_CHARS = 64
+PROGRAM_NUMBER_MAX = 0xFFFF
+
+# The simulated cell's programs, as the mock PLC runs them (mockplc/_cell.py PROGRAMS; the
+# supervisor may not import the mock, so tests/cell/test_config.py checks that they agree).
+SIM_PROGRAMS: tuple[ProgramSpec, ...] = (
+    ProgramSpec(1, "pick-and-place", 1.0),
+    ProgramSpec(2, "palletize", 2.0),
+    ProgramSpec(3, "machine-tend", 3.0),
+    ProgramSpec(4, "inspect", 1.5),
+    ProgramSpec(5, "deburr", 5.0),
+    # A weld seam is not cut in the middle: a lease that expires lets the seam finish.
+    ProgramSpec(6, "long-weld", 30.0, stop_at_cycle_end=True),
+)
+
+
+@dataclass(frozen=True, slots=True)
 class Settings:
     """Everything a service needs to know about where it runs. Defaults are the sim defaults."""
 
@@ -61,7 +95,8 @@ class Settings:
     mockplc_opcua_port: int = 4841
     mockplc_control: str = ""
     mockplc_seed: int = 1
-    programs: tuple[int, ...] = (1, 2, 3, 4, 5)
+    # `[programs]`: the robot programs the cell may run, by number, with names and cycle times.
+    programs: tuple[ProgramSpec, ...] = SIM_PROGRAMS
     approval_expiry_s: int = 600
     # The `[alarms.overrides."<key>"]` tables of the config file, as JSON, for the alarms service.
     alarm_overrides_json: str = ""
@@ -87,7 +122,8 @@ class Settings:
     def from_json(cls, text: str) -> Settings:
         """Read what `to_json` wrote."""
         values = json.loads(text)
-        values["programs"] = tuple(values.get("programs", ()))
+        if "programs" in values:
+            values["programs"] = tuple(ProgramSpec(**spec) for spec in values["programs"])
         return cls(**values)
 
 
@@ -126,7 +162,6 @@ _TOML_SECTIONS = {
 
 
 _PYTHON_TYPES: dict[str, type | tuple[type, ...]] = {
-    "tuple[int, ...]": (list, tuple),
     "int": int,
     "float": (int, float),
     "str": str,
@@ -136,17 +171,15 @@ _PYTHON_TYPES: dict[str, type | tuple[type, ...]] = {
 
 def _coerce(key: str, value: Any) -> Any:
     kind = _KEYS[key]
-    expected: type | tuple[type, ...] = _PYTHON_TYPES[str(kind)]
+    expected = _PYTHON_TYPES.get(str(kind))
+    if expected is None:
+        raise ConfigError(f"{key}: only the config file sets this")
     if isinstance(value, bool) and kind != "bool":
         raise ConfigError(f"{key}: expected {kind}, got a boolean")
     if not isinstance(value, expected):
         raise ConfigError(f"{key}: expected {kind}, got {type(value).__name__} {value!r}")
     if kind == "float" and isinstance(value, int | float):
         return float(value)
-    if kind == "tuple[int, ...]" and isinstance(value, list | tuple):
-        if not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 65536 for v in value):
-            raise ConfigError(f"{key}: expected a list of program numbers 1..65535")
-        return tuple(value)
     return value
 
 
@@ -170,6 +203,8 @@ def load_settings(path: Path | None, overrides: dict[str, Any]) -> Settings:
                 values["alarm_overrides_json"] = json.dumps(value.get("overrides", {}))
             elif top == "mes" and isinstance(value, dict):
                 values["mes_certificate_users_json"] = _certificate_users(value)
+            elif top == "programs":
+                values["programs"] = _parse_programs(value)
             elif top in _TOML_SECTIONS and isinstance(value, dict):
                 for sub, sub_value in value.items():
                     if sub not in _TOML_SECTIONS[top]:
@@ -186,6 +221,111 @@ def load_settings(path: Path | None, overrides: dict[str, Any]) -> Settings:
     settings = Settings(**values)
     _check(settings)
     return settings
+
+
+_PROGRAM_KEYS = ("name", "cycle_s", "stop_at_cycle_end")
+
+
+def _parse_programs(value: object) -> tuple[ProgramSpec, ...]:
+    """`[programs]` (tables by number) or the old `programs = [1, 2]`, checked, by number."""
+    if isinstance(value, list):
+        return _program_list(value)
+    if isinstance(value, dict):
+        return _program_table(value)
+    raise ConfigError(
+        f"programs: expected a [programs] table with a [programs.<number>] table per program "
+        f"(or the old form programs = [1, 2, 3]), got {type(value).__name__} {value!r}"
+    )
+
+
+def _program_list(numbers: list[object]) -> tuple[ProgramSpec, ...]:
+    """The old form: numbers only; each program is "Program N" with the default cycle time."""
+    specs: list[ProgramSpec] = []
+    for index, number in enumerate(numbers):
+        if not isinstance(number, int) or isinstance(number, bool):
+            raise ConfigError(f"programs[{index}]: {number!r} is not a program number")
+        if not 1 <= number <= PROGRAM_NUMBER_MAX:
+            raise ConfigError(f"programs[{index}]: {number} is outside 1..{PROGRAM_NUMBER_MAX}")
+        specs.append(ProgramSpec(number, f"Program {number}", DEFAULT_CYCLE_S))
+    return _distinct_programs(specs, "programs")
+
+
+def _program_table(table: dict[str, Any]) -> tuple[ProgramSpec, ...]:
+    default_cycle_s = DEFAULT_CYCLE_S
+    if "default_cycle_s" in table:
+        default_cycle_s = _cycle_s(table["default_cycle_s"], "[programs] default_cycle_s")
+    specs: list[ProgramSpec] = []
+    for key, entry in table.items():
+        if key == "default_cycle_s":
+            continue
+        if not isinstance(entry, dict):
+            raise ConfigError(
+                f"unknown config key [programs] {key}: [programs] holds default_cycle_s and one "
+                "[programs.<number>] table per program"
+            )
+        where = f"[programs.{key}]"
+        # Canonical digits only: "01" and "1" would otherwise be two tables for one program.
+        if not (key.isascii() and key.isdigit() and key == str(int(key))):
+            raise ConfigError(f"{where}: a program's table is named by its number, 1..65535")
+        number = int(key)
+        if not 1 <= number <= PROGRAM_NUMBER_MAX:
+            raise ConfigError(f"{where}: program number {number} is outside 1..65535")
+        unknown = [name for name in entry if name not in _PROGRAM_KEYS]
+        if unknown:
+            raise ConfigError(
+                f"unknown config key {where} {unknown[0]}: a program has {', '.join(_PROGRAM_KEYS)}"
+            )
+        name = _program_name(entry.get("name", f"Program {number}"), f"{where} name")
+        cycle_s = default_cycle_s
+        if "cycle_s" in entry:
+            cycle_s = _cycle_s(entry["cycle_s"], f"{where} cycle_s")
+        stop_at_cycle_end = entry.get("stop_at_cycle_end", False)
+        if not isinstance(stop_at_cycle_end, bool):
+            raise ConfigError(
+                f"{where} stop_at_cycle_end: expected true or false, got {stop_at_cycle_end!r}"
+            )
+        specs.append(ProgramSpec(number, name, cycle_s, stop_at_cycle_end))
+    return _distinct_programs(specs, "[programs]")
+
+
+def _program_name(value: object, where: str) -> str:
+    name = value.strip() if isinstance(value, str) else ""
+    if not name or len(name) > PROGRAM_NAME_MAX_CHARS or not name.isprintable():
+        raise ConfigError(
+            f"{where}: {value!r}: a program's name is 1 to {PROGRAM_NAME_MAX_CHARS} printable "
+            "characters"
+        )
+    return name
+
+
+def _cycle_s(value: object, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{where}: expected a number of seconds, got {value!r}")
+    # `not 0 < value`, not `value <= 0`: TOML's nan compares false to everything.
+    if not 0 < value <= MAX_CYCLE_S:
+        raise ConfigError(f"{where}: {value!r} s: a cycle time is more than 0 and at most 86400 s")
+    return float(value)
+
+
+def _distinct_programs(specs: list[ProgramSpec], where: str) -> tuple[ProgramSpec, ...]:
+    """The programs by number; refuses none at all, a number twice, or a name twice."""
+    if not specs:
+        raise ConfigError(f"{where}: no program: the cell needs at least one")
+    numbers: set[int] = set()
+    names: dict[str, int] = {}
+    for spec in specs:
+        if spec.number in numbers:
+            raise ConfigError(f"{where}: program {spec.number} is listed twice")
+        numbers.add(spec.number)
+        # Told apart by people, so "Weld" and "weld" are one name.
+        folded = spec.name.casefold()
+        if folded in names:
+            raise ConfigError(
+                f"[programs.{spec.number}] name {spec.name!r}: program {names[folded]} has "
+                "that name already; names must be unique"
+            )
+        names[folded] = spec.number
+    return tuple(sorted(specs, key=lambda spec: spec.number))
 
 
 _CERT_USER_ROLES = frozenset({"mes", "viewer"})

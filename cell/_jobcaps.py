@@ -279,6 +279,10 @@ class JobOrdersHandler(Protocol):
         """The cell was stopped from outside (the console's cell Stop); say so in the job."""
         ...
 
+    async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
+        """Ask for a robot fault reset behind approval; the result and the approval id."""
+        ...
+
 
 class JobResultsHandler(Protocol):
     """What a JobResults server delegates to."""
@@ -358,6 +362,12 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
         """The cell was stopped from outside the jobs service."""
         result = await self._handler.cell_stopped(wire.actor_from_wire(actor), str(reason)[:200])
         result_to_wire(result, _context.results.init("result"))
+
+    async def requestFaultReset(self, actor: Any, _context: Any, **_: Any) -> None:
+        """Ask for a robot fault reset behind approval."""
+        result, approval_id = await self._handler.request_fault_reset(wire.actor_from_wire(actor))
+        result_to_wire(result, _context.results.init("result"))
+        _context.results.approvalId = approval_id
 
     async def subscribe(self, sink: Any, _context: Any, **_: Any) -> None:
         """Push every later change to the sink until cancelled."""
@@ -479,6 +489,17 @@ class JobOrdersClient:
         request.reason = reason[:200]
         response = await request.send()
         return result_from_wire(response.result)
+
+    @rpc_call
+    async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
+        """Ask for a robot fault reset behind approval; the result and the approval id."""
+        problem = actor_problem(actor)
+        if problem is not None:
+            return problem, ""
+        request = self._cap.requestFaultReset_request()
+        wire.actor_to_wire(actor, request.actor)
+        response = await request.send()
+        return result_from_wire(response.result), str(response.approvalId)
 
     @rpc_call
     async def subscribe(

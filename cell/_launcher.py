@@ -93,10 +93,15 @@ class _Host(schema.host.ServiceHost.Server):  # type: ignore[misc]
         self._instance = instance
 
     async def grants(self, _context: Any, **_: Any) -> None:
-        """Hand over the row's capabilities, each freshly wrapped."""
+        """Hand over the row's capabilities, each freshly wrapped; a late grant whose issuer is
+        not up yet goes over as revoked, so its holder asks again once the issuer is up."""
         caps = _context.results.init("caps")
-        for grant in self._instance.spec.holds:
-            wrapped = await self._launcher._wrap_grant(self._instance.spec.name, grant.capability)
+        spec = self._instance.spec
+        for grant in spec.holds:
+            if grant.late and not self._launcher._up[grant.issuer].is_set():
+                wrapped = self._launcher._not_yet(spec.name, grant.capability, grant.issuer)
+            else:
+                wrapped = await self._launcher._wrap_grant(spec.name, grant.capability)
             setattr(caps, grant.capability, wrapped)
 
     async def regrant(self, name: str, _context: Any, **_: Any) -> None:
@@ -174,6 +179,7 @@ class Launcher:
 
     async def __aenter__(self) -> Launcher:
         started = time.monotonic()
+        self._note_unclean_stop()
         self._settings.log_dir.mkdir(parents=True, exist_ok=True)
         self._run_dir = Path(
             tempfile.mkdtemp(prefix="cell-run-", dir=os.environ.get("XDG_RUNTIME_DIR"))
@@ -273,6 +279,14 @@ class Launcher:
         label = f"{capability} from {grant.issuer} to {holder}"
         wrapper, revoker = revocable(interface, target, label)
         self._wrappers.append(_Wrapper(revoker, grant.issuer, holder, capability))
+        return wrapper
+
+    def _not_yet(self, holder: str, capability: str, issuer: str) -> Any:
+        """A wrapper that is revoked from the start: the issuer of a late grant is not up."""
+        interface = schema.CAPABILITY_INTERFACES[capability]
+        label = f"{capability} from {issuer} to {holder}"
+        wrapper, revoker = revocable(interface, None, label)
+        revoker.revoke(f"{issuer} is not up yet")
         return wrapper
 
     async def _revoke_for(self, name: str, reason: str) -> int:
@@ -525,6 +539,8 @@ class Launcher:
         events = set()
         if self._restarting:
             events.add(EVENT_SERVICE_RESTARTED)
+            # One more event per service, so the alarm can say which ones.
+            events.update(f"{EVENT_SERVICE_RESTARTED}:{name}" for name in self._restarting)
         if self._ledger_failed:
             events.add(EVENT_LEDGER_VERIFY_FAILED)
         return frozenset(events)
@@ -574,6 +590,36 @@ class Launcher:
         task = asyncio.ensure_future(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+
+    def _note_unclean_stop(self) -> None:
+        """A run file left behind means the last launcher never stopped cleanly (SIGKILL, a
+        power cut): say so in the ledger at this start, with what the file knew."""
+        path = self._settings.state_path / "run.json"
+        try:
+            previous = json.loads(path.read_text())
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError) as err:
+            previous = {"unreadable": str(err)}
+        # A second cell on the same state folder is refused elsewhere (its ports, the job
+        # store's lock); a pid here may belong to anything by now, so it proves nothing.
+        pid = previous.get("launcher_pid") if isinstance(previous, dict) else None
+        written_at = path.stat().st_mtime if path.exists() else 0.0
+        log.warning(
+            "the last run did not stop cleanly (launcher pid %s); recorded in the ledger", pid
+        )
+        services = previous.get("services", {}) if isinstance(previous, dict) else {}
+        self._pending_audit.append(
+            AuditEntryDraft(
+                action="launcher.unclean_stop",
+                result="recorded",
+                parameters={
+                    "previous_launcher_pid": pid,
+                    "run_file_written_at": round(written_at, 3),
+                    "services": sorted(services) if isinstance(services, dict) else [],
+                },
+            )
+        )
 
     def _write_run_file(self) -> None:
         path = self._settings.state_path / "run.json"

@@ -17,6 +17,7 @@ import logging
 from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any, Protocol, TypeVar
 
+from cell._alarmcaps import ActiveAlarms, AlarmViewClient
 from cell._caps import CellStatusClient, FeedSubscription, SafetyStateClient
 from cell._clock import Clock
 from cell._errors import CapabilityError
@@ -300,3 +301,39 @@ async def mirror_status(grants: Grants, feed: Feed[CellStatus], clock: Clock) ->
     await keep_mirrored(
         grants, "cellStatus", CellStatusClient, feed, lose, _StatusStall(feed), clock
     )
+
+
+class _AlarmListClient:
+    """The alarm view as `keep_mirrored` follows it: `current()` is the active list."""
+
+    def __init__(self, cap: Any) -> None:
+        self._client = AlarmViewClient(cap)
+
+    async def current(self) -> ActiveAlarms:
+        return tuple(await self._client.active())
+
+    async def mirror_into(self, target: Feed[ActiveAlarms | None]) -> FeedSubscription:
+        return await self._client.mirror_into(target)  # type: ignore[arg-type]
+
+
+class _AlarmStall:
+    """An alarm stream is stalled when two liveness answers in a row differ from the copy."""
+
+    def __init__(self, feed: Feed[ActiveAlarms | None]) -> None:
+        self._feed = feed
+        self._behind = 0
+
+    def __call__(self, answer: ActiveAlarms) -> bool:
+        behind = self._feed.latest is not None and answer != self._feed.latest
+        self._behind = self._behind + 1 if behind else 0
+        return self._behind >= 2
+
+
+async def mirror_alarms(grants: Grants, feed: Feed[ActiveAlarms | None], clock: Clock) -> None:
+    """Mirror the granted AlarmView's active list into `feed`; None while it is unknown."""
+
+    async def lose(_why: str) -> None:
+        if feed.latest is not None:
+            await feed.publish(None)
+
+    await keep_mirrored(grants, "alarmView", _AlarmListClient, feed, lose, _AlarmStall(feed), clock)

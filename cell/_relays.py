@@ -58,6 +58,10 @@ class JobOrdersRelay:
         """Relay."""
         return await self._orders.client.cell_stopped(actor, reason)
 
+    async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
+        """Relay."""
+        return await self._orders.client.request_fault_reset(actor)
+
 
 class AlarmsRelay:
     """Reads alarms and relays people's alarm actions through the current alarmView and

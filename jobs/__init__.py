@@ -2,6 +2,7 @@
 
 from jobs._book import BookStatistics, FollowerTooSlow, JobBook
 from jobs._control import JobOrderControl
+from jobs._count_keeper import CountStatistics
 from jobs._machine import CELL_TABLE, ENTRY, TABLE, CellMove, Move, plan
 from jobs._model import InterruptCause, JobRecord, order_problems, validate_order
 from jobs._sequencer import Sequencer, SequencerStatistics
@@ -14,6 +15,7 @@ __all__ = [
     "TABLE",
     "BookStatistics",
     "CellMove",
+    "CountStatistics",
     "FollowerTooSlow",
     "InterruptCause",
     "JobBook",

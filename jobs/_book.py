@@ -28,6 +28,7 @@ from cell._jobtypes import (
     Transition,
     TransitionResult,
 )
+from jobs._counting import CounterMark, RunCounters
 from jobs._machine import ENTRY, CellMove, Move, plan, plan_cell_move
 from jobs._model import DONE, JOBS_ACTOR, InterruptCause, JobRecord
 from jobs._store import JobStore, JobStoreError
@@ -371,15 +372,34 @@ class JobBook:
         same = Move(record.state, None, None)
         return self._change(record, same, action, actor, reason, **fields)
 
-    def record_counts(self, job_order_id: str, runs: int, good: int, bad: int) -> None:
-        """Store the runs and parts counted so far (no history entry: they are not a change)."""
-        record = self._live.get(job_order_id)
+    def counter_marks(self) -> list[tuple[int, str, CounterMark]]:
+        """The counter marks of open program runs (job row, job order id, mark), oldest first."""
+        return self._store.counter_marks()
+
+    def record_counts(
+        self, job_seq: int, job_order_id: str, added: RunCounters, mark: CounterMark | None
+    ) -> None:
+        """Add what the PLC counted to the job's runs and parts and keep its counter mark, in
+        one transaction; no history entry (counts are not a change of state). A job that was
+        cleared meanwhile is counted too: its results are still read."""
+        live = self._live.get(job_order_id)
+        record = live if live is not None and live.seq == job_seq else None
         if record is None:
+            record = self._store.by_seq(job_seq)
+            if record is None:
+                raise JobStoreError(f"job row {job_seq} ({job_order_id!r}) is missing")
+        after = replace(
+            record,
+            runs_completed=record.runs_completed + added.cycles,
+            parts_good=record.parts_good + added.good,
+            parts_bad=record.parts_bad + added.bad,
+        )
+        self._store.save_counts(after, mark)
+        if after.removed:
             return
-        after = replace(record, runs_completed=runs, parts_good=good, parts_bad=bad)
-        self._store.save(after, None)
         self._live[job_order_id] = after
-        self._publish(after)
+        if added:
+            self._publish(after)
 
     # -- internals ----------------------------------------------------------------------------
 

@@ -8,26 +8,37 @@ request, done or refused, reaches the ledger.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Collection
+from collections.abc import AsyncIterator, Iterable
 
-from cell import Actor, Clock
+from cell import Actor, Clock, ProgramSpec
 from cell._jobtypes import JobOrder, JobStatus, Refusal, Transition, TransitionResult
 from jobs._book import JobBook
-from jobs._model import validate_actor, validate_order, validate_reason
+from jobs._faultreset import FaultResetAsker
+from jobs._model import known_programs, validate_actor, validate_order, validate_reason
 from jobs._sequencer import Sequencer
 
 _SUBMIT_ONLY = {Transition.STORE, Transition.STORE_AND_START}
+_NO_FAULT_RESETS = TransitionResult(
+    Refusal.UNABLE_TO_ACCEPT, "this jobs service was built without fault resets"
+)
 
 
 class JobOrderControl:
     """The job order receiver and job response provider of the cell (ISA-95 Job Control)."""
 
     def __init__(
-        self, book: JobBook, sequencer: Sequencer, programs: Collection[int], clock: Clock
+        self,
+        book: JobBook,
+        sequencer: Sequencer,
+        programs: Iterable[ProgramSpec],
+        clock: Clock,
+        fault_resets: FaultResetAsker | None = None,
     ) -> None:
         self._book = book
         self._sequencer = sequencer
-        self._programs = frozenset(programs)
+        self._fault_resets = fault_resets
+        # The cell's programs from its settings, number to name; a refusal names them.
+        self._programs = {spec.number: spec.name for spec in programs}
         self._clock = clock
 
     async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
@@ -67,7 +78,8 @@ class JobOrderControl:
                 # The cell's programs come from its settings, which may have changed since.
                 problem = TransitionResult(
                     Refusal.INVALID_REQUEST,
-                    f"program {record.order.program} is no longer one of the cell's programs",
+                    f"program {record.order.program} is no longer one of the cell's programs "
+                    f"({known_programs(self._programs)})",
                     "program",
                 )
                 return self._book.record_refusal(actor, transition, job_order_id, problem)
@@ -93,6 +105,13 @@ class JobOrderControl:
     def follow(self) -> AsyncIterator[JobStatus]:
         """Every later change, in order."""
         return self._book.follow()
+
+    async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
+        """Ask for a robot fault reset behind approval; the result and the approval id."""
+        problem = validate_actor(actor)
+        if not problem.ok or self._fault_resets is None:
+            return problem if not problem.ok else _NO_FAULT_RESETS, ""
+        return await self._fault_resets.ask(actor)
 
     async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
         """The cell was stopped from outside (the console's cell Stop): the job it ran says so."""

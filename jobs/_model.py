@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 import unicodedata
-from collections.abc import Collection
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from cell import Actor
@@ -203,13 +203,20 @@ def _parameter_problems(parameters: object, limits: JobOrderLimits) -> list[Tran
     return problems
 
 
+def known_programs(programs: Mapping[int, str]) -> str:
+    """The cell's programs as a refusal names them: "1 pick-and-place, 2 palletize"."""
+    return ", ".join(f"{number} {name}" for number, name in sorted(programs.items())) or "none"
+
+
 def order_problems(
     order: object,
-    programs: Collection[int],
+    programs: Mapping[int, str],
     now_wall_ns: int,
     limits: JobOrderLimits = JOB_ORDER_LIMITS,
 ) -> list[TransitionResult]:
-    """Every reason `order` cannot be accepted, each naming its field; empty when it can."""
+    """Every reason `order` cannot be accepted, each naming its field; empty when it can.
+
+    `programs` are the cell's programs, number to name (a refusal lists them)."""
     if not isinstance(order, JobOrder):
         return [_invalid(f"order must be a JobOrder, not {type(order).__name__}", "order")]
     problems: list[TransitionResult] = []
@@ -221,9 +228,10 @@ def order_problems(
     add(_id_problem(order.job_order_id, limits))
     program_problem = _int_problem(order.program, "program", 1, 0xFFFF)
     if program_problem is None and order.program not in programs:
-        known = ", ".join(str(p) for p in sorted(programs)) or "none"
         program_problem = _invalid(
-            f"program {order.program} is not one of the cell's programs ({known})", "program"
+            f"program {order.program} is not one of the cell's programs "
+            f"({known_programs(programs)})",
+            "program",
         )
     add(program_problem)
     add(_int_problem(order.runs_planned, "runs_planned", 1, limits.runs_planned_max))
@@ -244,7 +252,7 @@ def order_problems(
 
 def validate_order(
     order: object,
-    programs: Collection[int],
+    programs: Mapping[int, str],
     now_wall_ns: int,
     limits: JobOrderLimits = JOB_ORDER_LIMITS,
 ) -> TransitionResult:

@@ -32,6 +32,7 @@ from cell._approvaltypes import ApprovalRequest
 from cell._jobcaps import JobOrdersServer, JobResultsServer
 from jobs._book import JobBook
 from jobs._control import JobOrderControl
+from jobs._faultreset import FaultResetAsker
 from jobs._sequencer import Sequencer
 from jobs._store import JobStore
 
@@ -108,16 +109,23 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
     with JobStore(store_path(context.settings.state_dir)) as store:
         book = JobBook(store, context.clock, safety=safety)
+        approvals = _Approvals(context)
         async with Sequencer(
             book,
-            _Approvals(context),
+            approvals,
             _Stop(context),
             safety,
             status,
             context.clock,
             context.recorder(),
         ) as sequencer:
-            control = JobOrderControl(book, sequencer, context.settings.programs, context.clock)
+            control = JobOrderControl(
+                book,
+                sequencer,
+                context.settings.programs,
+                context.clock,
+                fault_resets=FaultResetAsker(approvals),
+            )
             stats = store.statistics()
             log.info(
                 "job store open",

@@ -1,8 +1,10 @@
 """The job store: one SQLite database, owned by the jobs process, one transaction a transition.
 
 WAL with `synchronous=FULL`, so a transition the service has answered survives a power cut; the
-schema is migrated step by step by `PRAGMA user_version`. A lock file makes a second process
-that opens the same store fail at once instead of interleaving its writes.
+schema is migrated step by step by `PRAGMA user_version`. A job's counts are written together
+with the counter mark of its open program run (`jobs._counting`), in one transaction. A lock
+file makes a second process that opens the same store fail at once instead of interleaving its
+writes.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from cell._jobtypes import (
     JobSubstate,
     StateChange,
 )
+from jobs._counting import CounterMark, RunCounters
 from jobs._model import InterruptCause, JobRecord
 
 T = TypeVar("T")
@@ -76,6 +79,18 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
     ),
     # JobResults.ended asks by end time; without this it scans every job ever kept.
     ("CREATE INDEX job_by_ended_at ON job(ended_at_ns) WHERE ended_at_ns > 0",),
+    # The counter mark of a job's open program run (jobs._counting), written in the same
+    # transaction as the job's counts, so that a restart counts on from exactly there.
+    (
+        """CREATE TABLE job_counter_mark (
+            job_seq INTEGER PRIMARY KEY REFERENCES job(seq),
+            run_id TEXT NOT NULL,
+            started INTEGER NOT NULL,
+            cycle_count INTEGER,
+            parts_good INTEGER,
+            parts_bad INTEGER
+        )""",
+    ),
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 ENDED_PAGE = 1000  # JobResults.ended answers at most this many; ask again from the last end time
@@ -92,6 +107,10 @@ _INSERT_CHANGE = (
     "actor_person, actor_terminal) VALUES (?, ?, ?, ?, ?, ?, ?, ?)"
 )
 _JOB_ASSIGNMENTS = ", ".join(f"{c.strip()} = ?" for c in _JOB_COLUMNS.split(","))
+_UPSERT_MARK = (
+    "INSERT OR REPLACE INTO job_counter_mark (job_seq, run_id, started, cycle_count, "
+    "parts_good, parts_bad) VALUES (?, ?, ?, ?, ?, ?)"
+)
 
 
 class JobStoreError(Exception):
@@ -219,6 +238,25 @@ def _change_from_row(row: sqlite3.Row) -> StateChange:
             terminal=row["actor_terminal"],
         ),
     )
+
+
+def _mark_values(job_seq: int, mark: CounterMark) -> tuple[object, ...]:
+    counters = mark.counters
+    return (
+        job_seq,
+        mark.run_id,
+        int(mark.started),
+        None if counters is None else counters.cycles,
+        None if counters is None else counters.good,
+        None if counters is None else counters.bad,
+    )
+
+
+def _mark_from_row(row: sqlite3.Row) -> CounterMark:
+    counters = None
+    if row["cycle_count"] is not None:
+        counters = RunCounters(row["cycle_count"], row["parts_good"], row["parts_bad"])
+    return CounterMark(run_id=row["run_id"], started=bool(row["started"]), counters=counters)
 
 
 def migrate(db: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
@@ -368,6 +406,23 @@ class JobStore:
 
         self._in_transaction(work)
 
+    def save_counts(self, record: JobRecord, mark: CounterMark | None) -> None:
+        """Write the job's counts and its counter mark (None: no run open) in one transaction."""
+
+        def work(db: sqlite3.Connection) -> None:
+            updated = db.execute(
+                f"UPDATE job SET {_JOB_ASSIGNMENTS} WHERE seq = ?",
+                (*_job_values(record), record.seq),
+            ).rowcount
+            if updated != 1:
+                raise JobStoreError(f"job row {record.seq} ({record.job_order_id!r}) is missing")
+            if mark is None:
+                db.execute("DELETE FROM job_counter_mark WHERE job_seq = ?", (record.seq,))
+            else:
+                db.execute(_UPSERT_MARK, _mark_values(record.seq, mark))
+
+        self._in_transaction(work)
+
     # -- reads ------------------------------------------------------------------------------
 
     def _with_history(self, rows: list[sqlite3.Row]) -> list[JobRecord]:
@@ -397,6 +452,20 @@ class JobStore:
         )
         records = self._with_history(list(rows))
         return records[0] if records else None
+
+    def by_seq(self, seq: int) -> JobRecord | None:
+        """The job stored as row `seq`, on the list or removed; None when there is none."""
+        rows = self._conn().execute("SELECT * FROM job WHERE seq = ?", (seq,))
+        records = self._with_history(list(rows))
+        return records[0] if records else None
+
+    def counter_marks(self) -> list[tuple[int, str, CounterMark]]:
+        """The counter marks kept (job row, job order id, mark), in store order."""
+        rows = self._conn().execute(
+            "SELECT m.*, j.job_order_id FROM job_counter_mark m JOIN job j ON j.seq = m.job_seq "
+            "ORDER BY m.job_seq"
+        )
+        return [(row["job_seq"], row["job_order_id"], _mark_from_row(row)) for row in rows]
 
     def has_results(self, job_order_id: str) -> bool:
         """Whether a removed job with this id ended or was aborted (its id is spent)."""

@@ -57,6 +57,7 @@ PROGRAMS: tuple[ProgramSpec, ...] = (
     ProgramSpec(3, "machine-tend", 3000, 1, 0.10, "load and unload a machine"),
     ProgramSpec(4, "inspect", 1500, 2, 0.20, "vision check of two parts, rejects to the chute"),
     ProgramSpec(5, "deburr", 5000, 1, 0.08, "deburring path on one part"),
+    ProgramSpec(6, "long-weld", 30000, 1, 0.0, "one long seam, 30 s"),
 )
 
 

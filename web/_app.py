@@ -21,6 +21,7 @@ from web import (
     _alarms,
     _approvals,
     _audit,
+    _cellstop,
     _events,
     _jobs,
     _leases,
@@ -29,6 +30,7 @@ from web import (
     _pages_audit,
     _pages_console,
     _pages_users,
+    _programs,
     _seatroutes,
     _session,
     _status,
@@ -41,6 +43,7 @@ from web._errors import install_error_handlers
 from web._headers import SecurityHeaders
 from web._hub import StatusHub
 from web._jobwatch import CurrentJobWatch, jobs_json
+from web._latecalls import LateCalls
 from web._lists import follow_seat, list_watches
 from web._ports import (
     AlarmsPort,
@@ -48,6 +51,7 @@ from web._ports import (
     AuditPort,
     IdentityPort,
     JobOrdersPort,
+    StopPort,
     UserAdminPort,
 )
 from web._ratelimit import LoginLimit, LoginLimiter
@@ -101,12 +105,14 @@ def create_app(
     audit: AuditPort | None = None,
     users: UserAdminPort | None = None,
     seat_idle_s: float = DEFAULT_IDLE_S,
+    stop: StopPort | None = None,
 ) -> FastAPI:
     """Build the console app on read-only feeds and the services it relays people's requests to.
 
     `secret` keys the CSRF tokens (per install, at least 32 random bytes); `secure_cookies` marks
     the session cookie Secure, for when TLS terminates in front of the console; `seat_idle_s`
-    is how long the control seat's holder may be idle before the seat is released.
+    is how long the control seat's holder may be idle before the seat is released; `stop` is the
+    console's own cell Stop (`POST /api/cell/stop`).
     """
     if heartbeat_s <= 0:
         raise ValueError(f"heartbeat_s must be positive, got {heartbeat_s}")
@@ -116,6 +122,7 @@ def create_app(
     current_job: Feed[JobStatus | None] = Feed(None)
     job_watch = CurrentJobWatch(jobs, current_job, clock, period_s=job_poll_s)
     seat = ControlSeat(clock, idle_s=seat_idle_s)
+    late_calls = LateCalls(clock)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -136,6 +143,7 @@ def create_app(
                 for watcher in watchers:
                     watcher.cancel()
                 hub.close()
+                await late_calls.aclose()
 
     app = _ConsoleApp(
         title="Cell supervisor console",
@@ -164,11 +172,13 @@ def create_app(
         login_limiter=LoginLimiter(login_limit or LoginLimit(), clock),
         secure_cookies=secure_cookies,
         seat=seat,
+        late_calls=late_calls,
         secret=secret,
         record=record,
         alarms=alarms,
         audit=audit,
         users=users,
+        stop=stop,
     )
     install_error_handlers(app, secure_cookies=secure_cookies, clock=clock)
     # Added first, so it runs inside SecurityHeaders and its 413 gets the headers too.
@@ -179,6 +189,8 @@ def create_app(
         _status,
         _events,
         _jobs,
+        _programs,
+        _cellstop,
         _approvals,
         _leases,
         _alarms,

@@ -89,8 +89,13 @@ class LeaseOut(_Response):
     approval_id: str
     program: int
     cycles_allowed: int
-    expires_at: datetime | None
+    expires_at: datetime | None = Field(
+        description="When it expires if nothing changes; time held is not counted, so while "
+        "`held` this moves on."
+    )
     holder: str
+    held: bool = Field(default=False, description="The cycle is held through this lease.")
+    cycles_done: int = Field(default=0, description="Cycles run under it so far.")
 
 
 class LeaseRevokedOut(_Response):
@@ -140,4 +145,6 @@ def lease_out(lease: LeaseInfo) -> LeaseOut:
         cycles_allowed=lease.cycles_allowed,
         expires_at=wall_time(lease.expires_at_ns),
         holder=lease.holder,
+        held=lease.held,
+        cycles_done=lease.cycles_done,
     )

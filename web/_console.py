@@ -15,12 +15,14 @@ from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import AuditEntryDraft, CellStatus, SafetySnapshot
 from web._hub import StatusHub
+from web._latecalls import LateCalls
 from web._ports import (
     AlarmsPort,
     ApprovalDeskPort,
     AuditPort,
     IdentityPort,
     JobOrdersPort,
+    StopPort,
     UserAdminPort,
 )
 from web._ratelimit import LoginLimiter
@@ -49,6 +51,8 @@ class Console:
     secure_cookies: bool
     # Which console session controls the cell (see web._seat).
     seat: ControlSeat
+    # Calls a person's answer stopped waiting for (the jobs service told of a stop, say).
+    late_calls: LateCalls
     # The CSRF key; kept out of repr so it never reaches a log line.
     secret: bytes = field(repr=False)
     # Where refusals of verified people go (the ledger); None in tests that do not care.
@@ -61,6 +65,9 @@ class Console:
     audit_verifying: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)
     # User management (admins); None where a console is built without it (its routes answer 503).
     users: UserAdminPort | None = None
+    # The console's own cell Stop; None where a console is built without it (its route answers
+    # 503 naming the PLC gateway).
+    stop: StopPort | None = None
 
 
 def console_of(app: FastAPI) -> Console:

@@ -30,7 +30,7 @@ from cell._approvaltypes import (
 )
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
-from cell._types import Actor
+from cell._types import Actor, CommandResult
 
 
 class IdentityPort(Protocol):
@@ -133,6 +133,20 @@ class JobOrdersPort(Protocol):
 
     async def get(self, job_order_id: str) -> JobStatus | None:
         """One job order, or None when there is none with that id."""
+        ...
+
+    async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
+        """The cell was stopped from outside the jobs service (the console's cell Stop): the
+        job it ran goes Interrupted/Suspended, saying who stopped it."""
+        ...
+
+
+class StopPort(Protocol):
+    """Asks the PLC gateway for a normal cycle stop (not an e-stop) through the console's own
+    grant; it never waits for an approval, and the gateway ledgers it with the actor's person."""
+
+    async def stop(self, actor: Actor, reason: str) -> CommandResult:
+        """Stop the cycle; the outcome is the gateway's."""
         ...
 
 

@@ -53,6 +53,7 @@ _JOBS = "jobs"
 _APPROVAL = "approval"
 _ALARMS = "alarms"
 _AUDIT = "audit"
+_PLC = "PLC gateway"
 
 ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("GET", "/", READERS, page=True),
@@ -74,6 +75,8 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("DELETE", "/api/session", READERS, backend=_IDENTITY),
     RouteRule("GET", "/api/status", READERS),
     RouteRule("GET", "/api/events", READERS),
+    # The cell's programs come from the console's own settings: no service behind the route.
+    RouteRule("GET", "/api/programs", READERS),
     RouteRule("GET", "/api/jobs", READERS, backend=_JOBS),
     RouteRule("POST", "/api/jobs", OPERATORS, backend=_JOBS),
     RouteRule("GET", "/api/jobs/{job_id}", READERS, backend=_JOBS),
@@ -85,6 +88,9 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("POST", "/api/jobs/{job_id}/abort", OPERATORS, backend=_JOBS),
     RouteRule("POST", "/api/jobs/{job_id}/cancel", OPERATORS, backend=_JOBS),
     RouteRule("POST", "/api/jobs/{job_id}/clear", OPERATORS, backend=_JOBS),
+    # The console's own cell Stop: every role that may operate, never needing the control seat
+    # (a stop is never withheld); it goes to the PLC gateway through the web's stop grant.
+    RouteRule("POST", "/api/cell/stop", OPERATORS, backend=_PLC),
     RouteRule("GET", "/api/approvals", READERS, backend=_APPROVAL),
     RouteRule("GET", "/api/approvals/{approval_id}", READERS, backend=_APPROVAL),
     RouteRule("POST", "/api/approvals/{approval_id}/approve", OPERATORS, backend=_APPROVAL),

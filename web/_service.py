@@ -32,10 +32,12 @@ from cell._approvaltypes import (
 )
 from cell._auditcaps import AuditReaderClient
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
+from cell._caps import StopClient
 from cell._freshgrant import FreshGrant
 from cell._jobcaps import JobOrdersClient
-from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay
+from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
 from web._app import create_app
+from web._programs import give_programs
 from web._secret import load_or_create_secret, secret_path
 from web._server import ConsoleServer
 
@@ -146,7 +148,10 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     alarm_actions = FreshGrant(context, "alarmActions", AlarmActionsClient)
     audit_reader = FreshGrant(context, "auditReader", AuditReaderClient)
     user_admin = FreshGrant(context, "userAdmin", UserAdminClient)
-    for grant in (identity, desk, orders, alarm_view, alarm_actions, audit_reader, user_admin):
+    # The console's own cell Stop (POST /api/cell/stop): straight to the PLC gateway.
+    stop = FreshGrant(context, "stop", StopClient)
+    grants = (identity, desk, orders, alarm_view, alarm_actions, audit_reader, user_admin, stop)
+    for grant in grants:
         context.tasks.create_task(grant.keep_fresh())
     app = create_app(
         safety=safety,
@@ -158,12 +163,14 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         alarms=AlarmsRelay(alarm_view, alarm_actions),
         audit=_AuditReader(audit_reader),
         users=_UserAdmin(user_admin),
+        stop=StopRelay(stop),
         secret=secret,
         clock=context.clock,
         secure_cookies=settings.web_tls_in_front,
         seat_idle_s=settings.web_seat_idle_s,
         record=context.recorder(),
     )
+    give_programs(app, settings.programs)
     config = uvicorn.Config(
         app,
         host=settings.web_host,

@@ -34,7 +34,9 @@ from cell.approval._leases import (
     LeasePolicy,
     LeaseRegistry,
     ProgramTiming,
+    alarm_precondition,
     cell_precondition,
+    fault_reset_precondition,
     positively_stopped,
 )
 from cell.approval._motion import GuardPolicy, MotionGuard
@@ -89,9 +91,11 @@ __all__ = [
     "UserAdminService",
     "UserExistsError",
     "add_user_commands",
+    "alarm_precondition",
     "approvals_db_path",
     "cell_precondition",
     "default_hasher",
+    "fault_reset_precondition",
     "identity_db_path",
     "normalize_user_name",
     "positively_stopped",

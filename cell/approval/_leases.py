@@ -27,6 +27,7 @@ from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
+from cell._alarmcaps import ActiveAlarms
 from cell._approvaltypes import ApprovalRecord, LeaseInfo, LeaseState
 from cell._clock import Clock
 from cell._feed import Feed
@@ -47,6 +48,8 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
 SOURCE_SERVICE = "cell.approval"
+_U16 = 0xFFFF
+_U16_HALF = 0x8000
 
 
 class CommandPort(Protocol):
@@ -174,8 +177,27 @@ def positively_stopped(safety: SafetySnapshot, status: CellStatus, since_ns: int
     )
 
 
-def cell_precondition(safety: SafetySnapshot, status: CellStatus) -> str:
-    """Why the cell may not be set moving now (at signing and at run), or "" when it may."""
+def alarm_precondition(alarms: ActiveAlarms | None) -> str:
+    """Why the alarms forbid setting the cell moving now, or "" when they do not.
+
+    A latched alarm holds the cell until a person resets it (DESIGN §7, §8), whatever the PLC
+    says: an e-stop released and reset at the cell still needs its alarm reset in the console,
+    as the record that someone looked. Unknown (the alarms service not reachable) holds too.
+    """
+    if alarms is None:
+        return "the alarm state is unknown (the alarms service cannot be reached)"
+    latched = [alarm for alarm in alarms if alarm.latched]
+    if not latched:
+        return ""
+    named = "; ".join(f"{alarm.text} ({alarm.key})" for alarm in latched)
+    return f"a latched alarm is not reset: {named}; reset it on the Alarms page first"
+
+
+def cell_precondition(
+    safety: SafetySnapshot, status: CellStatus, alarms: ActiveAlarms | None = ()
+) -> str:
+    """Why the cell may not be set moving now (at request, signing and run), or "" when it
+    may."""
     if not safety.ok:
         reasons = "; ".join(reason.text for reason in safety.reasons) or "unknown"
         return f"safety is not ok ({reasons})"
@@ -187,7 +209,29 @@ def cell_precondition(safety: SafetySnapshot, status: CellStatus) -> str:
         return "remote commands are not enabled at the robot (CMD_ENABLED)"
     if status.faulted:
         return f"the robot is faulted (code {status.robot_fault_code})"
-    return ""
+    return alarm_precondition(alarms)
+
+
+def fault_reset_precondition(
+    safety: SafetySnapshot, status: CellStatus, alarms: ActiveAlarms | None = ()
+) -> str:
+    """Why a robot fault may not be reset now, or "": a fault to reset, on a safe cell in auto.
+
+    A fault reset clears the robot controller's fault only; it never touches the safety PLC,
+    whose latch only the physical reset button at the cell clears.
+    """
+    if not safety.ok:
+        reasons = "; ".join(reason.text for reason in safety.reasons) or "unknown"
+        return f"safety is not ok ({reasons})"
+    if safety.mode is not CellMode.AUTO:
+        return f"the cell is in {safety.mode.value}, not auto"
+    if not status.link_up or not status.known:
+        return "no trusted cell status from the PLC"
+    if not status.faulted:
+        return "the robot reports no fault to reset"
+    if status.moving:
+        return f"the robot is {status.robot_mode.value}"
+    return alarm_precondition(alarms)
 
 
 def _refused(outcome: CommandOutcome, detail: str) -> CommandResult:
@@ -279,6 +323,7 @@ class CycleLease:
         execution: ExecutionLog,
         policy: LeasePolicy,
         timing: ProgramTiming | None = None,
+        alarms: Feed[ActiveAlarms | None] | None = None,
     ) -> None:
         self._grant = grant
         self._clock = clock
@@ -295,6 +340,7 @@ class CycleLease:
         self.program = request.program
         self.cycles_allowed = request.runs
         self._timing = timing or ProgramTiming()
+        self._alarms = alarms
         lifetime_ns = round(policy.lifetime_s(request.runs, self._timing.cycle_s) * 1e9)
         self._expires_mono_ns = clock.monotonic_ns() + lifetime_ns
         self._expires_wall_ns = clock.wall_ns() + lifetime_ns
@@ -315,6 +361,7 @@ class CycleLease:
         self._seen_running = False
         self._cycles_done = 0
         self._last_cycle_count: int | None = None
+        self._count_from_ns = 0
 
     # -- what the holder sees --------------------------------------------------------------
 
@@ -386,6 +433,7 @@ class CycleLease:
             approver=self._grant.approver,
             cycles_done=self._cycles_done,
             started=self._started,
+            held=self.held,
         )
 
     # -- commands --------------------------------------------------------------------------
@@ -397,7 +445,8 @@ class CycleLease:
         return _refused(self._end.refusal, detail)
 
     def _precondition(self) -> str:
-        return cell_precondition(self._safety.latest, self._status.latest)
+        alarms = self._alarms.latest if self._alarms is not None else ()
+        return cell_precondition(self._safety.latest, self._status.latest, alarms)
 
     async def _send(self, kind: CommandKind, program: int | None = None) -> CommandResult:
         safety = self._safety.latest
@@ -450,9 +499,11 @@ class CycleLease:
             select = await self._send(CommandKind.SELECT_PROGRAM, self.program)
             start: CommandResult | None = None
             if select.accepted and self.alive:
-                self._last_cycle_count = self._status.latest.cycle_count
                 self._start_sent = True
                 start = await self._send(CommandKind.START)
+                # The PLC resets its counters at START: count from zero, in readings after it.
+                self._last_cycle_count = 0
+                self._count_from_ns = self._last_command_ns
             outcome = start or select
             if start is None and select.accepted:
                 outcome = _refused(
@@ -716,7 +767,7 @@ class CycleLease:
                 return LeaseEnd.ROBOT_FAULT, f"robot fault (code {status.robot_fault_code})"
             if _moving(status):
                 self._seen_running = True
-            elif self._seen_running and not self._lock.locked():
+            elif self._seen_running and status.known and not self._lock.locked():
                 return LeaseEnd.STOPPED_OUTSIDE, f"the robot stopped ({status.robot_mode.value})"
         if self._held_since_ns is None and now_ns >= self._expires_mono_ns:
             return LeaseEnd.EXPIRED, "expired"
@@ -726,11 +777,17 @@ class CycleLease:
         return None
 
     def _count_cycles(self, status: CellStatus) -> None:
-        count = status.cycle_count
+        if not status.known or status.read_at_mono_ns < self._count_from_ns:
+            # An unknown reading (zeros) is neither a reset nor a count, and one read before
+            # the START took effect still shows the run before this one.
+            return
+        count = status.cycle_count & _U16
         last = self._last_cycle_count
         if last is not None:
-            # A count below the last one means the PLC reset it at START (or it wrapped).
-            self._cycles_done += count - last if count >= last else count
+            delta = (count - last) & _U16  # the counter is 16-bit: a wrap still counts
+            if delta >= _U16_HALF:
+                delta = count  # it went back: the PLC reset it at this lease's START
+            self._cycles_done += delta
         self._last_cycle_count = count
 
     async def watch(self) -> None:

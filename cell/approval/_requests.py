@@ -21,6 +21,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from cell._alarmcaps import ActiveAlarms
 from cell._approvalcaps import AskOutcome, LeaseOffer
 from cell._approvaltypes import (
     ApprovalAction,
@@ -36,7 +37,15 @@ from cell._approvaltypes import (
 from cell._clock import Clock
 from cell._feed import Feed
 from cell._runtime import ServiceTasks
-from cell._types import AuditEntryDraft, CellMode, CellStatus, CommandKind, SafetySnapshot
+from cell._types import (
+    AuditEntryDraft,
+    CellMode,
+    CellStatus,
+    CommandKind,
+    CommandOutcome,
+    CommandResult,
+    SafetySnapshot,
+)
 from cell.approval._identity import (
     LEDGER_DOWN,
     CredentialUse,
@@ -53,7 +62,9 @@ from cell.approval._leases import (
     LeasePolicy,
     LeaseRegistry,
     ProgramTiming,
+    alarm_precondition,
     cell_precondition,
+    fault_reset_precondition,
 )
 from cell.approval._motion import GuardPolicy, MotionGuard
 from cell.approval._store import ApprovalStore
@@ -88,8 +99,9 @@ POLICIES: Mapping[ApprovalAction, ActionPolicy] = {
     ApprovalAction.RESUME_AFTER_TRIP: ActionPolicy(
         ApprovalAction.RESUME_AFTER_TRIP, executable=True
     ),
-    # No lease kind carries these yet (and DriveCommand is not granted): asking is refused.
-    ApprovalAction.FAULT_RESET: ActionPolicy(ApprovalAction.FAULT_RESET, executable=False),
+    # A robot fault reset (never a safety reset): executed by this service once signed.
+    ApprovalAction.FAULT_RESET: ActionPolicy(ApprovalAction.FAULT_RESET, executable=True),
+    # DriveCommand is not granted yet: asking is refused.
     ApprovalAction.DRIVE_ENABLE: ActionPolicy(ApprovalAction.DRIVE_ENABLE, executable=False),
 }
 
@@ -138,6 +150,7 @@ class ApprovalService:
         expiry_s: float,
         policies: Mapping[ApprovalAction, ActionPolicy] = POLICIES,
         lease_policy: LeasePolicy | None = None,
+        alarms: Feed[ActiveAlarms | None],
         timings: Mapping[int, ProgramTiming] | None = None,
         guard_policy: GuardPolicy | None = None,
         frames: FrameIssuer | None = None,
@@ -151,6 +164,8 @@ class ApprovalService:
         self._record = record
         self._programs = frozenset(programs)
         self._timings: dict[int, ProgramTiming] = dict(timings or {})
+        # The active alarms as the alarms service shows them; None while it cannot be reached.
+        self._alarms = alarms
         self._guard_policy = guard_policy
         self._guard: MotionGuard | None = None
         self._expiry_ns = round(expiry_s * 1e9)
@@ -285,10 +300,13 @@ class ApprovalService:
         policy = self._policies.get(request.action)
         if policy is None or not policy.executable:
             return f"{request.action.value} cannot be approved and executed by this version"
-        if request.program not in self._programs:
+        if request.action is ApprovalAction.FAULT_RESET:
+            if request.program or request.runs != 1:
+                return "a fault reset names no program and runs once (program 0, runs 1)"
+        elif request.program not in self._programs:
             known = ", ".join(str(p) for p in sorted(self._programs))
             return f"program {request.program} is not one of this cell's programs ({known})"
-        if not 1 <= request.runs <= MAX_RUNS:
+        elif not 1 <= request.runs <= MAX_RUNS:
             return f"runs must be 1..{MAX_RUNS}, got {request.runs}"
         if request.via not in VIAS:
             return f"via must be one of {', '.join(sorted(VIAS))}, got {request.via!r}"
@@ -312,7 +330,7 @@ class ApprovalService:
             request.requester, person=normalize_user_name(request.requester.person)
         )
         request = dataclasses.replace(request, requester=requester)
-        why_not = self._check_request(request)
+        why_not = self._check_request(request) or self._request_precondition(request.action)
         if why_not:
             self._counts["refused"] += 1
             await self._audit_quietly(
@@ -505,7 +523,7 @@ class ApprovalService:
                         f"four-eyes: {person} asked for this, so another person must approve it",
                         record,
                     )
-                why_not = cell_precondition(self._safety.latest, self._status.latest)
+                why_not = self._precondition(record.request.action)
                 if why_not:
                     return await refuse(
                         "precondition",
@@ -545,13 +563,78 @@ class ApprovalService:
                 decided_terminal=terminal,
             )
             assert stored is not None  # the lock is held and the state was pending
+            reset = False
             if stored.state is ApprovalState.APPROVED:
-                self._mint(stored, person, terminal)
+                reset = stored.request.action is ApprovalAction.FAULT_RESET
+                if not reset:
+                    self._mint(stored, person, terminal)
                 self._counts["approved"] += 1
             else:
                 self._counts["rejected"] += 1
         await self._notify()
+        if reset:
+            outcome = await self._reset_fault(stored, person, terminal)
+            settled = self._store.get(approval_id) or stored
+            return Decision(True, f"{stored.state.value}; fault reset {outcome}", settled)
         return Decision(True, stored.state.value, stored)
+
+    def _request_precondition(self, action: ApprovalAction) -> str:
+        """Why the cell cannot take a request for `action` now, or "" (checked again at
+        signing and at execution). A run is asked for only once safety is ok (the jobs
+        service waits for that), so only the alarms are checked here for one."""
+        if action is ApprovalAction.FAULT_RESET:
+            return fault_reset_precondition(
+                self._safety.latest, self._status.latest, self._alarms.latest
+            )
+        return alarm_precondition(self._alarms.latest)
+
+    def _precondition(self, action: ApprovalAction) -> str:
+        """Why the cell is not ready for `action` now (at signing), or ""."""
+        safety, status, alarms = self._safety.latest, self._status.latest, self._alarms.latest
+        if action is not ApprovalAction.FAULT_RESET:
+            return cell_precondition(safety, status, alarms)
+        return fault_reset_precondition(safety, status, alarms)
+
+    async def _reset_fault(self, record: ApprovalRecord, approver: str, terminal: str) -> str:
+        """Execute a signed robot fault reset once: durably executing first, then FAULT_RESET."""
+        approval_id = record.approval_id
+        why_not = await self.begin_execution(approval_id)
+        if why_not:
+            return f"not sent: {why_not}"
+        why_not = fault_reset_precondition(
+            self._safety.latest, self._status.latest, self._alarms.latest
+        )
+        if why_not:
+            result = CommandResult(CommandOutcome.REJECTED_NOT_READY, f"not sent: {why_not}")
+        else:
+            frame = self._frames.frame(
+                approver, terminal, approval_id, self._safety.latest, CellMode.AUTO
+            )
+            try:
+                result = await asyncio.wait_for(
+                    self._port.execute(CommandKind.FAULT_RESET, frame),
+                    self._lease_policy.frame_deadline_s + 1.0,
+                )
+            except Exception as err:  # the gateway died or hung mid-call: its fate is unknown
+                result = CommandResult(
+                    CommandOutcome.LINK_DOWN, f"the PLC gateway could not be reached: {err!r}"
+                )
+        await self.end_execution(
+            approval_id,
+            started=True,
+            succeeded=result.accepted,
+            cancelled=False,
+            reason=result.detail or result.outcome.value,
+        )
+        await self._audit_quietly(
+            "approval.fault_reset",
+            result.outcome.value,
+            self._store.get(approval_id) or record,
+            record.request,
+            person=approver,
+            extra={"detail": result.detail, "terminal": terminal},
+        )
+        return result.outcome.value
 
     def _mint(self, record: ApprovalRecord, approver: str, terminal: str) -> CycleLease:
         lease = CycleLease(
@@ -571,6 +654,7 @@ class ApprovalService:
             execution=self,
             policy=self._lease_policy,
             timing=self._timings.get(record.request.program),
+            alarms=self._alarms,
         )
         self._registry.add(lease)
         return lease

@@ -11,8 +11,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterable
 
+from cell._alarmcaps import ActiveAlarms
 from cell._approvalcaps import (
     ApprovalDeskServer,
     ApprovalRequestsServer,
@@ -21,9 +22,10 @@ from cell._approvalcaps import (
 )
 from cell._caps import CellCommandClient
 from cell._clock import Clock
+from cell._config import ProgramSpec
 from cell._errors import CapabilityError, CapabilityRevoked
 from cell._feed import Feed
-from cell._mirror import mirror_safety, mirror_status, unknown_safety
+from cell._mirror import mirror_alarms, mirror_safety, mirror_status, unknown_safety
 from cell._runtime import Exports, Grants, ServiceContext
 from cell._types import (
     CellStatus,
@@ -39,7 +41,7 @@ from cell.approval._identity import (
     identity_db_path,
     sim_hasher,
 )
-from cell.approval._leases import FrameIssuer, LeasePolicy
+from cell.approval._leases import FrameIssuer, LeasePolicy, ProgramTiming
 from cell.approval._requests import ApprovalService
 from cell.approval._store import ApprovalStore, approvals_db_path
 from cell.approval._useradmin import UserAdminService
@@ -85,6 +87,14 @@ class _GrantedCommandPort:
             return await self._client.execute(kind, frame, program)
 
 
+def program_timings(programs: Iterable[ProgramSpec]) -> dict[int, ProgramTiming]:
+    """What a lease needs to know of each configured program: its cycle time and how it stops."""
+    return {
+        spec.number: ProgramTiming(cycle_s=spec.cycle_s, stop_at_cycle_end=spec.stop_at_cycle_end)
+        for spec in programs
+    }
+
+
 async def _first_state(feed: Feed[SafetySnapshot], status: Feed[CellStatus], clock: Clock) -> None:
     # Recovery records the cell's state in the ledger; give the mirrors a moment to fill in.
     waited = 0.0
@@ -127,6 +137,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         mirror_safety(context.grants, safety, clock, settings.plc_data_age_limit_ms)
     )
     context.tasks.create_task(mirror_status(context.grants, status, clock))
+    # The alarm list: unknown (None) until the alarms service, which starts after this one, is up.
+    alarms: Feed[ActiveAlarms | None] = Feed(None)
+    context.tasks.create_task(mirror_alarms(context.grants, alarms, clock))
     record = context.recorder()
     hasher = sim_hasher() if settings.sim else default_hasher()
     identity_store = IdentityStore(
@@ -147,15 +160,20 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             clock=clock,
             port=_GrantedCommandPort(context.grants, clock, frames),
             frames=frames,
+            alarms=alarms,
             safety=safety,
             status=status,
             record=record,
-            programs=settings.programs,
+            programs=tuple(spec.number for spec in settings.programs),
             expiry_s=settings.approval_expiry_s,
+            timings=program_timings(settings.programs),
         ) as approvals:
             log.info(
                 "approval service up",
-                extra={"programs": list(settings.programs), "expiry_s": settings.approval_expiry_s},
+                extra={
+                    "programs": [spec.number for spec in settings.programs],
+                    "expiry_s": settings.approval_expiry_s,
+                },
             )
             yield Exports(
                 servers={

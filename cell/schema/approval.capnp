@@ -148,6 +148,9 @@ struct LeaseInfo {
   approver @6 :Text;
   cyclesDone @7 :UInt32;
   started @8 :Bool;
+  held @9 :Bool;
+  # The cycle is held through this lease: its lifetime does not run meanwhile, and
+  # `expiresAtNs` moves on by the time held.
 }
 
 interface ApprovalDesk {

@@ -163,6 +163,10 @@ interface JobOrders {
   # The cell was stopped from outside the jobs service (the console's cell Stop, sent through
   # the holder's own Stop): a job that was running or held is no longer moving, and resuming it
   # needs a fresh approval. Tells the jobs service what happened; commands nothing.
+  requestFaultReset @7 (actor :Common.Actor) -> (result :TransitionResult, approvalId :Text);
+  # Ask for a robot fault reset (FAULT_RESET: the robot controller's fault only, never a safety
+  # reset) on the actor's behalf. Only asks: the approval service executes it once a second
+  # person has signed. `approvalId` names the request when it was accepted.
 }
 
 interface JobResults {

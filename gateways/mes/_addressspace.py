@@ -255,9 +255,10 @@ def _argument(name: str, kind: ua.VariantType, description: str) -> ua.Argument:
 
 async def _write_work_master(control: Node, settings: Settings, ns: Namespaces) -> None:
     work_master = structure("ISA95WorkMasterDataType")
+    # The MES picks a program by its ID (the number, as text); the Description is its name.
     programs = [
-        work_master(ID=str(number), Description=ua.LocalizedText(f"Robot program {number}"))
-        for number in settings.programs
+        work_master(ID=str(spec.number), Description=ua.LocalizedText(spec.name))
+        for spec in settings.programs
     ]
     node = await control.get_child(f"{ns.isa95}:WorkMaster")
     await node.write_value(ua.Variant(programs, ua.VariantType.ExtensionObject))

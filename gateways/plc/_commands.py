@@ -117,6 +117,13 @@ class _StopInFlight:
 
     outcome: asyncio.Future[_Verdict]
     write_index: int | None = None
+    # The write went out without an error (the PLC has the request).
+    written: bool = False
+    # The ledger entry sent alongside the write (awaited once the stop has its outcome).
+    sending_record: asyncio.Future[_Receipt] | None = None
+    # Who asked for it, as the record sent alongside the write names them.
+    actor: Actor | None = None
+    reason: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -343,24 +350,38 @@ class CommandExecutor:
         view: PlcView,
         stop_generation: int,
     ) -> CommandResult:
-        # Recorded before anything is written: a command the ledger cannot hold does not run.
-        receipt = await self._ledger(
-            self._entry(kind, frame, program, view, "dispatched", "Passed the frame checks.")
-        )
-        if not receipt.recorded:
-            self._rejected += 1
-            return CommandResult(
-                CommandOutcome.REJECTED_AUDIT_UNAVAILABLE,
-                f"Not executed: the audit ledger could not record the command ({receipt.error}).",
+        dispatch_seq = 0
+
+        async def record(seq: int) -> _Verdict | None:
+            # Recorded with the CMD_SEQ it will carry, after the number is chosen and before
+            # anything is written: a command the ledger cannot hold does not run, and a crash
+            # right after the write still leaves the ledger saying which number it was.
+            nonlocal dispatch_seq
+            entry = self._entry(
+                kind, frame, program, self._view(), "dispatched", "Passed the frame checks."
             )
-        # The ledger call took time: check again what might have changed meanwhile.
-        now_ns = self._clock.monotonic_ns()
-        view = self._view()
-        verdict = self._recheck(kind, frame, view, now_ns, stop_generation)
-        if verdict is not None:
-            return await self._reject(kind, frame, program, verdict, view, receipt.ledger_seq)
-        verdict = await self._handshake(kind, program, frame.speed_override_pct, stop_generation)
-        return await self._finish(kind, frame, program, verdict, view, receipt.ledger_seq)
+            entry.parameters["cmd_seq"] = seq
+            receipt = await self._ledger(entry)
+            if not receipt.recorded:
+                return _Verdict(
+                    CommandOutcome.REJECTED_AUDIT_UNAVAILABLE,
+                    "Not executed: the audit ledger could not record the command "
+                    f"({receipt.error}).",
+                )
+            dispatch_seq = receipt.ledger_seq
+            # The ledger call took time: check again what might have changed meanwhile.
+            now_ns = self._clock.monotonic_ns()
+            return self._recheck(kind, frame, self._view(), now_ns, stop_generation)
+
+        verdict = await self._handshake(
+            kind, program, frame.speed_override_pct, stop_generation, before_write=record
+        )
+        if verdict.outcome is CommandOutcome.REJECTED_AUDIT_UNAVAILABLE:
+            self._rejected += 1
+            return CommandResult(verdict.outcome, verdict.detail)
+        if not dispatch_seq:  # refused before a number was chosen (CMD_SEQ unreadable)
+            return await self._reject(kind, frame, program, verdict, view)
+        return await self._finish(kind, frame, program, verdict, view, dispatch_seq)
 
     def _recheck(
         self,
@@ -389,8 +410,11 @@ class CommandExecutor:
         speed_pct: int,
         stop_generation: int | None,
         stop: _StopInFlight | None = None,
+        before_write: Callable[[int], Awaitable[_Verdict | None]] | None = None,
     ) -> _Verdict:
         """Write one command and follow it to the PLC's verdict (DESIGN §4.1).
+
+        `before_write` gets the CMD_SEQ chosen and may refuse (its verdict) before the write.
 
         `stop_generation` is None for a stop (which comes with its `stop` record); for anything
         else a newer stop pre-empts it. A stop does not read CMD_SEQ first when the gateway
@@ -447,6 +471,12 @@ class CommandExecutor:
             if self._known_cmd_seq is not None and self._known_cmd_seq != current_seq:
                 current_seq = self._known_cmd_seq
             seq = next_cmd_seq(current_seq, CMD_ACK_SEQ.value(before))
+            if before_write is not None:
+                # Reserved first: a stop on its fast path meanwhile takes the number after it.
+                self._known_cmd_seq = seq
+                refusal = await before_write(seq)
+                if refusal is not None:
+                    return refusal
             written = await self._write(kind, seq, request(seq), stop)
         if isinstance(written, _Verdict):
             return written
@@ -474,6 +504,12 @@ class CommandExecutor:
             self._last_stop_write_index = write_index
         try:
             if kind is CommandKind.STOP:
+                if stop is not None:
+                    # Recorded alongside the write, never before it: a stop does not wait for
+                    # the ledger, yet a crash right after it leaves its number on record.
+                    stop.sending_record = asyncio.ensure_future(
+                        self._ledger(_stop_sending_entry(seq, self._view(), stop))
+                    )
                 await self._link.write_urgent(address, values)
             else:
                 await self._link.write_block(address, values)
@@ -494,6 +530,8 @@ class CommandExecutor:
                 cmd_seq=seq,
             )
         self._last_cmd_seq = seq
+        if stop is not None:
+            stop.written = True
         try:
             read_back = await self._link.read_back(address, len(values))
         except PlcError as err:
@@ -664,7 +702,9 @@ class CommandExecutor:
         if job is not None and joined:
             verdict = await asyncio.shield(job.outcome)
         else:
-            job = _StopInFlight(asyncio.get_running_loop().create_future())
+            job = _StopInFlight(
+                asyncio.get_running_loop().create_future(), actor=actor, reason=reason
+            )
             self._stop_job = job
             try:
                 verdict = await self._deliver_stop(job)
@@ -706,7 +746,9 @@ class CommandExecutor:
             )
         else:
             verdict = await self._handshake(CommandKind.STOP, None, 0, None, job)
-        if job.write_index is None:
+        if job.sending_record is not None:
+            await job.sending_record
+        if not job.written:
             _log.error("a stop could not be written to the PLC: %s", verdict.detail)
             await self._on_stop_undelivered()
         return verdict
@@ -881,6 +923,23 @@ def _frame_parameters(frame: CommandFrame, view: PlcView) -> dict[str, object]:
     if frame.source.terminal:
         parameters["terminal"] = frame.source.terminal
     return parameters
+
+
+def _stop_sending_entry(seq: int, view: PlcView, stop: _StopInFlight) -> AuditEntryDraft:
+    actor = stop.actor or Actor(service="")
+    return AuditEntryDraft(
+        action="cell.command.stop",
+        result="sending",
+        person=actor.person,
+        parameters={
+            "cmd_seq": seq,
+            "reason": stop.reason,
+            "source_service": actor.service,
+            "detail": "The stop is being written to the PLC.",
+        },
+        cell_mode=view.safety.mode.value,
+        safety_revision=view.safety.revision,
+    )
 
 
 def _verdict_parameters(verdict: _Verdict) -> dict[str, object]:

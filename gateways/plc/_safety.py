@@ -381,5 +381,5 @@ def derive_cell_status(
     )
     if unchanged:
         # Same fields: keep the read they were first seen in (see CellStatus.read_at_mono_ns).
-        return previous
+        return dataclasses.replace(candidate, read_at_mono_ns=previous.read_at_mono_ns)
     return dataclasses.replace(candidate, revision=previous.revision + 1)

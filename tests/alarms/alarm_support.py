@@ -22,6 +22,7 @@ def snapshot(*reasons: SafetyReason, mode: CellMode = CellMode.AUTO) -> SafetySn
         taken_at_ns=0,
         event_counter=0,
         link_up=SafetyReason.LINK_DOWN not in reasons,
+        checked_at_mono_ns=1,  # checked by the gateway: the engine's inputs are a live copy
     )
 
 

@@ -90,6 +90,20 @@ def test_latched_estop_stays_until_reset_and_reset_needs_the_cause_gone() -> Non
     assert not_latched.refusal is ActionRefusal.NOT_LATCHED
 
 
+def test_a_latched_safety_alarm_cannot_be_reset_while_the_plc_cannot_be_read() -> None:
+    engine = engine_on(FakeClock())
+    engine.update(inputs(R.ESTOP))
+    engine.update(inputs(R.LINK_DOWN))  # the e-stop reads as gone only because nothing is read
+    refused, _ = engine.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR, "looks fine")
+    assert refused.refusal is ActionRefusal.CONDITION_PRESENT
+    assert "cannot be read" in refused.reason
+    info = engine.info(ESTOP)
+    assert info is not None and info.latched
+    engine.update(inputs())  # the link is back and the cause is really gone
+    done, _ = engine.act(ESTOP, AlarmAction.RESET, "op1", OPERATOR, "inspected")
+    assert done.done
+
+
 def test_unacked_latched_alarm_after_reset_still_wants_its_ack() -> None:
     engine = engine_on(FakeClock())
     engine.update(inputs(R.ESTOP))

@@ -42,7 +42,8 @@ async def test_a_killed_service_raises_the_restart_alarm(launcher: Launcher) -> 
     pid = launcher.statistics()["services"]["jobs"]["pid"]  # type: ignore[index]
     os.kill(pid, signal.SIGKILL)
     alarm = await _wait_alarm(launcher, "supervisor.service_restarted")
-    assert "restarted" in alarm.text  # type: ignore[attr-defined]
+    # The operator is told which service it was, not only that one restarted.
+    assert alarm.text == "A supervisor service restarted (jobs)"  # type: ignore[attr-defined]
 
 
 async def test_a_tampered_ledger_raises_the_verify_alarm(launcher: Launcher) -> None:

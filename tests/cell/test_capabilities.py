@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import os
 import signal
 import time
@@ -206,3 +207,35 @@ async def _revocable_safety(launcher: Launcher) -> Any:
 
     target = launcher._instances["gateways.plc"].exports["safetyState"]
     return revocable(schema.safety.SafetyState, target, "safetyState for a test")
+
+
+async def test_a_late_stop_frame_with_a_reused_seq_is_executed_by_the_plc(
+    launcher: Launcher, mock_plc: MockPlc
+) -> None:
+    """A stop is never refused for its frame: past its deadline, its seq already used, the
+    PLC still executes it (checked on the mock's own journal), and the ledger says what the
+    frame checks would have said."""
+    safety = await _safety(launcher, holder="cell.approval")
+    command = CellCommandClient(await _holder_cap(launcher, "cell.approval", "cellCommand"))
+    snapshot = await _wait_safety(safety, ok=True)
+    home = await command.execute(CommandKind.HOME, _frame(50, snapshot.revision))
+    assert home.accepted, home.detail
+    mock_plc.request({"op": "inject", "kind": "local-start", "args": {"program": 5}})
+    # The approval service's guard would stop this hand start too; the frame goes first.
+    issued = time.monotonic_ns() - 5_000_000_000
+    stale = dataclasses.replace(
+        _frame(50, snapshot.revision), issued_ns=issued, deadline_ns=issued + 1_000_000_000
+    )
+    before = max((e["index"] for e in mock_plc.journal()), default=0)
+    result = await command.execute(CommandKind.STOP, stale)
+    assert result.accepted, result.detail
+    stops = [e for e in mock_plc.journal(since=before) if e["command_name"] == "STOP"]
+    assert stops and stops[0]["result"] == "OK" and stops[0]["source"] == "supervisor"
+    paths = ledger_paths(launcher._settings.state_dir)
+    entry = next(
+        r
+        for r in reversed(search(paths.db, action_prefix="cell.command.stop"))
+        if r.result == "accepted" and r.parameters.get("frame_seq") == 50
+    )
+    assert entry.parameters["frame_seq_reused"] is True
+    assert entry.parameters["frame_late_ms"] >= 3900

@@ -2,7 +2,8 @@
 
 Whatever dies when, an approval never executes twice, no program is selected or started without
 an approval a person signed, and the ledger verifies. Fifty kills, each at a random moment of a
-job's way from request to running.
+job's way from request to running. The mock PLC's own journal of what it executed is the evidence
+from the other side: every command it took from the supervisor is in the ledger by its CMD_SEQ.
 """
 
 from __future__ import annotations
@@ -26,7 +27,9 @@ from cell._approvaltypes import Signature
 from cell._jobcaps import JobOrdersClient
 from cell._jobtypes import JobOrder, JobState, Transition
 from cell._launcher import Launcher
-from cell.audit import ledger_paths, search, verify
+from cell.audit import LedgerRecord, ledger_paths, search, verify
+from tests.cell_flow import cross_check, supervisor_commands
+from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -86,7 +89,7 @@ async def fast_restarting_launcher(sim_settings: Settings) -> AsyncIterator[Laun
 
 
 async def test_sigkill_at_random_points_never_executes_an_approval_twice(
-    fast_restarting_launcher: Launcher,
+    fast_restarting_launcher: Launcher, sim_settings: Settings
 ) -> None:
     launcher = fast_restarting_launcher
     rng = random.Random(20261212)
@@ -124,7 +127,22 @@ async def test_sigkill_at_random_points_never_executes_an_approval_twice(
         await jobs.call(lambda j, i=job_id: j.control(requester, i, Transition.ABORT, "crash loop"))
 
     assert sum(victims_killed.values()) == KILLS
-    _assert_ledger_invariants(launcher)
+    mock = MockPlc(sim_settings.mockplc_control, "127.0.0.1", sim_settings.plc_port)
+    records, journal, problems = await _settled_cross_check(sim_settings, mock)
+    executed = supervisor_commands(journal)
+    total = sum(executed.values())
+    other = total - executed["SELECT_PROGRAM"] - executed["START"] - executed["STOP"]
+    ok_starts = supervisor_commands(e for e in journal if e["result"] == "OK")["START"]
+    crashes = sum(1 for r in records if r.action == "service.crash")
+    print(
+        f"\ncrash loop: {sum(victims_killed.values())} kills {dict(victims_killed)}, "
+        f"{crashes} crashes ledgered; the mock executed {total} supervisor commands: "
+        f"{executed['SELECT_PROGRAM']} selects, {executed['START']} starts "
+        f"({ok_starts} OK), {executed['STOP']} stops, {other} other; "
+        f"{len(problems)} disagreements with the ledger"
+    )
+    _assert_ledger_invariants(sim_settings, records)
+    assert not problems, "the mock's journal and the ledger disagree:\n" + "\n".join(problems)
 
 
 async def _past_approval(jobs: _Holder, job_id: str) -> bool:
@@ -143,11 +161,30 @@ async def _kill_after(launcher: Launcher, victim: str, delay_s: float) -> str:
     return victim
 
 
-def _assert_ledger_invariants(launcher: Launcher) -> None:
-    paths = ledger_paths(launcher._settings.state_dir)
+async def _settled_cross_check(
+    settings: Settings, mock: MockPlc, timeout_s: float = 5.0
+) -> tuple[list[LedgerRecord], list[dict[str, object]], list[str]]:
+    """The ledger, the mock's journal and what they disagree on, once the cell has settled.
+
+    An outcome is ledgered a moment after the PLC acted, so a disagreement is read again for a
+    few seconds before it counts. The ledger is read first: what it says the PLC accepted is then
+    in the journal read after it.
+    """
+    db = ledger_paths(settings.state_dir).db
+    deadline = time.monotonic() + timeout_s
+    while True:
+        records = search(db, limit=1_000_000)
+        journal = mock.journal(since=0)
+        problems = cross_check(records, journal)
+        if not problems or time.monotonic() > deadline:
+            return records, journal, problems
+        await asyncio.sleep(0.2)
+
+
+def _assert_ledger_invariants(settings: Settings, records: list[LedgerRecord]) -> None:
+    paths = ledger_paths(settings.state_dir)
     report = verify(paths.db, paths.key)
     assert report.ok, report
-    records = search(paths.db, limit=1_000_000)
     approved = {r.approval_id: r.seq for r in records if r.action == "approval.approve"}
     dispatched: Counter[tuple[str, str]] = Counter()
     for record in records:

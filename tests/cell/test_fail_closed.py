@@ -11,6 +11,7 @@ UA, the mock's journal and registers, the ledger.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import signal
 import time
 from collections.abc import Iterator
@@ -28,11 +29,13 @@ from tests.cell_flow import (
     RUNNING,
     Operators,
     executed_since,
+    job_of,
     job_where,
     journal_index,
     ledger,
     make_safe,
     mock_of,
+    pending_for,
     signal_service,
 )
 from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
@@ -246,3 +249,97 @@ def _corrupt(cell: RunningCell, operators: Operators, kind: str) -> None:
     # The lease's stop, and perhaps the no-lease guard's for the unreadable status: stops only.
     assert {e["command_name"] for e in executed_since(mock, before)} == {"STOP"}
     assert operators.op1.post(f"/api/jobs/{job_id}/abort", json={}).status_code == 200
+
+
+def test_a_latched_alarm_not_yet_reset_refuses_the_signature_naming_it(
+    cell: RunningCell,
+) -> None:
+    make_safe(cell)
+    with Operators.of(cell) as operators:
+        _latched(cell, operators)
+
+
+def _latched(cell: RunningCell, operators: Operators) -> None:
+    mock = mock_of(cell)
+    created = operators.op1.post(
+        "/api/jobs", json={"id": "LATCH-1", "program": 1, "runs_planned": 2, "start": True}
+    )
+    assert created.status_code == 201, created.text
+    approval = wait_for(lambda: pending_for(operators.op1, "LATCH-1"), 15, what="pending")
+    # E-stop, released, physically reset at the cell: the PLC is safe again ...
+    mock.inject("estop")
+    wait_for(lambda: _alarm(operators.op2, "safety.estop"), 5, what="the e-stop alarm")
+    mock.clear("estop")
+    mock.request({"op": "inject", "kind": "safety-reset", "args": {}})
+    wait_for(lambda: _safety(operators.op2)["ok"], 10, what="the PLC safe again")
+    # ... but nobody has reset the latched alarm in the console.
+    alarm = _alarm(operators.op2, "safety.estop")
+    assert alarm is not None and alarm["latched"]
+    before = journal_index(mock)
+    refused = operators.op2.post(
+        f"/api/approvals/{approval['id']}/approve", json={"password": "op2-sim"}
+    )
+    assert refused.status_code in (403, 409), refused.text
+    assert "Emergency stop pressed (safety.estop)" in refused.json()["error"]
+    assert executed_since(mock, before) == [], "nothing reached the PLC"
+    reset = operators.op2.post("/api/alarms/safety.estop/reset", json={"comment": "inspected"})
+    assert reset.status_code == 200, reset.text
+    wait_for(
+        lambda: not ((a := _alarm(operators.op2, "safety.estop")) and a["latched"]),
+        5,
+        what="the latch reset",
+    )
+    signed = wait_for(
+        lambda: (
+            (
+                r := operators.op2.post(
+                    f"/api/approvals/{approval['id']}/approve", json={"password": "op2-sim"}
+                )
+            ).status_code
+            == 200
+            and r
+        ),
+        5,
+        what="the signature accepted once the alarm is reset",
+    )
+    assert signed.json()["state"] == "approved"
+    wait_for(
+        lambda: job_where(operators.op1, "LATCH-1", "Ended"),
+        30,
+        what=f"the job ended ({job_of(operators.op1, 'LATCH-1')['history'][-3:]})",
+    )
+
+
+@pytest.fixture
+def strict_cell(tmp_path: Path) -> Iterator[RunningCell]:
+    """A cell at the production data-age limit of 200 ms (the other test cells run at 500)."""
+    settings = dataclasses.replace(make_sim_settings(tmp_path / "state"), plc_data_age_limit_ms=200)
+    with start_cell(settings, tmp_path / "cell-run.log") as running:
+        yield running
+
+
+def test_a_slow_plc_gets_the_stop_at_once_not_after_the_link_times_out(
+    strict_cell: RunningCell,
+) -> None:
+    cell = strict_cell
+    wait_for(lambda: _safety(cell.client())["ok"], 15, what="safe")
+    with Operators.of(cell) as operators:
+        operators.run_job(cell, "SLOW-1", program=5, runs=20)
+        mock = mock_of(cell)
+        before = journal_index(mock)
+        injected = time.monotonic_ns()
+        # Every answer 250 ms late: the data is stale, yet the link (0.3 s timeout) stays up.
+        mock.inject("latency", latency_ms=250)
+        try:
+            wait_for(lambda: executed_since(mock, before), 5, what="a stop at the PLC")
+            stop = executed_since(mock, before)[0]
+            assert (stop["command_name"], stop["result"]) == ("STOP", "OK")
+            reached_ms = (stop["monotonic_ns"] - injected) / 1e6
+            print(
+                f"\nlatency 250 ms, limit 200 ms: the stop reached the PLC in {reached_ms:.0f} ms"
+            )
+            assert reached_ms < 500
+        finally:
+            mock.clear("latency")
+        wait_for(lambda: _safety(operators.op1)["ok"], 15, what="safe again")
+        assert operators.op1.post("/api/jobs/SLOW-1/abort", json={}).status_code == 200

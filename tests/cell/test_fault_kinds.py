@@ -28,8 +28,9 @@ SAFETY_FAULTS: list[tuple[list[str], set[str]]] = [
     (["blackhole"], {"data_stale", "link_down"}),
     (["latency", "600"], {"data_stale", "link_down"}),
     (["truncate"], {"data_stale", "link_down"}),
-    (["modbus-exception", "4"], {"link_down"}),
-    (["modbus-exception", "6"], {"link_down"}),
+    # The PLC answers, refusing: not a lost link (the exception is named in the detail).
+    (["modbus-exception", "4"], {"plc_read_refused"}),
+    (["modbus-exception", "6"], {"plc_read_refused"}),
     (["corrupt-image", "inverse"], {"image_corrupt"}),
     (["corrupt-image", "invalid"], {"status_invalid"}),
     (["corrupt-image", "version"], {"map_version_unknown"}),
@@ -75,6 +76,18 @@ def test_each_safety_fault_is_unsafe_with_a_named_reason(
     assert injected.returncode == 0, injected.stderr
     status = wait_for(lambda: _unsafe_with(shared_cell, expected), 5, what=f"{fault} → {expected}")
     assert status["safety"]["reason_texts"], "every reason comes with words for the operator"
+    _restore(shared_cell)
+
+
+def test_a_modbus_exception_is_named_to_the_operator(shared_cell: RunningCell) -> None:
+    _restore(shared_cell)
+    assert shared_cell.mockplc("inject", "modbus-exception", "6").returncode == 0
+    status = wait_for(
+        lambda: _unsafe_with(shared_cell, {"plc_read_refused"}), 5, what="the read refused"
+    )
+    assert status["safety"]["reason_texts"] == ["PLC refuses the status read"]
+    assert "Modbus exception 6 (server device busy)" in status["safety"]["detail"]
+    assert status["link"]["up"], "the PLC answers: its link is up"
     _restore(shared_cell)
 
 

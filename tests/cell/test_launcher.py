@@ -15,7 +15,7 @@ import pytest
 
 from cell import Settings
 from cell.audit import ledger_paths, search, verify
-from tests.conftest import ROOT, RunningCell, wait_for
+from tests.conftest import ROOT, RunningCell, start_cell, wait_for
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -120,6 +120,20 @@ def test_sigkill_of_the_launcher_leaves_no_process(running_cell: RunningCell) ->
     running_cell.process.send_signal(signal.SIGKILL)
     running_cell.process.wait(timeout=10)
     wait_for(lambda: not any(_alive(pid) for pid in pids), 5, what="no process left")
+    # The next start on the same state folder records that the last one never stopped cleanly.
+    settings = running_cell.settings
+    with start_cell(settings, Path(settings.state_dir).parent / "again.log"):
+        paths = ledger_paths(settings.state_dir)
+        entry = wait_for(
+            lambda: next(
+                (r for r in search(paths.db, limit=1000) if r.action == "launcher.unclean_stop"),
+                None,
+            ),
+            10,
+            what="the unclean stop in the ledger",
+        )
+        assert entry.parameters["previous_launcher_pid"] == info["launcher_pid"]
+        assert "jobs" in entry.parameters["services"]
 
 
 def test_audit_verify_cli_names_the_first_edited_entry(running_cell: RunningCell) -> None:

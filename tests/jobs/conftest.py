@@ -26,6 +26,7 @@ from cell import (
     RobotMode,
     SafetyReason,
     SafetySnapshot,
+    Settings,
     StopCause,
 )
 from cell._approvalcaps import AskResult, LeaseGrant
@@ -36,7 +37,8 @@ from jobs import JobBook, JobOrderControl, JobStore, Sequencer
 ACCEPTED = CommandResult(CommandOutcome.ACCEPTED, "")
 OPERATOR = Actor(service="web", person="olga", terminal="console-1")
 MES = Actor(service="gateways.mes", person="mes-line-3", terminal="opc-session-7")
-PROGRAMS = (1, 2, 3, 4, 5)
+# The sim cell's programs, 1 pick-and-place .. 6 long-weld.
+PROGRAMS = Settings().programs
 
 
 async def settle(rounds: int = 60) -> None:
@@ -78,8 +80,13 @@ def cell_status(
     held: bool = False,
     program: int = 1,
     faulted: bool = False,
+    known: bool = True,
+    read_at_ns: int = 0,
 ) -> CellStatus:
-    """A cell status reading with the counters of the current program run."""
+    """A cell status reading with the counters of the current program run; `known` False is
+    what the gateway sends without a trusted image (every field unknown, counters 0)."""
+    if not known:
+        return dataclasses.replace(CellStatus.unknown(), revision=revision, link_up=True)
     mode = RobotMode.HELD if held else RobotMode.RUNNING if running else RobotMode.IDLE
     if faulted:
         mode = RobotMode.FAULT
@@ -101,6 +108,8 @@ def cell_status(
         parts_good=good,
         parts_bad=bad,
         comm_watchdog_ok=True,
+        known=True,
+        read_at_mono_ns=read_at_ns,
     )
 
 
@@ -327,6 +336,15 @@ class Harness:
         await self.close()
         await self.start()
 
+    async def crash(self) -> None:
+        """The jobs process dies: nothing is closed cleanly; the store keeps what it committed."""
+        self.sequencer._active = None
+        self.sequencer._closed = True
+        for task in list(self.sequencer._tasks):
+            task.cancel()
+        await settle()
+        self.store.close()
+
     async def submit(
         self, job: JobOrder, start: bool = True, actor: Actor = OPERATOR
     ) -> TransitionResult:
@@ -350,8 +368,9 @@ class Harness:
         return status
 
     async def publish(self, **reading: object) -> None:
-        """Publish the next cell status reading."""
+        """Publish the next cell status reading, read now."""
         self._revision += 1
+        reading.setdefault("read_at_ns", self.clock.monotonic_ns())
         await self.status.publish(cell_status(self._revision, **reading))  # type: ignore[arg-type]
         await settle()
 

@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 
-from cell import Actor
+from cell import Actor, ProgramSpec
 from cell._jobtypes import (
     JobOrderLimits,
     JobResult,
@@ -17,7 +17,7 @@ from cell._jobtypes import (
     Refusal,
     Transition,
 )
-from jobs import FollowerTooSlow, JobBook, JobStore
+from jobs import FollowerTooSlow, JobBook, JobOrderControl, JobStore
 from jobs._book import FOLLOWER_BACKLOG
 from tests.jobs.conftest import MES, OPERATOR, Harness, order, safe, settle
 
@@ -237,13 +237,26 @@ async def test_update_of_an_unknown_job_is_refused(harness: Harness) -> None:
     assert result.refusal is Refusal.UNKNOWN_JOB_ORDER_ID
 
 
+async def test_an_unknown_program_is_refused_naming_the_cells_programs(harness: Harness) -> None:
+    result = await harness.submit(order(program=42))
+    assert (result.refusal, result.field_name) == (Refusal.INVALID_REQUEST, "program")
+    assert result.detail == (
+        "program 42 is not one of the cell's programs (1 pick-and-place, 2 palletize, "
+        "3 machine-tend, 4 inspect, 5 deburr, 6 long-weld)"
+    )
+
+
 async def test_start_of_a_program_the_cell_no_longer_knows_is_refused(harness: Harness) -> None:
     await harness.submit(order(), start=False)
-    record = harness.book.live("J-1")
-    assert record is not None
-    harness.control._programs = frozenset({2})  # the settings changed since it was stored
-    result = await harness.do("J-1", Transition.START)
+    assert harness.book.live("J-1") is not None
+    # The settings changed since it was stored: the service came back with program 2 only.
+    control = JobOrderControl(
+        harness.book, harness.sequencer, (ProgramSpec(2, "palletize", 2.0),), harness.clock
+    )
+    result = await control.control(OPERATOR, "J-1", Transition.START)
     assert (result.refusal, result.field_name) == (Refusal.INVALID_REQUEST, "program")
+    assert result.detail == "program 1 is no longer one of the cell's programs (2 palletize)"
+    assert harness.job().state is JobState.NOT_ALLOWED_TO_START
 
 
 async def test_followers_see_every_change_in_order_including_removal(harness: Harness) -> None:

@@ -11,7 +11,7 @@ from cell._jobtypes import JobOrder, JobParameter, Refusal
 from jobs import order_problems, validate_order
 from jobs._model import validate_actor, validate_reason, via_for
 
-PROGRAMS = (1, 2, 3)
+PROGRAMS = {1: "pick-and-place", 2: "palletize", 3: "machine-tend"}
 NOW = 1_700_000_000 * 10**9
 GOOD = JobOrder(job_order_id="PO-2024/0001", program=2, runs_planned=10, name="brackets")
 
@@ -34,7 +34,12 @@ BAD = [
     ({"job_order_id": "J\u200b1"}, "job_order_id", "printable"),
     ({"job_order_id": " J-1"}, "job_order_id", "space"),
     ({"job_order_id": 17}, "job_order_id", "text"),
-    ({"program": 9}, "program", "not one of the cell's programs (1, 2, 3)"),
+    (
+        {"program": 9},
+        "program",
+        "program 9 is not one of the cell's programs (1 pick-and-place, 2 palletize, "
+        "3 machine-tend)",
+    ),
     ({"program": 0}, "program", "outside"),
     ({"program": "2"}, "program", "integer"),
     ({"program": True}, "program", "integer"),

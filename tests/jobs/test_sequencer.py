@@ -12,7 +12,7 @@ from cell import CapabilityRevoked, CommandOutcome, CommandResult, ServiceUnavai
 from cell._approvaltypes import ApprovalAction, ApprovalRequest
 from cell._jobtypes import JobResult, JobState, JobSubstate, Refusal, Transition
 from jobs import InterruptCause, JobRecord, JobStore
-from jobs._sequencer import KEEP_ALIVE_PERIOD_S
+from jobs._runs import KEEP_ALIVE_PERIOD_S
 from tests.jobs.conftest import (
     MES,
     OPERATOR,
@@ -63,6 +63,8 @@ async def test_the_highest_priority_job_is_asked_for_first_ties_by_store_order(
         await harness.publish(cycles=cycles, good=cycles)
     assert harness.job("high-a").state is S.ENDED
     assert lease.commands == ["run", "finish"]
+    assert [r.job_order_id for r in harness.approvals.requests] == ["high-a"]
+    await harness.publish(cycles=3, good=3, running=False)  # the finish stopped the robot
     # Only then the next one, by priority and then by the order it was stored.
     assert [r.job_order_id for r in harness.approvals.requests] == ["high-a", "high-b"]
 
@@ -271,6 +273,7 @@ async def test_a_safety_trip_suspends_and_resume_needs_a_fresh_approval(
     await harness.publish(cycles=2, good=2)
 
     await harness.set_safety(tripped())
+    await harness.publish(cycles=2, good=2, running=False)  # the PLC aborted the program
     job = harness.job()
     assert (job.state, job.substate) == (S.INTERRUPTED, SUB.SUSPENDED)
     assert "Emergency stop pressed" in job.history[-1].reason
@@ -306,6 +309,7 @@ async def test_a_safety_trip_suspends_and_resume_needs_a_fresh_approval(
 async def test_a_rejected_resume_leaves_the_job_suspended(harness: Harness) -> None:
     await harness.running()
     await harness.set_safety(tripped())
+    await harness.publish(running=False)  # the PLC aborted the program
     await harness.set_safety(safe(3))
     await harness.do("J-1", Transition.RESUME)
     harness.approvals.last.reject("rejected by alice: guard damaged")
@@ -497,3 +501,21 @@ async def test_a_job_whose_window_closes_before_it_can_start_goes_back(harness: 
     assert job.state is S.NOT_ALLOWED_TO_START
     assert "time window closed" in job.history[-1].reason
     assert harness.approvals.requests == []
+
+
+async def test_a_job_waiting_behind_an_interrupted_one_is_told_why_once(harness: Harness) -> None:
+    await harness.running(order(runs_planned=5))
+    await harness.set_safety(tripped())
+    await harness.publish(cycles=0, running=False)
+    assert harness.job().state is S.INTERRUPTED
+    second = await harness.submit(order("J-2"), start=True)
+    assert second.ok
+    await harness.clock.advance(2)
+    await settle()
+    waiting = harness.job("J-2")
+    assert (waiting.state, waiting.substate) == (S.ALLOWED_TO_START, SUB.WAITING)
+    notes = [c.reason for c in waiting.history if "holds the cell" in c.reason]
+    assert notes == [
+        "waits: job J-1 is Interrupted (Suspended) and holds the cell; resume, stop or abort "
+        "it first"
+    ]

@@ -11,6 +11,7 @@ import pytest
 from cell import FakeClock
 from cell._jobtypes import JobParameter, JobState, JobSubstate, Refusal, StateChange, Transition
 from jobs import JobBook, JobRecord, JobStore, JobStoreError
+from jobs._counting import CounterMark, RunCounters
 from jobs._store import MIGRATIONS, SCHEMA_VERSION, migrate
 from tests.jobs.conftest import MES, OPERATOR, Harness, order, settle
 
@@ -81,12 +82,54 @@ def test_a_version_1_database_keeps_its_jobs_when_migrated(
             JobRecord(0, order(), JobState.NOT_ALLOWED_TO_START, JobSubstate.NONE, clock.wall_ns())
         )
         store._conn().execute("DROP INDEX job_by_ended_at")
+        store._conn().execute("DROP TABLE job_counter_mark")
         store._conn().execute("PRAGMA user_version = 1")
     with JobStore(store_path) as store:
         assert store.statistics().schema_version == SCHEMA_VERSION
         assert [r.seq for r in store.load_live()] == [record.seq]
         indexes = {r[1] for r in store._conn().execute("PRAGMA index_list(job)")}
         assert "job_by_ended_at" in indexes
+
+
+def test_a_version_2_database_keeps_its_jobs_and_gets_counter_marks(
+    store_path: Path, clock: FakeClock
+) -> None:
+    with JobStore(store_path) as store:
+        record = store.insert(
+            JobRecord(0, order(), JobState.NOT_ALLOWED_TO_START, JobSubstate.NONE, clock.wall_ns())
+        )
+        store._conn().execute("DROP TABLE job_counter_mark")
+        store._conn().execute("PRAGMA user_version = 2")
+    with JobStore(store_path) as store:
+        assert store.statistics().schema_version == SCHEMA_VERSION
+        assert [r.seq for r in store.load_live()] == [record.seq]
+        assert store.counter_marks() == []
+
+
+def test_counts_and_their_counter_mark_are_one_transaction(
+    store_path: Path, clock: FakeClock
+) -> None:
+    with JobStore(store_path) as store:
+        record = store.insert(JobRecord(0, order(), JobState.RUNNING, JobSubstate.NONE, 1))
+        awaiting = CounterMark("A-1", started=False, counters=None)
+        store.save_counts(record, awaiting)
+        assert store.counter_marks() == [(record.seq, "J-1", awaiting)]
+        counted = dataclasses.replace(record, runs_completed=3, parts_good=2, parts_bad=1)
+        mark = CounterMark("A-1", started=True, counters=RunCounters(3, 2, 1))
+        store.save_counts(counted, mark)
+        store._conn().execute(
+            "CREATE TRIGGER no_marks BEFORE INSERT ON job_counter_mark BEGIN "
+            "SELECT RAISE(ABORT, 'disk says no'); END"
+        )
+        later = dataclasses.replace(counted, runs_completed=4)
+        with pytest.raises(JobStoreError, match="disk says no"):
+            store.save_counts(later, CounterMark("A-1", True, RunCounters(4, 2, 1)))
+        [kept] = store.load_live()
+        assert kept.runs_completed == 3  # the count went with its mark, or not at all
+    with JobStore(store_path) as store:
+        assert store.counter_marks() == [(record.seq, "J-1", mark)]
+        store.save_counts(counted, None)  # the run closed
+        assert store.counter_marks() == []
 
 
 def test_a_database_from_a_newer_version_is_refused(store_path: Path) -> None:

@@ -166,7 +166,7 @@ def test_no_mock_running_is_one_clear_line(control_path: Path) -> None:
         (["clear"], "clear takes one fault kind or --all"),
         (["clear", "meteor"], "unknown fault kind 'meteor'"),
         (["clear", "local-start"], "local-start is a momentary button press"),
-        (["inject", "local-start", "6"], "program must be in 1..5"),
+        (["inject", "local-start", "7"], "program must be in 1..6"),
         (["journal", "--since", "-1"], "must be 0 or more"),
         (["journal", "--since", "latest"], "must be a journal index"),
         (["serve", "--port", "70000"], "port must be 0..65535"),

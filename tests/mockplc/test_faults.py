@@ -53,7 +53,7 @@ def test_command_line_words_become_named_arguments(
         ("mode", ["t3"], "must be one of auto, t1, t2"),
         ("light-curtain", ["1"], "too many arguments"),
         ("estop", ["speed=3"], "unknown argument 'speed'"),
-        ("local-start", ["0"], "must be in 1..5"),
+        ("local-start", ["0"], "must be in 1..6"),
         ("local-start", ["1", "2"], "too many arguments"),
     ],
 )

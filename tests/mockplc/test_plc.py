@@ -250,8 +250,8 @@ async def test_bad_injections_raise(mock_plc: MockPlc) -> None:
         await mock_plc.clear("safety-reset")
     with pytest.raises(FaultError, match="nothing to clear"):
         await mock_plc.clear("local-start")
-    with pytest.raises(FaultError, match=r"program must be in 1\.\.5"):
-        await mock_plc.inject("local-start", program=6)
+    with pytest.raises(FaultError, match=r"program must be in 1\.\.6"):
+        await mock_plc.inject("local-start", program=7)
 
 
 async def test_status_and_statistics(mock_plc: MockPlc, client: AsyncModbusTcpClient) -> None:

@@ -12,6 +12,7 @@ import pytest
 import uvicorn
 from fastapi import FastAPI
 
+from cell import Settings
 from cell._clock import FakeClock
 from cell._feed import Feed
 from cell._types import AuditEntryDraft
@@ -29,6 +30,7 @@ from tests.web.web_support import (
     safe_snapshot,
 )
 from web import create_app
+from web._programs import give_programs
 from web._server import ConsoleServer
 
 
@@ -84,7 +86,7 @@ def app(
         recorded.append(draft)
         return len(recorded)
 
-    return create_app(
+    app = create_app(
         safety=feeds.safety,
         cell=feeds.cell,
         sim=True,
@@ -98,7 +100,10 @@ def app(
         heartbeat_s=heartbeat_s,
         record=record,
         seat_idle_s=seat_idle_s,
+        stop=services.stop,
     )
+    give_programs(app, Settings().programs)  # the sim cell's, as the web service hands them over
+    return app
 
 
 @pytest.fixture

@@ -184,6 +184,8 @@ async def test_leases_list_and_a_supervisor_revokes_one(
             "cycles_allowed": 10,
             "expires_at": "2023-11-14T22:23:20Z",
             "holder": "jobs",
+            "held": False,
+            "cycles_done": 0,
         }
     ]
 

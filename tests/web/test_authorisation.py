@@ -68,6 +68,7 @@ def _something_to_act_on(services: Services) -> None:
 
 def _nothing_changed(services: Services) -> None:
     assert services.jobs.changes == []
+    assert services.stop.calls == []
     assert services.desk.called("sign", "revoke_lease") == []
     assert services.jobs.jobs["J1"].state is JobState.NOT_ALLOWED_TO_START
     assert "J2" not in services.jobs.jobs

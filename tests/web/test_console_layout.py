@@ -1,7 +1,7 @@
 """The overview, approvals and alarms pages at 1280x800 (a 10-inch panel, landscape) and 800x1280
 (the same panel upright), filled with a pending approval, active alarms, an unsafe banner and a
 held control seat with a request: a screenshot of each is written to a folder, and no element is
-cut off or overlaps another (checked on element boxes, not pixels)."""
+cut off or overlaps another (checked on element boxes, not pixels), the cell Stop included."""
 
 from __future__ import annotations
 
@@ -116,6 +116,9 @@ async def test_the_main_pages_fit_both_panel_orientations(
                     if label == "alarms":
                         await expect(page.locator("#alarm-rows tr")).not_to_have_count(0)
                     await expect(page.locator("#seat-requests button")).to_have_count(1)
+                    # The cell Stop is on the page, a glove's size; the check below sees it too.
+                    stop = await page.locator("#cell-stop").bounding_box()
+                    assert stop is not None and stop["height"] >= 56, (label, size, stop)
                     shot = SHOTS / f"{label}-{size['width']}x{size['height']}.png"
                     await page.screenshot(path=str(shot), full_page=True)
                     assert shot.stat().st_size > 10_000

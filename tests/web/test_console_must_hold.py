@@ -61,7 +61,7 @@ async def _approve_with_the_seat(page: Page, job_id: str) -> None:
 
 async def _create_and_start(page: Page, job_id: str, program: int, runs: int) -> None:
     await page.locator("#job-id").fill(job_id)
-    await page.locator("#job-program").fill(str(program))
+    await page.locator("#job-program").select_option(str(program))
     await page.locator("#job-runs").fill(str(runs))
     await page.locator("#job-start").check()
     await page.locator("#create-submit").click()

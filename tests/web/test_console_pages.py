@@ -48,7 +48,7 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
     await _navigation_and_notice(page)
     await expect(page.locator("body")).to_have_attribute("data-connection", "live")
     await page.locator("#job-id").fill("P-1")
-    await page.locator("#job-program").fill("2")
+    await page.locator("#job-program").select_option(label="2 — palletize")
     await page.locator("#job-runs").fill("0")
     await page.locator("#create-submit").click()
     await expect(page.locator("#error-runs_planned")).to_contain_text("Runs:")
@@ -75,7 +75,7 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
     await expect(page.locator("#seat-text")).to_contain_text("You have control")
     await item.locator(".sign-open").click()
     await expect(page.locator("#sign-effect")).to_have_text(
-        "Program 2 will be selected and run 3 times (job P-1)."
+        "Program 2 (palletize) will be selected and run 3 times (job P-1)."
     )
     await page.locator("#meaning-reject").check()
     await expect(page.locator("#comment-need")).to_have_text("(required to reject)")
@@ -108,7 +108,7 @@ async def test_a_job_is_created_signed_by_a_second_person_and_runs_to_the_end(
         await expect(page2.locator("#sign-confirm")).to_have_text("Confirm: approve")
         await page2.locator("#sign-confirm").click()
         await expect(page2.locator("#sign-result")).to_contain_text(
-            "Approved by you: Program 2 will be selected and run 3 times"
+            "Approved by you: Program 2 (palletize) will be selected and run 3 times"
         )
         await expect(item2).to_have_count(0)
         assert errors2 == []
@@ -154,9 +154,10 @@ async def test_abort_asks_first_and_a_refused_program_is_named_at_its_field(
     await expect(page.locator("#action-result")).to_contain_text("It is now Aborted")
 
     await page.locator("#job-id").fill("J2")
-    await page.locator("#job-program").fill("99")
+    # The console offers program 6; this jobs service refuses it, and says so at the picker.
+    await page.locator("#job-program").select_option(label="6 — long-weld")
     await page.locator("#create-submit").click()
-    await expect(page.locator("#error-program")).to_have_text("Program: program 99 is not known")
+    await expect(page.locator("#error-program")).to_have_text("Program: program 6 is not known")
     await expect(page.locator("#job-program")).to_have_attribute("aria-invalid", "true")
     assert [e for e in errors if "422" not in e] == []
 

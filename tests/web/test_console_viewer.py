@@ -33,6 +33,7 @@ HARMLESS_CLASSES = {"job-open"}
 
 # Every control the console has that changes something, whatever the page.
 CHANGING = [
+    "#cell-stop",
     "#seat-take",
     "#seat-ask",
     "#seat-take-over",

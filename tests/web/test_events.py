@@ -102,12 +102,14 @@ async def test_stream_starts_with_the_current_status_then_follows_changes(
         current = await next_status(events)
         assert current["safety"] == {
             "ok": True,
+            "unknown": False,
             "reasons": [],
             "reason_texts": [],
             "revision": 1,
             "stop_cause": "none",
             "mode": "auto",
             "age_ms": 12,
+            "detail": "",
         }
 
         await feeds.safety.publish(estop_snapshot(revision=2))

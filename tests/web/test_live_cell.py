@@ -65,7 +65,10 @@ async def test_the_page_says_unknown_when_the_gateway_dies(
     await expect(page.locator("#safety-state")).to_have_text("SAFE", timeout=10_000)
     gateway = running_cell.run_info()["services"]["gateways.plc"]["pid"]  # type: ignore[index]
     os.kill(gateway, signal.SIGKILL)
-    # Fails closed while the gateway is down: not safe, link down; then it comes back by itself.
-    await expect(page.locator("#safety-state")).to_have_text("NOT SAFE", timeout=3_000)
-    await expect(page.locator("#safety-reasons")).to_contain_text("No link to the PLC")
+    # Fails closed while the gateway is down: the console has no safety state, so it says
+    # UNKNOWN (not a known NOT SAFE), and why; then it comes back by itself.
+    await expect(page.locator("#safety-state")).to_have_text("UNKNOWN", timeout=3_000)
+    await expect(page.locator("#safety-reasons")).to_contain_text(
+        "No current safety state from the PLC gateway"
+    )
     await expect(page.locator("#safety-state")).to_have_text("SAFE", timeout=15_000)

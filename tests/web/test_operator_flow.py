@@ -1,7 +1,7 @@
 """The operator flow over the HTTP API of a real `cell run --sim`, as an integrator scripts it.
 
 Every process is real: web → jobs → approval → PLC gateway → mock PLC over Modbus TCP, and the
-ledger is read back at the end.
+ledger is read back at the end, against the mock PLC's own journal of what it executed.
 """
 
 from __future__ import annotations
@@ -13,10 +13,16 @@ import httpx
 import pytest
 
 from cell.audit import ledger_paths, search, verify
+from tests.cell_flow import settled_cross_check, supervisor_commands
 from tests.conftest import RunningCell, wait_for
 from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(180)
+# Where a command leaves its mark, none of which may change before the approval: PROG_REQ, CMD,
+# CMD_SEQ, SPEED_OVERRIDE_PCT (not 100, the heartbeat, written all the time); ACTIVE_PROGRAM and
+# PROG_SEL_ACK.
+_COMMAND_REGISTERS = (101, 4)
+_SELECTION_REGISTERS = (22, 2)
 
 
 @pytest.fixture(params=["modbus", "opcua"])
@@ -63,6 +69,29 @@ def _ledger(cell: RunningCell) -> list[Any]:
     return search(ledger_paths(cell.settings.state_dir).db, limit=100_000)
 
 
+def _latched(client: httpx.Client, key: str) -> bool:
+    return any(a["key"] == key and a["latched"] for a in client.get("/api/alarms").json())
+
+
+def _command_image(mock: MockPlc) -> list[int]:
+    return mock.registers(*_COMMAND_REGISTERS) + mock.registers(*_SELECTION_REGISTERS)
+
+
+def _commands_but_stops(mock: MockPlc) -> list[dict[str, object]]:
+    # The cell is this test's own, so its whole journal is this job's.
+    return [e for e in mock.journal(since=0) if e["command_name"] != "STOP"]
+
+
+def _assert_journal_agrees(cell: RunningCell) -> list[dict[str, Any]]:
+    """The mock's journal of supervisor commands against the ledger; the journal."""
+    problems, journal = settled_cross_check(cell)
+    print(
+        f"\nthe mock executed {dict(supervisor_commands(journal))}; {len(problems)} disagreements"
+    )
+    assert not problems, "the mock's journal and the ledger disagree:\n" + "\n".join(problems)
+    return [e for e in journal if e["source"] == "supervisor"]
+
+
 def test_a_job_runs_only_after_a_second_person_signs(running_cell: RunningCell) -> None:
     op1, op2, viewer = (
         running_cell.client("op1", "op1-sim"),
@@ -82,8 +111,9 @@ def test_a_job_runs_only_after_a_second_person_signs(running_cell: RunningCell) 
     assert approval["requested_via"] == "web"
     assert approval["program"] == 2
     assert approval["safety_then"]["ok"] and approval["safety_now"]["ok"]
-    assert _mock(running_cell).registers(22, 1)[0] != 2 or True  # nothing selected yet is below
-    seq_before = _mock(running_cell).registers(103, 1)[0]
+    mock = _mock(running_cell)
+    untouched = _command_image(mock)
+    assert _commands_but_stops(mock) == [], "nothing selected or started before the approval"
 
     unseated = op2.post(f"/api/approvals/{approval['id']}/approve", json={"password": "op2-sim"})
     assert unseated.status_code == 409, "approving needs the control seat"
@@ -97,7 +127,9 @@ def test_a_job_runs_only_after_a_second_person_signs(running_cell: RunningCell) 
     _take_seat(op2)
     wrong = op2.post(f"/api/approvals/{approval['id']}/approve", json={"password": "nope"})
     assert wrong.status_code == 403
-    assert _mock(running_cell).registers(103, 1)[0] == seq_before, "nothing moved before approval"
+    # Four refused signatures later, the PLC still has nothing from this job.
+    assert _commands_but_stops(mock) == [], "nothing selected or started before the approval"
+    assert _command_image(mock) == untouched, "no command register written before the approval"
 
     signed = op2.post(
         f"/api/approvals/{approval['id']}/approve", json={"password": "op2-sim", "comment": "ok"}
@@ -129,6 +161,12 @@ def test_a_job_runs_only_after_a_second_person_signs(running_cell: RunningCell) 
     assert denied["op2"].startswith("you do not hold the control seat")
     paths = ledger_paths(running_cell.settings.state_dir)
     assert verify(paths.db, paths.key).ok
+    journal = _assert_journal_agrees(running_cell)
+    selects_and_starts = [e for e in journal if e["command_name"] in ("SELECT_PROGRAM", "START")]
+    assert [(e["command_name"], e["program"], e["result"]) for e in selects_and_starts] == [
+        ("SELECT_PROGRAM", 2, "OK"),
+        ("START", 2, "OK"),
+    ]
 
 
 def test_an_estop_suspends_the_job_and_resuming_needs_a_fresh_approval(
@@ -163,6 +201,10 @@ def test_an_estop_suspends_the_job_and_resuming_needs_a_fresh_approval(
     mock.clear("estop")
     mock.inject("safety-reset")
     wait_for(lambda: running_cell.status()["safety"]["ok"], 5, what="safe again")
+    # The e-stop alarm stays latched until a person resets it, and no approval is asked before.
+    reset = op2.post("/api/alarms/safety.estop/reset", json={"comment": "door checked"})
+    assert reset.status_code == 200, reset.text
+    wait_for(lambda: not _latched(op1, "safety.estop"), 5, what="the alarm reset")
     # Resuming needs the seat, which op2 holds; op2 hands it over when op1 asks.
     assert op1.post("/api/jobs/J-2/resume", json={"reason": "door checked"}).status_code == 409
     assert op1.post("/api/seat/request").status_code == 200
@@ -188,6 +230,10 @@ def test_an_estop_suspends_the_job_and_resuming_needs_a_fresh_approval(
     job = wait_for(lambda: _job_where(op1, "J-2", "Ended"), 5, what="ended")
     assert job["result"] == "unsuccessful"
     wait_for(lambda: mock.registers(20, 1)[0] == 2, 5, what="robot idle")  # ROBOT_MODE idle
+    # Two approvals, each selected and started once; the stop was ledgered too.
+    executed = supervisor_commands(_assert_journal_agrees(running_cell))
+    assert (executed["SELECT_PROGRAM"], executed["START"]) == (2, 2), executed
+    assert executed["STOP"] >= 1, executed
 
 
 def test_abort_works_at_once_for_the_second_operator(running_cell: RunningCell) -> None:
@@ -213,6 +259,8 @@ def test_abort_works_at_once_for_the_second_operator(running_cell: RunningCell) 
     assert aborted.status_code == 200, aborted.text
     assert wait_for(lambda: _job_where(op1, "J-3", "Aborted"), 5, what="aborted")
     wait_for(lambda: mock.registers(20, 1)[0] == 2, 5, what="robot idle")
+    executed = supervisor_commands(_assert_journal_agrees(running_cell))
+    assert (executed["SELECT_PROGRAM"], executed["START"]) == (1, 1), executed
 
 
 # Refusing bad requests happens in the console and the jobs service; the PLC link plays no part.

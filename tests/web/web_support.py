@@ -49,6 +49,8 @@ from cell._types import (
     Actor,
     CellMode,
     CellStatus,
+    CommandOutcome,
+    CommandResult,
     RobotMode,
     SafetyReason,
     SafetySnapshot,
@@ -162,15 +164,24 @@ class _Fake:
     def __init__(self) -> None:
         self.calls: list[Call] = []
         self.down = False
+        self._heard = asyncio.Event()
 
     def _called(self, method: str, *args: object) -> None:
         self.calls.append(Call(method, args))
+        self._heard.set()
         if self.down:
             raise ServiceUnavailable("the service's connection is gone: disconnected")
 
     def called(self, *methods: str) -> list[Call]:
         """The calls of the named methods, in order."""
         return [call for call in self.calls if call.method in methods]
+
+    async def reached(self, method: str, count: int = 1) -> None:
+        """Wait until `method` has been called `count` times (a request in flight got that far);
+        no clock is read: the caller bounds the wait."""
+        while len(self.called(method)) < count:
+            self._heard.clear()
+            await self._heard.wait()
 
 
 class FakeIdentity(_Fake):
@@ -367,12 +378,14 @@ _MOVES: dict[Transition, tuple[frozenset[JobState], JobState, JobSubstate]] = {
 class FakeJobOrders(_Fake):
     """The jobs service: validates programs, moves jobs through a small ISA-95 machine."""
 
-    MUTATING = ("submit", "update", "control")
+    MUTATING = ("submit", "update", "control", "cell_stopped")
 
     def __init__(self, clock: FakeClock) -> None:
         super().__init__()
         self.clock = clock
         self.jobs: dict[str, JobStatus] = {}
+        # While an Event, `cell_stopped` answers only once it is set: a frozen jobs service.
+        self.cell_stopped_gate: asyncio.Event | None = None
 
     @property
     def changes(self) -> list[Call]:
@@ -447,6 +460,44 @@ class FakeJobOrders(_Fake):
         """One job."""
         self._called("get", job_order_id)
         return self.jobs.get(job_order_id)
+
+    async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
+        """The running job goes Interrupted/Suspended saying who stopped the cell, as the
+        sequencer does; with no job running there is nothing to record."""
+        self._called("cell_stopped", actor, reason)
+        if self.cell_stopped_gate is not None:
+            await self.cell_stopped_gate.wait()
+        job = next((j for j in self.jobs.values() if j.state is JobState.RUNNING), None)
+        if job is None:
+            return TransitionResult(Refusal.NONE, "no job was running; nothing to record")
+        why = f"the cell was stopped by {actor.person} via {actor.service}: {reason}"
+        job_id = job.order.job_order_id
+        self.jobs[job_id] = self._change(
+            job, JobState.INTERRUPTED, JobSubstate.SUSPENDED, actor, why
+        )
+        return TransitionResult(Refusal.NONE, f"job {job_id} is Interrupted (Suspended)")
+
+
+class FakeStop(_Fake):
+    """The PLC gateway's Stop grant: every stop is carried out unless a test says otherwise."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.result = CommandResult(CommandOutcome.ACCEPTED, "The robot stopped.", ledger_seq=7)
+        # While an Event, `stop` answers only once it is set: a gateway that hangs.
+        self.gate: asyncio.Event | None = None
+
+    @property
+    def actors(self) -> list[Actor]:
+        """Whom each stop was asked for, in order."""
+        return [call.args[0] for call in self.called("stop") if isinstance(call.args[0], Actor)]
+
+    async def stop(self, actor: Actor, reason: str) -> CommandResult:
+        """Stop the cycle: `result`."""
+        self._called("stop", actor, reason)
+        if self.gate is not None:
+            await self.gate.wait()
+        return self.result
 
 
 def job_status(
@@ -534,6 +585,7 @@ class Services:
     jobs: FakeJobOrders
     alarms: FakeAlarms = field(default_factory=FakeAlarms)
     audit: FakeAudit = field(default_factory=FakeAudit)
+    stop: FakeStop = field(default_factory=FakeStop)
 
 
 @dataclass

@@ -2,7 +2,9 @@
 // what will happen before it is confirmed; and the cycle leases in force, live from `leases`, which
 // a supervisor may revoke with a password and a reason. The approval service decides; its refusal
 // (four-eyes, password, role, safety, expiry) is shown as it gave it. Approving needs the control
-// seat; the dialog says so before the password is typed.
+// seat; the dialog says so before the password is typed. Programs are named as well as numbered
+// (/api/programs), and each lease shows the time it has left, counting down in the browser from
+// its `expires_at` (which already leaves time held out), or "held" while the lease is held.
 "use strict";
 
 (() => {
@@ -15,6 +17,26 @@
   const confirm = byId("sign-confirm");
   let shown = "";
   let current = null;
+  // The cell's programs, number -> name; empty until /api/programs answers.
+  const programNames = new Map();
+  let approvals = [];
+  let leases = [];
+
+  // "2 — palletize" in lists and facts; the bare number for a program the cell does not list.
+  function programLabel(number) {
+    const name = programNames.get(number);
+    return name === undefined ? String(number) : `${number} — ${name}`;
+  }
+
+  // "program 2 (palletize)" inside a sentence.
+  function programWords(number) {
+    const name = programNames.get(number);
+    return name === undefined ? `program ${number}` : `program ${number} (${name})`;
+  }
+
+  function atStart(text) {
+    return text.charAt(0).toUpperCase() + text.slice(1);
+  }
 
   function times(n) {
     return n === 1 ? "1 time" : `${n} times`;
@@ -37,9 +59,9 @@
     const job = approval.job_id;
     switch (approval.action) {
       case "run_program":
-        return `Program ${approval.program} will be selected and run ${times(approval.runs)} (job ${job}).`;
+        return `${atStart(programWords(approval.program))} will be selected and run ${times(approval.runs)} (job ${job}).`;
       case "resume_after_trip":
-        return `Job ${job} will resume program ${approval.program} after the safety trip.`;
+        return `Job ${job} will resume ${programWords(approval.program)} after the safety trip.`;
       case "fault_reset":
         return `The robot fault will be reset (job ${job}).`;
       case "drive_enable":
@@ -91,7 +113,7 @@
     li.dataset.jobId = approval.job_id;
     li.append(element("h3", `${actionText(approval)} · job ${approval.job_id}`));
     const facts = element("dl", undefined, "item-facts");
-    fact(facts, "Program", String(approval.program));
+    fact(facts, "Program", programLabel(approval.program));
     fact(facts, "Runs", String(approval.runs));
     fact(facts, "Asked by", `${approval.requested_by} (via ${approval.requested_via})`);
     fact(facts, "Asked at", localTime(approval.requested_at));
@@ -108,14 +130,15 @@
     return li;
   }
 
-  function render(approvals) {
-    const text = JSON.stringify(approvals);
+  function render(list) {
+    approvals = list;
+    const text = JSON.stringify(list);
     if (text === shown) {
       return;
     }
     shown = text;
-    byId("approvals").replaceChildren(...approvals.map(item));
-    byId("queue-empty").hidden = approvals.length > 0;
+    byId("approvals").replaceChildren(...list.map(item));
+    byId("queue-empty").hidden = list.length > 0;
   }
 
   function openDialog(approval) {
@@ -128,13 +151,21 @@
         ? ""
         : "You do not have control of the cell: to approve, take control first (top of the page).",
     );
-    byId("sign-what").textContent =
-      `${actionText(approval)} · job ${approval.job_id} · program ${approval.program}, ` +
-      `${times(approval.runs)} · asked by ${approval.requested_by}`;
-    byId("sign-safety").textContent = `Safety now: ${safetyWords(approval.safety_now)}`;
-    updateDialog();
+    describeDialog();
     dialog.showModal();
     password.focus();
+  }
+
+  // What the open dialog says about the request (again once the program names are known).
+  function describeDialog() {
+    if (current === null) {
+      return;
+    }
+    byId("sign-what").textContent =
+      `${actionText(current)} · job ${current.job_id} · program ${programLabel(current.program)}, ` +
+      `${times(current.runs)} · asked by ${current.requested_by}`;
+    byId("sign-safety").textContent = `Safety now: ${safetyWords(current.safety_now)}`;
+    updateDialog();
   }
 
   form.addEventListener("change", updateDialog);
@@ -186,15 +217,53 @@
   let revoking = null;
   let seatIsMine = false;
 
+  // "1 h 2 min", "2 min 5 s", "45 s".
+  function duration(totalS) {
+    const s = Math.max(0, Math.floor(totalS));
+    const hours = Math.floor(s / 3600);
+    const minutes = Math.floor((s % 3600) / 60);
+    const seconds = s % 60;
+    if (hours > 0) {
+      return `${hours} h ${minutes} min`;
+    }
+    return minutes > 0 ? `${minutes} min ${seconds} s` : `${seconds} s`;
+  }
+
+  // What a lease has left, as of now: its expiry minus now; held, the lifetime stands still.
+  function timeLeft(lease) {
+    if (lease.expires_at === null) {
+      return "—";
+    }
+    const leftS = (Date.parse(lease.expires_at) - Date.now()) / 1000;
+    if (lease.held) {
+      return `held (${duration(leftS)} left once resumed)`;
+    }
+    return leftS > 0 ? duration(leftS) : "expiring now";
+  }
+
+  // Only the words change each second; the items (and their buttons) stay as they are.
+  function tickLeases() {
+    for (const lease of leases) {
+      const shownLeft = document.querySelector(`li[data-lease-id="${CSS.escape(lease.id)}"] .lease-left`);
+      if (shownLeft !== null) {
+        shownLeft.textContent = timeLeft(lease);
+        shownLeft.dataset.held = String(lease.held);
+      }
+    }
+  }
+
   function leaseItem(lease) {
     const li = element("li", undefined, "item");
     li.dataset.leaseId = lease.id;
-    li.append(element("h3", `Lease ${lease.id} · program ${lease.program}`));
+    li.append(element("h3", `Lease ${lease.id} · program ${programLabel(lease.program)}`));
     const facts = element("dl", undefined, "item-facts");
     fact(facts, "Cycles allowed", String(lease.cycles_allowed));
     fact(facts, "Approval", lease.approval_id);
-    fact(facts, "Held by", lease.holder);
-    fact(facts, "Expires", localTime(lease.expires_at));
+    // "Holder", not "Held by": "held" is what a paused cycle is.
+    fact(facts, "Holder", lease.holder);
+    const left = element("div");
+    left.append(element("dt", "Time left"), element("dd", timeLeft(lease), "lease-left"));
+    facts.append(left);
     li.append(facts);
     if (page.canSupervise) {
       const button = element("button", "Revoke…", "revoke-open");
@@ -204,7 +273,7 @@
         revokeForm.reset();
         show("revoke-error", "");
         byId("revoke-what").textContent =
-          `Lease ${lease.id}: program ${lease.program}, up to ${times(lease.cycles_allowed)}. ` +
+          `Lease ${lease.id}: program ${programLabel(lease.program)}, up to ${times(lease.cycles_allowed)}. ` +
           "Revoking stops the robot's cycle if one is running; no further cycle runs under " +
           "this lease, and the job needs a new approval to continue.";
         revokeDialog.showModal();
@@ -215,9 +284,27 @@
     return li;
   }
 
-  function renderLeases(leases) {
-    byId("leases").replaceChildren(...leases.map(leaseItem));
-    byId("leases-empty").hidden = leases.length > 0;
+  let leasesShown = "";
+
+  function renderLeases(list) {
+    leases = list;
+    // A held lease's expiry moves on with every reading; that alone is no reason to rebuild.
+    const text = JSON.stringify(list.map((lease) => ({ ...lease, expires_at: null })));
+    if (text !== leasesShown) {
+      leasesShown = text;
+      byId("leases").replaceChildren(...list.map(leaseItem));
+      byId("leases-empty").hidden = list.length > 0;
+    }
+    tickLeases();
+  }
+
+  // Names for what is listed already.
+  function programsKnown() {
+    shown = "";
+    leasesShown = "";
+    render(approvals);
+    renderLeases(leases);
+    describeDialog();
   }
 
   byId("revoke-cancel").addEventListener("click", () => revokeDialog.close());
@@ -247,6 +334,18 @@
 
   page.onEvent("approvals", render);
   page.onEvent("leases", renderLeases);
+  window.setInterval(tickLeases, 1000);
+  page
+    .call("GET", "/api/programs")
+    .then((answer) => {
+      if (answer.ok) {
+        for (const program of answer.data) {
+          programNames.set(program.number, program.name);
+        }
+        programsKnown();
+      }
+    })
+    .catch(() => {});
   // The first lists at once, before the stream has said anything.
   page
     .call("GET", "/api/approvals?state=pending")

@@ -1,7 +1,8 @@
 // The job list, live from the `jobs` event, with filters, the create form, the per-job controls
 // and a detail view (results, parameters, every state change). The jobs service decides every
 // transition; its refusals are shown as they were given, next to the form (naming the field) or
-// above the list. Actions that lead to motion say what will happen and ask first.
+// above the list. Actions that lead to motion say what will happen and ask first. The form offers
+// the cell's programs by name (/api/programs), and every program number shown carries its name.
 "use strict";
 
 (() => {
@@ -33,17 +34,31 @@
   const confirmText = {
     start: (job) =>
       `Start job ${job.id}? It waits for an approval; once a second person approves, the robot ` +
-      `runs program ${job.program} ${job.runs_planned - job.runs_completed} more time(s).`,
+      `runs ${programWords(job.program)} ${job.runs_planned - job.runs_completed} more time(s).`,
     pause: (job) =>
       `Pause job ${job.id}? The robot holds where it is; Resume continues the cycle.`,
     resume: (job) =>
-      `Resume job ${job.id}? The robot continues program ${job.program}; after a safety trip ` +
+      `Resume job ${job.id}? The robot continues ${programWords(job.program)}; after a safety trip ` +
       "the job first waits for a fresh approval.",
     stop: (job) => `Stop job ${job.id}? The robot stops and the job ends (Ended).`,
     abort: (job) => `Abort job ${job.id}? The robot stops now and the job ends (Aborted).`,
   };
   let jobs = [];
   let detailId = null;
+  // The cell's programs, number -> name; empty until /api/programs answers.
+  const programNames = new Map();
+
+  // "2 — palletize" in lists and facts; the bare number for a program the cell does not list.
+  function programLabel(number) {
+    const name = programNames.get(number);
+    return name === undefined ? String(number) : `${number} — ${name}`;
+  }
+
+  // "program 2 (palletize)" inside a sentence.
+  function programWords(number) {
+    const name = programNames.get(number);
+    return name === undefined ? `program ${number}` : `program ${number} (${name})`;
+  }
 
   function ask(text) {
     byId("confirm-text").textContent = text;
@@ -100,7 +115,9 @@
     substate.className = "job-substate";
     const runs = cell(`${job.runs_completed} / ${job.runs_planned}`);
     runs.className = "job-runs";
-    tr.append(name, cell(String(job.program)), state, substate, runs, cell(`${job.parts_good} / ${job.parts_bad}`));
+    const program = cell(programLabel(job.program));
+    program.className = "job-program";
+    tr.append(name, program, state, substate, runs, cell(`${job.parts_good} / ${job.parts_bad}`));
     const actions = element("div", undefined, "actions");
     if (page.canOperate) {
       for (const segment of controlsFor[job.state] ?? []) {
@@ -181,7 +198,7 @@
     facts.replaceChildren();
     detailFact(facts, "State", job.substate ? `${job.state} (${job.substate})` : job.state);
     detailFact(facts, "Result", job.result);
-    detailFact(facts, "Program", String(job.program));
+    detailFact(facts, "Program", programLabel(job.program));
     detailFact(facts, "Runs", `${job.runs_completed} of ${job.runs_planned}`);
     detailFact(facts, "Parts", `${job.parts_good} good, ${job.parts_bad} bad`);
     detailFact(facts, "Priority", String(job.priority));
@@ -210,6 +227,48 @@
 
   function refreshSoon() {
     refresh().catch(() => {});
+  }
+
+  // The picker: a choice to make first, then each program as "2 — palletize".
+  function fillPicker(programs) {
+    const picker = byId("job-program");
+    if (picker === null) {
+      return;
+    }
+    const choose = element("option", "Choose a program");
+    choose.value = "";
+    picker.replaceChildren(
+      choose,
+      ...programs.map((program) => {
+        const option = element("option", programLabel(program.number));
+        option.value = String(program.number);
+        return option;
+      }),
+    );
+  }
+
+  async function loadPrograms() {
+    const answer = await page.call("GET", "/api/programs");
+    if (!answer.ok) {
+      const picker = byId("job-program");
+      if (picker !== null) {
+        const none = element("option", "No programs");
+        none.value = "";
+        picker.replaceChildren(none);
+        show("create-error", `The cell's programs could not be read: ${answer.data.error}`);
+      }
+      return;
+    }
+    for (const program of answer.data) {
+      programNames.set(program.number, program.name);
+    }
+    fillPicker(answer.data);
+    // Names for what is already listed.
+    shown = "";
+    render(jobs);
+    if (detailId !== null && !byId("detail").hidden) {
+      showDetail(detailId);
+    }
   }
 
   // A number field sends a number when it is one, and its text otherwise, so the API names it.
@@ -246,13 +305,17 @@
     form.addEventListener("submit", async (event) => {
       event.preventDefault();
       clearFieldErrors(form);
+      if (form.elements.program.value === "") {
+        showFieldError(form, "program", "choose the program to run");
+        return;
+      }
       const submit = byId("create-submit");
       submit.disabled = true;
       const id = form.elements.id.value.trim();
       try {
         const answer = await page.call("POST", "/api/jobs", {
           id,
-          program: numberOf(form.elements.program.value),
+          program: Number(form.elements.program.value),
           runs_planned: numberOf(form.elements.runs_planned.value),
           start: form.elements.start.checked,
         });
@@ -281,4 +344,9 @@
   });
   page.onEvent("jobs", render);
   refreshSoon(); // the first list at once, before the stream has said anything
+  loadPrograms().catch(() => {
+    if (form !== null) {
+      show("create-error", "The cell's programs could not be read. Reload the page.");
+    }
+  });
 })();

@@ -293,6 +293,7 @@
   window.consolePage = {
     byId,
     call,
+    csrfToken,
     onEvent,
     show,
     localTime,

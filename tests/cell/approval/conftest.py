@@ -33,6 +33,7 @@ from cell import (
     Signature,
     StopCause,
 )
+from cell._alarmcaps import ActiveAlarms
 from cell.approval import (
     POLICIES,
     ActionPolicy,
@@ -199,6 +200,8 @@ class Cell:
     status: Feed[CellStatus]
     port: FakePort
     tmp_path: Path
+    # The alarm list the approval service sees; None: the alarms service cannot be reached.
+    alarms: Feed[ActiveAlarms | None] = dataclasses.field(default_factory=lambda: Feed(()))
 
     async def trip(self) -> None:
         """Someone presses the e-stop: safety not ok; the PLC aborts the program."""
@@ -274,6 +277,7 @@ def open_approvals(
     expiry_s: float = EXPIRY_S,
     policies: Mapping[ApprovalAction, ActionPolicy] = POLICIES,
     timings: Mapping[int, ProgramTiming] | None = None,
+    programs: tuple[int, ...] = PROGRAMS,
 ) -> ApprovalService:
     """An approval service over the cell's fakes and the approvals database in its folder."""
     return ApprovalService(
@@ -284,11 +288,12 @@ def open_approvals(
         safety=cell.safety,
         status=cell.status,
         record=cell.ledger,
-        programs=PROGRAMS,
+        programs=programs,
         expiry_s=expiry_s,
         policies=policies,
         lease_policy=LeasePolicy(),
         timings=timings,
+        alarms=cell.alarms,
     )
 
 

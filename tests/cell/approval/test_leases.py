@@ -32,6 +32,7 @@ from tests.cell.approval.conftest import (
     Cell,
     approve,
     open_approvals,
+    ready_status,
     run_request,
     safe_snapshot,
     settle,
@@ -543,3 +544,26 @@ async def test_frame_seqs_keep_rising_across_restarts(
             await lease.finish()
     seqs = [frame.seq for _, frame, _ in cell.port.calls]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
+async def test_unknown_readings_and_a_wrap_count_right(
+    approvals: ApprovalService, cell: Cell
+) -> None:
+    latest = cell.status.latest
+    await cell.status.publish(dataclasses.replace(latest, cycle_count=65534))
+    lease = await _lease(approvals, runs=5)
+    assert (await lease.run()).accepted  # START: the PLC resets the counter to 0
+    await cell.cycles(2)
+    # The gateway restarts: an unknown reading (zeros) is neither a reset nor a count.
+    unknown = dataclasses.replace(CellStatus.unknown(), revision=cell.status.latest.revision + 1)
+    await cell.status.publish(unknown)
+    await settle()
+    assert lease.alive, "an unknown reading is not the robot stopping"
+    known = dataclasses.replace(
+        ready_status(robot_mode=RobotMode.RUNNING, program_running=True, cycle_count=3),
+        revision=unknown.revision + 1,
+        read_at_mono_ns=cell.clock.monotonic_ns(),
+    )
+    await cell.status.publish(known)
+    await settle()
+    assert (await lease.state()).cycles_done == 3

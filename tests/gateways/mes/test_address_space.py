@@ -120,8 +120,16 @@ async def test_what_an_mes_reads_first(shared_cell: RunningCell) -> None:
     async with connect(shared_cell) as mes:
         isa, di, machinery = mes.ns[ISA95_URI], mes.ns[DI_URI], mes.ns[MACHINERY_URI]
         vendor = mes.ns[VENDOR_URI]
+        # Each program by its number, named in its Description as the console names it.
         programs = await _value(mes.control, f"{isa}:WorkMaster")
-        assert [p.ID for p in programs] == ["1", "2", "3", "4", "5"]
+        assert [(p.ID, p.Description.Text) for p in programs] == [
+            ("1", "pick-and-place"),
+            ("2", "palletize"),
+            ("3", "machine-tend"),
+            ("4", "inspect"),
+            ("5", "deburr"),
+            ("6", "long-weld"),
+        ]
         assert await _value(mes.control, f"{isa}:MaxDownloadableJobOrders") == 1000
         name = shared_cell.settings.cell_name
         assert await _value(mes.cell, f"{di}:Identification", f"{di}:SerialNumber") == name

@@ -234,7 +234,12 @@ async def test_stop_is_allowed_while_unsafe(rig: Rig) -> None:
     result = await rig.executor.execute(CommandKind.STOP, rig.frame(mode=CellMode.T1))
     assert result.accepted, result.detail
     assert rig.plc.command_writes == [(102, [2, 1])]
-    assert rig.ledger.results == [("cell.command.stop", "accepted")]
+    # On record alongside the write (never before it), then with its outcome.
+    assert rig.ledger.results == [
+        ("cell.command.stop", "sending"),
+        ("cell.command.stop", "accepted"),
+    ]
+    assert rig.ledger.entries[0].parameters["cmd_seq"] == 1
 
 
 @pytest.mark.parametrize(
@@ -358,11 +363,14 @@ async def test_stopping_an_idle_robot_is_accepted_as_already_stopped(rig: Rig) -
     second = await rig.executor.stop(Actor("web", "carol"), "end of shift")
     assert first.accepted and second.accepted
     assert "already stopped" in first.detail
-    assert rig.ledger.results == [("cell.command.stop", "accepted")] * 2
-    entry = rig.ledger.entries[0]
+    assert (
+        rig.ledger.results
+        == [("cell.command.stop", "sending"), ("cell.command.stop", "accepted")] * 2
+    )
+    entry = rig.ledger.entries[1]
     assert entry.person == "carol"
     assert entry.parameters["reason"] == "end of shift"
-    assert first.ledger_seq == 1 and second.ledger_seq == 2
+    assert first.ledger_seq == 2 and second.ledger_seq == 4
 
 
 async def test_stopping_a_running_robot(rig: Rig) -> None:
@@ -471,9 +479,9 @@ async def test_two_stops_racing_are_one_stop_with_one_outcome(rig: Rig) -> None:
     results = [await rig.drive(first), await rig.drive(second)]
     assert [r.outcome for r in results] == [CommandOutcome.ACCEPTED] * 2
     assert len(rig.plc.command_writes) == 1  # written once
-    joined = [e.parameters.get("joined_stop_in_flight", False) for e in rig.ledger.entries]
-    assert joined == [False, True]
-    assert {e.result for e in rig.ledger.entries} == {"accepted"}  # no false refusal
+    outcomes = [e for e in rig.ledger.entries if e.result != "sending"]
+    assert [e.parameters.get("joined_stop_in_flight", False) for e in outcomes] == [False, True]
+    assert {e.result for e in outcomes} == {"accepted"}  # no false refusal
 
 
 async def test_a_stop_that_cannot_be_written_is_logged_and_reported(

@@ -140,6 +140,10 @@ class JobOrdersPort(Protocol):
         job it ran goes Interrupted/Suspended, saying who stopped it."""
         ...
 
+    async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
+        """Ask for a robot fault reset behind approval; the result and the approval id."""
+        ...
+
 
 class StopPort(Protocol):
     """Asks the PLC gateway for a normal cycle stop (not an e-stop) through the console's own

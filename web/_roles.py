@@ -91,6 +91,8 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     # The console's own cell Stop: every role that may operate, never needing the control seat
     # (a stop is never withheld); it goes to the PLC gateway through the web's stop grant.
     RouteRule("POST", "/api/cell/stop", OPERATORS, backend=_PLC),
+    # Only asks: the approval service resets the robot fault once a second person signs.
+    RouteRule("POST", "/api/cell/fault-reset", OPERATORS, backend=_JOBS),
     RouteRule("GET", "/api/approvals", READERS, backend=_APPROVAL),
     RouteRule("GET", "/api/approvals/{approval_id}", READERS, backend=_APPROVAL),
     RouteRule("POST", "/api/approvals/{approval_id}/approve", OPERATORS, backend=_APPROVAL),

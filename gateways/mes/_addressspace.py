@@ -69,7 +69,7 @@ class Namespaces:
 
 @dataclass(frozen=True, slots=True)
 class SupervisorNodes:
-    """The vendor object's variables and its Stop method."""
+    """The vendor object's variables and its Stop and RequestFaultReset methods."""
 
     cell_state: Node
     robot_mode: Node
@@ -81,6 +81,7 @@ class SupervisorNodes:
     plc_link_up: Node
     plc_data_age_ms: Node
     stop: Node
+    request_fault_reset: Node
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,6 +233,20 @@ async def _supervisor(cell: Node, ns: Namespaces, cell_name: str) -> tuple[Node,
             [],
             [
                 _argument("Accepted", ua.VariantType.Boolean, "the PLC carried the stop out"),
+                _argument("Detail", ua.VariantType.String, "what became of it, in words"),
+            ],
+        ),
+        # Only asks: a person approves it at the console before the robot's fault is reset.
+        request_fault_reset=await supervisor.add_method(
+            ua.NodeId(f"{base}.RequestFaultReset", idx),
+            ua.QualifiedName("RequestFaultReset", idx),
+            _unbound,
+            [],
+            [
+                _argument("Accepted", ua.VariantType.Boolean, "the request waits for approval"),
+                _argument(
+                    "ApprovalId", ua.VariantType.String, "the request, as the console shows it"
+                ),
                 _argument("Detail", ua.VariantType.String, "what became of it, in words"),
             ],
         ),

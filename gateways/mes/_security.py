@@ -150,6 +150,7 @@ JOB_METHODS = frozenset(
         "StoreAndStart",
         "Start",
         "Stop",  # ISA-95 Stop and the vendor object's Stop
+        "RequestFaultReset",  # the vendor object's: only asks, a person approves it
         "Abort",
         "Pause",
         "Resume",

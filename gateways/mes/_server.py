@@ -117,6 +117,10 @@ class JobsPort(JobFeedPort, Protocol):
         """One job's results, cleared ones included."""
         ...
 
+    async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
+        """Ask for a robot fault reset behind approval; the result and the approval id."""
+        ...
+
 
 class StopPort(Protocol):
     """The `stop` capability."""
@@ -365,6 +369,12 @@ class MesServer:
         await self._link(
             nodes.supervisor_nodes.stop, nodes.supervisor, "SupervisorStop", self._cell_stop
         )
+        await self._link(
+            nodes.supervisor_nodes.request_fault_reset,
+            nodes.supervisor,
+            "RequestFaultReset",
+            self._request_fault_reset,
+        )
 
     async def _link(
         self, method: Node, owner: Node, name: str, handler: Callable[..., Awaitable[Any]]
@@ -531,6 +541,32 @@ class MesServer:
             if job.state in wanted and not job.removed
         ]
         return _answer(isa95.RS_OK, ua.Variant(responses, ua.VariantType.ExtensionObject))
+
+    # -- the vendor fault reset request -----------------------------------------------------
+
+    async def _request_fault_reset(self) -> Any:
+        """Ask for a robot fault reset; a person approves it at the console."""
+        actor = self._actor()
+        try:
+            result, approval_id = await self._bounded(
+                "RequestFaultReset", self._jobs.request_fault_reset(actor)
+            )
+        except TimeoutError:
+            return ua.StatusCode(ua.StatusCodes.BadTimeout)
+        except CapabilityError as err:
+            log.warning("RequestFaultReset: the jobs service is unavailable: %s", err)
+            return ua.StatusCode(ua.StatusCodes.BadCommunicationError)
+        log.info(
+            "fault reset asked by %s over OPC UA: %s",
+            actor.person,
+            approval_id or "refused",
+            extra={"detail": result.detail},
+        )
+        return [
+            ua.Variant(bool(approval_id), ua.VariantType.Boolean),
+            ua.Variant(approval_id, ua.VariantType.String),
+            ua.Variant(result.detail, ua.VariantType.String),
+        ]
 
     # -- the vendor Stop --------------------------------------------------------------------
 

@@ -35,6 +35,7 @@ def running_status(**changes: object) -> CellStatus:
         plc_state=2,
         robot_mode=RobotMode.RUNNING,
         comm_watchdog_ok=True,
+        known=True,
     )
     return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
 

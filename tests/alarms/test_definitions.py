@@ -60,3 +60,40 @@ def test_a_config_override_of_an_unknown_alarm_is_refused(tmp_path: Path) -> Non
     overrides = json.loads(load_settings(config, {}).alarm_overrides_json)
     with pytest.raises(ValueError, match=r"no\.such\.alarm"):
         apply_overrides(DEFINITIONS, overrides)
+
+
+def test_a_corrupt_image_does_not_raise_the_watchdog_alarm_it_is_not_about() -> None:
+    from alarms._definitions import AlarmInputs
+    from tests.alarms.alarm_support import running_status, snapshot
+
+    watchdog = next(d for d in DEFINITIONS if d.key == "cell.comm_watchdog_lost")
+    corrupt = running_status(known=False, comm_watchdog_ok=False)  # fields unknown: all zero
+    assert not watchdog.condition(AlarmInputs(snapshot(SafetyReason.IMAGE_CORRUPT), corrupt))
+    lost = running_status(comm_watchdog_ok=False)  # a trusted image that shows the bit down
+    assert watchdog.condition(AlarmInputs(snapshot(), lost))
+
+
+def test_switching_to_manual_mode_raises_an_alarm_naming_the_mode() -> None:
+    from alarms._definitions import AlarmInputs
+    from tests.alarms.alarm_support import running_status, snapshot
+
+    manual = next(d for d in DEFINITIONS if d.key == "cell.manual_mode")
+    inputs = AlarmInputs(snapshot(mode=CellMode.T1), running_status())
+    assert manual.condition(inputs) and manual.detail(inputs) == "T1"
+    assert not manual.condition(AlarmInputs(snapshot(), running_status()))
+
+
+def test_a_restart_alarm_names_the_services_that_restarted() -> None:
+    from alarms._definitions import AlarmInputs
+    from tests.alarms.alarm_support import running_status, snapshot
+
+    restarted = next(d for d in DEFINITIONS if d.key == "supervisor.service_restarted")
+    events = frozenset(
+        {
+            "supervisor.service_restarted",
+            "supervisor.service_restarted:jobs",
+            "supervisor.service_restarted:gateways.plc",
+        }
+    )
+    inputs = AlarmInputs(snapshot(), running_status(), events)
+    assert restarted.condition(inputs) and restarted.detail(inputs) == "gateways.plc, jobs"

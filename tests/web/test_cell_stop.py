@@ -456,13 +456,13 @@ def _first_stop_since(cell: RunningCell, index: int) -> dict[str, Any] | None:
 
 
 def _stop_ledgered(cell: RunningCell, cmd_seq: int) -> Any:
-    """The gateway's ledger entry of the stop the mock executed, with the person who asked for
-    it, or None yet (the gateway may ledger the write itself first, with no person)."""
+    """The gateway's outcome entry of the stop the mock executed, or None yet (the gateway
+    records the write alongside it first, as `sending`, then its outcome)."""
     for record in ledger(cell):
         if (
             record.action == "cell.command.stop"
             and record.parameters.get("cmd_seq") == cmd_seq
-            and record.person
+            and record.result != "sending"
         ):
             return record
     return None

@@ -146,12 +146,9 @@ async def test_the_approvals_page_names_programs_and_counts_a_lease_down(
     first = await left.text_content()
     await expect(left).not_to_have_text(first or "", timeout=3000)  # it counts down by itself
 
-    # Its job held: the lifetime stands still, and the page says so.
-    held = dataclasses.replace(
-        job_status("J6", JobState.INTERRUPTED, JobSubstate.HELD, program=6), approval_id="A6"
-    )
-    services.jobs.put(held)
-    await services.clock.advance(1.0)  # the console's job watcher reads the list again
+    # The cycle held through it: the lifetime stands still, and the page says so.
+    services.desk.lease_list["L6"] = dataclasses.replace(services.desk.lease_list["L6"], held=True)
+    await services.clock.advance(1.0)  # the console's lease watcher reads the list again
     await expect(left).to_have_text(re.compile(r"^held \(3 min \d+ s left once resumed\)$"))
     await expect(left).to_have_attribute("data-held", "true")
     assert errors == []

@@ -378,7 +378,7 @@ _MOVES: dict[Transition, tuple[frozenset[JobState], JobState, JobSubstate]] = {
 class FakeJobOrders(_Fake):
     """The jobs service: validates programs, moves jobs through a small ISA-95 machine."""
 
-    MUTATING = ("submit", "update", "control", "cell_stopped")
+    MUTATING = ("submit", "update", "control", "cell_stopped", "request_fault_reset")
 
     def __init__(self, clock: FakeClock) -> None:
         super().__init__()
@@ -386,6 +386,8 @@ class FakeJobOrders(_Fake):
         self.jobs: dict[str, JobStatus] = {}
         # While an Event, `cell_stopped` answers only once it is set: a frozen jobs service.
         self.cell_stopped_gate: asyncio.Event | None = None
+        # What the approval service says to a fault-reset request: accepted, or why not.
+        self.fault_reset_refusal = ""
 
     @property
     def changes(self) -> list[Call]:
@@ -460,6 +462,13 @@ class FakeJobOrders(_Fake):
         """One job."""
         self._called("get", job_order_id)
         return self.jobs.get(job_order_id)
+
+    async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
+        """Files the request (an approval id) unless told to refuse it."""
+        self._called("request_fault_reset", actor)
+        if self.fault_reset_refusal:
+            return TransitionResult(Refusal.UNABLE_TO_ACCEPT, self.fault_reset_refusal), ""
+        return TransitionResult(Refusal.NONE, "fault reset asked (A-reset)"), "A-reset"
 
     async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
         """The running job goes Interrupted/Suspended saying who stopped the cell, as the

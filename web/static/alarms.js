@@ -138,7 +138,36 @@
         td.append(button);
       }
     }
+    // The alarm's text tells the operator to request a fault reset: here it is. It only asks;
+    // a second person approves it on the approvals page before the robot's fault is reset.
+    if (alarm.key === "robot.fault" && alarm.state !== "returned_unack") {
+      const button = element("button", "Request fault reset");
+      button.type = "button";
+      button.dataset.action = "fault-reset";
+      button.addEventListener("click", () => requestFaultReset(button));
+      td.append(button);
+    }
     return td;
+  }
+
+  async function requestFaultReset(button) {
+    button.disabled = true;
+    show("action-refusal", "");
+    try {
+      const answer = await page.call("POST", "/api/cell/fault-reset");
+      if (answer.ok) {
+        show(
+          "action-result",
+          `Fault reset asked (${answer.data.approval_id}): a second person approves it on the ` +
+            "Approvals page, then the robot's fault is reset. A job it stopped needs its own " +
+            "approval to resume.",
+        );
+      } else {
+        show("action-refusal", `Fault reset not asked: ${answer.data.error}`);
+      }
+    } finally {
+      button.disabled = false;
+    }
   }
 
   function row(alarm) {

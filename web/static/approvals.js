@@ -63,7 +63,10 @@
       case "resume_after_trip":
         return `Job ${job} will resume ${programWords(approval.program)} after the safety trip.`;
       case "fault_reset":
-        return `The robot fault will be reset (job ${job}).`;
+        return (
+          "The robot controller's fault will be reset (FAULT_RESET). Nothing moves, and no " +
+          "safety stop is reset: that takes the reset button at the cell."
+        );
       case "drive_enable":
         return "The drives will be enabled.";
       default:
@@ -111,10 +114,13 @@
     const li = element("li", undefined, "item");
     li.dataset.approvalId = approval.id;
     li.dataset.jobId = approval.job_id;
-    li.append(element("h3", `${actionText(approval)} · job ${approval.job_id}`));
+    const forJob = approval.job_id ? ` · job ${approval.job_id}` : "";
+    li.append(element("h3", `${actionText(approval)}${forJob}`));
     const facts = element("dl", undefined, "item-facts");
-    fact(facts, "Program", programLabel(approval.program));
-    fact(facts, "Runs", String(approval.runs));
+    if (approval.action !== "fault_reset") {
+      fact(facts, "Program", programLabel(approval.program));
+      fact(facts, "Runs", String(approval.runs));
+    }
     fact(facts, "Asked by", `${approval.requested_by} (via ${approval.requested_via})`);
     fact(facts, "Asked at", localTime(approval.requested_at));
     fact(facts, "Expires", localTime(approval.expires_at));
@@ -162,8 +168,11 @@
       return;
     }
     byId("sign-what").textContent =
-      `${actionText(current)} · job ${current.job_id} · program ${programLabel(current.program)}, ` +
-      `${times(current.runs)} · asked by ${current.requested_by}`;
+      current.action === "fault_reset"
+        ? `${actionText(current)} · asked by ${current.requested_by}`
+        : `${actionText(current)} · job ${current.job_id} · program ` +
+          `${programLabel(current.program)}, ${times(current.runs)} · asked by ` +
+          `${current.requested_by}`;
     byId("sign-safety").textContent = `Safety now: ${safetyWords(current.safety_now)}`;
     updateDialog();
   }

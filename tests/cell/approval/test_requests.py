@@ -92,7 +92,11 @@ async def test_an_operator_may_ask_while_the_door_is_open(
         (run_request(via="email"), "via must be one of cli, mes, web"),
         (
             run_request(action=ApprovalAction.FAULT_RESET),
-            "fault_reset cannot be approved and executed by this version",
+            "a fault reset names no program and runs once (program 0, runs 1)",
+        ),
+        (
+            run_request(action=ApprovalAction.DRIVE_ENABLE),
+            "drive_enable cannot be approved and executed by this version",
         ),
         (run_request(job_order_id="x" * 500), "at most 128 characters"),
     ],

@@ -68,8 +68,9 @@ typecheck: setup
 contracts: setup
 	$(BIN)/lint-imports
 
+# The slowest tests are listed at the end, so a run that grows too long says where.
 pytest: setup
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q --durations=25
 
 test: lint typecheck contracts pytest
 
@@ -78,6 +79,7 @@ bench: setup
 	$(BIN)/python -m bench.console_latency
 	$(BIN)/python -m bench.plc_opcua
 	$(BIN)/python -m bench.mes_store
+	$(BIN)/python -m bench.fail_closed
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md

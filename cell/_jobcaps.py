@@ -3,7 +3,7 @@
 Servers adapt a plain job-order handler (the jobs service's logic) to the capabilities; clients
 wrap a capability and return the frozen values of `cell._jobtypes`. Expected outcomes (a refused
 transition, an unknown id) are return values; only a broken capability raises, as a
-`CapabilityError`.
+`CapabilityError`. The conversions to and from the wire are in `cell._jobwire`.
 """
 
 from __future__ import annotations
@@ -18,229 +18,23 @@ from cell import _wire as wire
 from cell._caps import FeedSubscription, SubscriptionServer, TaskSpawner
 from cell._errors import rpc_call
 from cell._feed import Feed
-from cell._jobtypes import (
-    JobOrder,
-    JobParameter,
-    JobResult,
-    JobState,
-    JobStatus,
-    JobSubstate,
-    Refusal,
-    StateChange,
-    Transition,
-    TransitionResult,
+from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
+from cell._jobwire import (
+    TRANSITION_FROM_WIRE,
+    TRANSITION_TO_WIRE,
+    actor_problem,
+    invalid,
+    order_from_wire,
+    order_problem,
+    order_to_wire,
+    result_from_wire,
+    result_to_wire,
+    status_from_wire,
+    status_to_wire,
 )
 from cell._types import Actor
 
 log = logging.getLogger(__name__)
-
-_STATE_TO_WIRE = {
-    JobState.NOT_ALLOWED_TO_START: "notAllowedToStart",
-    JobState.ALLOWED_TO_START: "allowedToStart",
-    JobState.RUNNING: "running",
-    JobState.INTERRUPTED: "interrupted",
-    JobState.ENDED: "ended",
-    JobState.ABORTED: "aborted",
-}
-_SUBSTATE_TO_WIRE = {
-    JobSubstate.NONE: "none",
-    JobSubstate.WAITING: "waiting",
-    JobSubstate.READY: "ready",
-    JobSubstate.HELD: "held",
-    JobSubstate.SUSPENDED: "suspended",
-}
-_RESULT_TO_WIRE = {
-    JobResult.UNKNOWN: "unknown",
-    JobResult.SUCCESSFUL: "successful",
-    JobResult.UNSUCCESSFUL: "unsuccessful",
-}
-_REFUSAL_TO_WIRE = {
-    Refusal.NONE: "none",
-    Refusal.UNKNOWN_JOB_ORDER_ID: "unknownJobOrderId",
-    Refusal.INVALID_STATE: "invalidState",
-    Refusal.UNABLE_TO_ACCEPT: "unableToAccept",
-    Refusal.INVALID_REQUEST: "invalidRequest",
-}
-_TRANSITION_TO_WIRE = {
-    Transition.STORE: "store",
-    Transition.STORE_AND_START: "storeAndStart",
-    Transition.UPDATE: "update",
-    Transition.START: "start",
-    Transition.REVOKE_START: "revokeStart",
-    Transition.PAUSE: "pause",
-    Transition.RESUME: "resume",
-    Transition.STOP: "stop",
-    Transition.ABORT: "abort",
-    Transition.CANCEL: "cancel",
-    Transition.CLEAR: "clear",
-}
-_STATE_FROM_WIRE = {name: value for value, name in _STATE_TO_WIRE.items()}
-_SUBSTATE_FROM_WIRE = {name: value for value, name in _SUBSTATE_TO_WIRE.items()}
-_RESULT_FROM_WIRE = {name: value for value, name in _RESULT_TO_WIRE.items()}
-_REFUSAL_FROM_WIRE = {name: value for value, name in _REFUSAL_TO_WIRE.items()}
-_TRANSITION_FROM_WIRE = {name: value for value, name in _TRANSITION_TO_WIRE.items()}
-
-# The ranges the wire types can carry; the jobs service applies the tighter business limits.
-_WIRE_INT_RANGES = {
-    "program": (0, 0xFFFF),
-    "runs_planned": (0, 0xFFFF_FFFF),
-    "priority": (-0x8000, 0x7FFF),
-    "start_time_ns": (-(2**63), 2**63 - 1),
-    "end_time_ns": (-(2**63), 2**63 - 1),
-}
-_U32_MAX = 0xFFFF_FFFF
-
-
-# -- conversions ----------------------------------------------------------------------------
-
-
-def order_to_wire(order: JobOrder, msg: Any) -> None:
-    """Fill a JobOrder struct in place (the values must fit the wire types)."""
-    msg.jobOrderId = order.job_order_id
-    msg.program = order.program
-    msg.runsPlanned = order.runs_planned
-    msg.priority = order.priority
-    msg.startTimeNs = order.start_time_ns
-    msg.endTimeNs = order.end_time_ns
-    msg.jobName = order.name
-    parameters = msg.init("parameters", len(order.parameters))
-    for slot, parameter in zip(parameters, order.parameters, strict=True):
-        slot.key = parameter.key
-        slot.value = parameter.value
-        slot.unitOfMeasure = parameter.unit
-
-
-def order_from_wire(msg: Any) -> JobOrder:
-    """Read a JobOrder struct."""
-    return JobOrder(
-        job_order_id=str(msg.jobOrderId),
-        program=int(msg.program),
-        runs_planned=int(msg.runsPlanned),
-        priority=int(msg.priority),
-        start_time_ns=int(msg.startTimeNs),
-        end_time_ns=int(msg.endTimeNs),
-        name=str(msg.jobName),
-        parameters=tuple(
-            JobParameter(key=str(p.key), value=str(p.value), unit=str(p.unitOfMeasure))
-            for p in msg.parameters
-        ),
-    )
-
-
-def status_to_wire(status: JobStatus, msg: Any) -> None:
-    """Fill a JobStatus struct in place."""
-    order_to_wire(status.order, msg.order)
-    msg.state = _STATE_TO_WIRE[status.state]
-    msg.substate = _SUBSTATE_TO_WIRE[status.substate]
-    # Counts are clamped, not wrapped: a count that wrapped would tell the MES a lie.
-    msg.runsCompleted = min(max(status.runs_completed, 0), _U32_MAX)
-    msg.partsGood = min(max(status.parts_good, 0), _U32_MAX)
-    msg.partsBad = min(max(status.parts_bad, 0), _U32_MAX)
-    msg.result = _RESULT_TO_WIRE[status.result]
-    msg.startedAtNs = status.started_at_ns
-    msg.endedAtNs = status.ended_at_ns
-    msg.approvalId = status.approval_id
-    msg.removed = status.removed
-    history = msg.init("history", len(status.history))
-    for slot, change in zip(history, status.history, strict=True):
-        slot.atNs = change.at_ns
-        slot.state = _STATE_TO_WIRE[change.state]
-        slot.substate = _SUBSTATE_TO_WIRE[change.substate]
-        slot.reason = change.reason
-        wire.actor_to_wire(change.actor, slot.actor)
-
-
-def status_from_wire(msg: Any) -> JobStatus:
-    """Read a JobStatus struct."""
-    return JobStatus(
-        order=order_from_wire(msg.order),
-        state=_STATE_FROM_WIRE[str(msg.state)],
-        substate=_SUBSTATE_FROM_WIRE.get(str(msg.substate), JobSubstate.NONE),
-        runs_completed=int(msg.runsCompleted),
-        parts_good=int(msg.partsGood),
-        parts_bad=int(msg.partsBad),
-        result=_RESULT_FROM_WIRE.get(str(msg.result), JobResult.UNKNOWN),
-        started_at_ns=int(msg.startedAtNs),
-        ended_at_ns=int(msg.endedAtNs),
-        approval_id=str(msg.approvalId),
-        history=tuple(
-            StateChange(
-                at_ns=int(change.atNs),
-                state=_STATE_FROM_WIRE[str(change.state)],
-                substate=_SUBSTATE_FROM_WIRE.get(str(change.substate), JobSubstate.NONE),
-                reason=str(change.reason),
-                actor=wire.actor_from_wire(change.actor),
-            )
-            for change in msg.history
-        ),
-        removed=bool(msg.removed),
-    )
-
-
-def result_to_wire(result: TransitionResult, msg: Any) -> None:
-    """Fill a TransitionResult struct in place."""
-    msg.refusal = _REFUSAL_TO_WIRE[result.refusal]
-    msg.detail = result.detail
-    msg.fieldName = result.field_name
-
-
-def result_from_wire(msg: Any) -> TransitionResult:
-    """Read a TransitionResult struct; an unknown refusal reads as a refusal, never as done."""
-    return TransitionResult(
-        refusal=_REFUSAL_FROM_WIRE.get(str(msg.refusal), Refusal.INVALID_REQUEST),
-        detail=str(msg.detail),
-        field_name=str(msg.fieldName),
-    )
-
-
-# -- what a caller could hand the client that the wire cannot carry -------------------------
-
-
-def _invalid(detail: str, field_name: str) -> TransitionResult:
-    return TransitionResult(Refusal.INVALID_REQUEST, detail, field_name)
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def actor_problem(actor: object) -> TransitionResult | None:
-    """Why `actor` cannot be sent, or None when it can."""
-    if not isinstance(actor, Actor):
-        return _invalid(f"actor must be an Actor, not {type(actor).__name__}", "actor")
-    for name in ("service", "person", "terminal"):
-        if not isinstance(getattr(actor, name), str):
-            return _invalid(f"actor.{name} must be text", f"actor.{name}")
-    return None
-
-
-def order_problem(order: object) -> TransitionResult | None:
-    """Why `order` cannot be sent as a JobOrder struct, or None when it can.
-
-    Only what the wire types cannot carry is checked here; the jobs service checks the rest and
-    names the field the same way.
-    """
-    if not isinstance(order, JobOrder):
-        return _invalid(f"order must be a JobOrder, not {type(order).__name__}", "order")
-    for name in ("job_order_id", "name"):
-        if not isinstance(getattr(order, name), str):
-            return _invalid(f"{name} must be text", name)
-    for name, (low, high) in _WIRE_INT_RANGES.items():
-        value = getattr(order, name)
-        if not _is_int(value):
-            return _invalid(f"{name} must be an integer, not {type(value).__name__}", name)
-        if not low <= value <= high:
-            return _invalid(f"{name} {value} is out of range ({low}..{high})", name)
-    if not isinstance(order.parameters, tuple | builtins.list):
-        return _invalid("parameters must be a sequence of JobParameter", "parameters")
-    for index, parameter in enumerate(order.parameters):
-        where = f"parameters[{index}]"
-        if not isinstance(parameter, JobParameter):
-            return _invalid(f"{where} must be a JobParameter", where)
-        for name in ("key", "value", "unit"):
-            if not isinstance(getattr(parameter, name), str):
-                return _invalid(f"{where}.{name} must be text", f"{where}.{name}")
-    return None
 
 
 # -- server side ----------------------------------------------------------------------------
@@ -335,9 +129,9 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
         self, actor: Any, jobOrderId: str, transition: Any, reason: str, _context: Any, **_: Any
     ) -> None:
         """Any other transition."""
-        kind = _TRANSITION_FROM_WIRE.get(str(transition))
+        kind = TRANSITION_FROM_WIRE.get(str(transition))
         if kind is None:
-            result = _invalid(f"unknown transition {transition!s}", "transition")
+            result = invalid(f"unknown transition {transition!s}", "transition")
         else:
             result = await self._handler.control(
                 wire.actor_from_wire(actor), str(jobOrderId), kind, str(reason)
@@ -453,15 +247,15 @@ class JobOrdersClient:
         if problem is not None:
             return problem
         if not isinstance(transition, Transition):
-            return _invalid("transition must be a Transition", "transition")
+            return invalid("transition must be a Transition", "transition")
         if not isinstance(job_order_id, str):
-            return _invalid("job_order_id must be text", "job_order_id")
+            return invalid("job_order_id must be text", "job_order_id")
         if not isinstance(reason, str):
-            return _invalid("reason must be text", "reason")
+            return invalid("reason must be text", "reason")
         request = self._cap.control_request()
         wire.actor_to_wire(actor, request.actor)
         request.jobOrderId = job_order_id
-        request.transition = _TRANSITION_TO_WIRE[transition]
+        request.transition = TRANSITION_TO_WIRE[transition]
         request.reason = reason
         response = await request.send()
         return result_from_wire(response.result)

@@ -5,6 +5,12 @@ a run directory only the owner can open; over it the service receives exactly it
 each wrapped in a revocable membrane, and exports what it serves. When a service dies, every
 wrapper it held and every wrapper of what it served is cut, the crash is recorded in the ledger,
 and it is restarted with backoff and fresh grants.
+
+This module runs the processes (spawn, watch, restart with backoff, terminate, log pump). The
+connection each service talks to is `cell._launcher_host`, the wrapping and cutting of grants
+`cell._launcher_grants`, the launcher's own ledger entries `cell._launcher_ledger`, the events
+it raises for the alarm service `cell._launcher_events` and the mock PLC's command line
+`cell._launcher_mockplc`.
 """
 
 from __future__ import annotations
@@ -17,23 +23,22 @@ import logging
 import os
 import shutil
 import signal
-import socket
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import capnp
 
-from cell import _schema as schema
-from cell._alarmcaps import SupervisorEventsClient
 from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
-from cell._config import Settings, default_mockplc_control
-from cell._membrane import Revoker, revocable
-from cell._types import AuditEntryDraft
+from cell._config import Settings
+from cell._launcher_events import ALARMS, SupervisorEvents
+from cell._launcher_grants import GrantWrappers
+from cell._launcher_host import Instance, _Host
+from cell._launcher_ledger import LedgerQueue
+from cell._launcher_mockplc import mock_plc_argv, mock_plc_ports, port_open
 
 log = logging.getLogger("cell.launcher")
 
@@ -43,13 +48,6 @@ BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 30.0
 # A service that stayed up this long is considered healthy again; its backoff starts over.
 BACKOFF_RESET_AFTER_S = 60.0
-# How long the "service restarted" alarm condition stays in force after the service is back.
-RESTART_EVENT_HOLD_S = 10.0
-# How often the launcher has the ledger verified (also once at start).
-LEDGER_VERIFY_PERIOD_S = 600.0
-ALARMS = "alarms"
-EVENT_SERVICE_RESTARTED = "supervisor.service_restarted"
-EVENT_LEDGER_VERIFY_FAILED = "supervisor.ledger_verify_failed"
 
 
 class LaunchError(Exception):
@@ -61,79 +59,6 @@ def _die_with_parent() -> None:
     libc = ctypes.CDLL("libc.so.6", use_errno=True)
     pr_set_pdeathsig = 1
     libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
-
-
-@dataclass
-class _Wrapper:
-    revoker: Revoker
-    issuer: str
-    holder: str
-    capability: str
-
-
-@dataclass
-class _Instance:
-    spec: ServiceSpec
-    generation: int
-    process: asyncio.subprocess.Process | None = None
-    server: asyncio.AbstractServer | None = None
-    exports: dict[str, Any] = field(default_factory=dict)
-    ready: asyncio.Event = field(default_factory=asyncio.Event)
-    revoked_names: list[str] = field(default_factory=list)
-    revoked_changed: asyncio.Condition = field(default_factory=asyncio.Condition)
-    connected: bool = False
-    started_at: float = 0.0
-
-
-class _Host(schema.host.ServiceHost.Server):  # type: ignore[misc]
-    """The launcher's side of one service connection."""
-
-    def __init__(self, launcher: Launcher, instance: _Instance) -> None:
-        self._launcher = launcher
-        self._instance = instance
-
-    async def grants(self, _context: Any, **_: Any) -> None:
-        """Hand over the row's capabilities, each freshly wrapped; a late grant whose issuer is
-        not up yet goes over as revoked, so its holder asks again once the issuer is up."""
-        caps = _context.results.init("caps")
-        spec = self._instance.spec
-        for grant in spec.holds:
-            if grant.late and not self._launcher._up[grant.issuer].is_set():
-                wrapped = self._launcher._not_yet(spec.name, grant.capability, grant.issuer)
-            else:
-                wrapped = await self._launcher._wrap_grant(spec.name, grant.capability)
-            setattr(caps, grant.capability, wrapped)
-
-    async def regrant(self, name: str, _context: Any, **_: Any) -> None:
-        """A fresh wrapper for one granted capability, once its issuer is back."""
-        held = {g.capability for g in self._instance.spec.holds}
-        if name not in held:
-            raise PermissionError(f"{self._instance.spec.name} holds no {name!r}")
-        wrapped = await self._launcher._wrap_grant(self._instance.spec.name, str(name), wait=True)
-        setattr(_context.results.init("caps"), str(name), wrapped)
-
-    async def export(self, caps: Any, **_: Any) -> None:
-        """Take the capabilities the service serves; anything outside its row is refused."""
-        spec = self._instance.spec
-        offered = {f for f in schema.CAPABILITY_INTERFACES if caps._has(f)}
-        extra = offered - set(spec.serves)
-        if extra:
-            raise PermissionError(f"{spec.name} may not serve {sorted(extra)}")
-        for name in offered:
-            self._instance.exports[name] = getattr(caps, name)
-
-    async def ready(self, **_: Any) -> None:
-        """The service is up."""
-        self._instance.ready.set()
-
-    async def revocations(self, seen: int, _context: Any, **_: Any) -> None:
-        """Wait until more of this service's grants are revoked than it has seen."""
-        instance = self._instance
-        async with instance.revoked_changed:
-            await instance.revoked_changed.wait_for(lambda: len(instance.revoked_names) > seen)
-            names = list(instance.revoked_names)
-        _context.results.count = len(names)
-        _context.results.names = names
 
 
 class Launcher:
@@ -155,31 +80,29 @@ class Launcher:
         self._start_mock = settings.sim if start_mock_plc is None else start_mock_plc
         self._backoff_first_s = backoff_first_s
         self._backoff_max_s = backoff_max_s
-        self._instances: dict[str, _Instance] = {}
+        self._instances: dict[str, Instance] = {}
         self._up: dict[str, asyncio.Event] = {spec.name: asyncio.Event() for spec in table}
-        self._wrappers: list[_Wrapper] = []
+        self._grants = GrantWrappers(table, self._instances, self._up)
         self._restarts: dict[str, int] = {spec.name: 0 for spec in table}
         self._run_dir = Path()
         self._settings_path = Path()
         self._mock: asyncio.subprocess.Process | None = None
         self._stopping = False
         self._tasks: set[asyncio.Task[Any]] = set()
-        self._launcher_audit: AuditWriterClient | None = None
-        self._pending_audit: list[AuditEntryDraft] = []
-        self._audit_lock = asyncio.Lock()
+        self._ledger = LedgerQueue(self._up)
         self._log_files: dict[str, Any] = {}
         # Processes spawned ahead of their turn at start-up, waiting for their socket.
         self._prestarted: dict[str, asyncio.subprocess.Process] = {}
-        # Supervisor events in force, for the alarm service: restarting services, verify failures.
-        self._restarting: set[str] = set()
-        self._ledger_failed = False
+        self._events = SupervisorEvents(
+            self._instances, self._up, self._ledger, stopping=lambda: self._stopping
+        )
         self.ready_after_s = 0.0
 
     # ----------------------------------------------------------------- lifecycle
 
     async def __aenter__(self) -> Launcher:
         started = time.monotonic()
-        self._note_unclean_stop()
+        self._ledger.note_unclean_stop(self._settings.state_path)
         self._settings.log_dir.mkdir(parents=True, exist_ok=True)
         self._run_dir = Path(
             tempfile.mkdtemp(prefix="cell-run-", dir=os.environ.get("XDG_RUNTIME_DIR"))
@@ -224,10 +147,12 @@ class Launcher:
             if instance is None:
                 continue
             if spec.name == AUDIT:
-                await self._record("launcher.stop", "ok", {"services": len(self._instances)})
+                await self._ledger.record("launcher.stop", "ok", {"services": len(self._instances)})
             code = await self._terminate(instance)
             if spec.name != AUDIT:
-                await self._record("service.stop", "ok", {"service": spec.name, "exit_code": code})
+                await self._ledger.record(
+                    "service.stop", "ok", {"service": spec.name, "exit_code": code}
+                )
         for process in self._prestarted.values():
             await self._terminate_process(process)
         self._prestarted.clear()
@@ -263,47 +188,12 @@ class Launcher:
 
     # ----------------------------------------------------------------- grants
 
+    # The service hosts (`_Host`) ask for grants here; the wrappers are kept by `self._grants`.
     async def _wrap_grant(self, holder: str, capability: str, wait: bool = False) -> Any:
-        spec = next(s for s in self._table if s.name == holder)
-        grant = next(g for g in spec.holds if g.capability == capability)
-        if wait:
-            await self._up[grant.issuer].wait()
-        issuer = self._instances.get(grant.issuer)
-        if issuer is None or not issuer.ready.is_set():
-            raise LookupError(f"{grant.issuer} is not up; {capability} cannot be granted yet")
-        if capability == "auditWriter":
-            target = (await issuer.exports["auditMinter"].writerFor(holder)).writer
-        else:
-            target = issuer.exports[capability]
-        interface = schema.CAPABILITY_INTERFACES[capability]
-        label = f"{capability} from {grant.issuer} to {holder}"
-        wrapper, revoker = revocable(interface, target, label)
-        self._wrappers.append(_Wrapper(revoker, grant.issuer, holder, capability))
-        return wrapper
+        return await self._grants.wrap(holder, capability, wait)
 
     def _not_yet(self, holder: str, capability: str, issuer: str) -> Any:
-        """A wrapper that is revoked from the start: the issuer of a late grant is not up."""
-        interface = schema.CAPABILITY_INTERFACES[capability]
-        label = f"{capability} from {issuer} to {holder}"
-        wrapper, revoker = revocable(interface, None, label)
-        revoker.revoke(f"{issuer} is not up yet")
-        return wrapper
-
-    async def _revoke_for(self, name: str, reason: str) -> int:
-        cut: list[_Wrapper] = []
-        for wrapper in self._wrappers:
-            if name in (wrapper.issuer, wrapper.holder) and not wrapper.revoker.revoked:
-                wrapper.revoker.revoke(reason)
-                cut.append(wrapper)
-        self._wrappers = [w for w in self._wrappers if not w.revoker.revoked]
-        # Tell the surviving holders now, so they fail closed at once, not at their next call.
-        for wrapper in cut:
-            holder = self._instances.get(wrapper.holder)
-            if holder is not None and wrapper.holder != name:
-                async with holder.revoked_changed:
-                    holder.revoked_names.append(wrapper.capability)
-                    holder.revoked_changed.notify_all()
-        return len(cut)
+        return self._grants.not_yet(holder, capability, issuer)
 
     # ----------------------------------------------------------------- processes
 
@@ -311,7 +201,7 @@ class Launcher:
         generation = (
             self._instances[spec.name].generation + 1 if spec.name in self._instances else 1
         )
-        instance = _Instance(spec=spec, generation=generation)
+        instance = Instance(spec=spec, generation=generation)
         self._instances[spec.name] = instance
         socket_path = self._socket_path(spec)
         with contextlib.suppress(FileNotFoundError):
@@ -347,14 +237,13 @@ class Launcher:
         self._up[spec.name].set()
         if spec.name == AUDIT:
             minted = await instance.exports["auditMinter"].writerFor("launcher")
-            self._launcher_audit = AuditWriterClient(minted.writer)
-            await self._flush_audit()
+            await self._ledger.connect(AuditWriterClient(minted.writer))
         if spec.name == ALARMS:
-            await self._push_events()  # a restarted alarm service learns what is in force
+            await self._events.push()  # a restarted alarm service learns what is in force
         if generation > 1:
-            self._spawn(self._end_restart_event(spec.name))
+            self._spawn(self._events.end_restart_event(spec.name))
         action = "service.start" if generation == 1 else "service.restart"
-        await self._record(
+        await self._ledger.record(
             action,
             "ok",
             {"service": spec.name, "pid": instance.process.pid, "generation": generation},
@@ -394,25 +283,24 @@ class Launcher:
     async def _prestart(self, spec: ServiceSpec) -> None:
         self._prestarted[spec.name] = await self._spawn_service(spec)
 
-    async def _watch(self, instance: _Instance) -> None:
+    async def _watch(self, instance: Instance) -> None:
         assert instance.process is not None
         code = await instance.process.wait()
         if self._stopping or self._instances.get(instance.spec.name) is not instance:
             return
         name = instance.spec.name
         self._up[name].clear()
-        cut = await self._revoke_for(name, f"{name} exited with code {code}")
+        cut = await self._grants.revoke_for(name, f"{name} exited with code {code}")
         if instance.server is not None:
             instance.server.close()
         log.error(
             "service died; its capabilities are revoked and it will be restarted",
             extra={"service_name": name, "exit_code": code, "revoked": cut},
         )
-        await self._record(
+        await self._ledger.record(
             "service.crash", "crashed", {"service": name, "exit_code": code, "revoked": cut}
         )
-        self._restarting.add(name)
-        await self._push_events()
+        await self._events.restarted(name)
         if time.monotonic() - instance.started_at > BACKOFF_RESET_AFTER_S:
             self._restarts[name] = 0
         delay = min(self._backoff_first_s * 2 ** self._restarts[name], self._backoff_max_s)
@@ -426,9 +314,9 @@ class Launcher:
                 log.error("restart failed: %s", err, extra={"service_name": name})
                 delay = min(delay * 2, self._backoff_max_s)
 
-    async def _terminate(self, instance: _Instance) -> int | None:
+    async def _terminate(self, instance: Instance) -> int | None:
         self._up[instance.spec.name].clear()
-        await self._revoke_for(instance.spec.name, f"{instance.spec.name} stopped")
+        await self._grants.revoke_for(instance.spec.name, f"{instance.spec.name} stopped")
         code = None
         if instance.process is not None:
             code = await self._terminate_process(instance.process)
@@ -464,33 +352,14 @@ class Launcher:
         sys.stdout.flush()
 
     async def _start_mock_plc(self) -> None:
-        control = self._settings.mockplc_control or default_mockplc_control()
-        if _port_open(self._settings.plc_host, self._settings.plc_port):
+        if port_open(self._settings.plc_host, self._settings.plc_port):
             raise LaunchError(
                 f"cannot start the mock PLC: {self._settings.plc_host}:{self._settings.plc_port} "
                 "is already in use (another cell running? use --plc-port)"
             )
-        # The mock serves OPC UA only when the gateway uses it: asyncua costs ~0.7 s CPU to start.
-        ports = [self._settings.plc_port]
-        opcua_args: list[str] = []
-        if self._settings.plc_protocol == "opcua":
-            ports.append(self._settings.mockplc_opcua_port)
-            opcua_args = ["--opcua-port", str(self._settings.mockplc_opcua_port)]
-            opcua_args += _mock_opcua_security_args(self._settings)
+        ports = mock_plc_ports(self._settings)
         self._mock = await asyncio.create_subprocess_exec(
-            self._python,
-            "-m",
-            "mockplc",
-            "serve",
-            "--address",
-            self._settings.plc_host,
-            "--port",
-            str(self._settings.plc_port),
-            *opcua_args,
-            "--control",
-            control,
-            "--seed",
-            str(self._settings.mockplc_seed),
+            *mock_plc_argv(self._settings, self._python),
             stdin=asyncio.subprocess.DEVNULL,
             stdout=asyncio.subprocess.DEVNULL,
             stderr=asyncio.subprocess.PIPE,
@@ -504,134 +373,26 @@ class Launcher:
                     f"the mock PLC exited with code {self._mock.returncode} "
                     f"(is port {self._settings.plc_port} already in use?)"
                 )
-            if all(_port_open(self._settings.plc_host, port) for port in ports):
+            if all(port_open(self._settings.plc_host, port) for port in ports):
                 return
             await asyncio.sleep(0.05)
         raise LaunchError(f"the mock PLC did not open its ports {ports} within 15 s")
 
-    # ----------------------------------------------------------------- ledger
-
-    async def _record(self, action: str, result: str, parameters: dict[str, object]) -> None:
-        draft = AuditEntryDraft(action=action, result=result, parameters=parameters)
-        self._pending_audit.append(draft)
-        await self._flush_audit()
-
-    async def _flush_audit(self) -> None:
-        # Entries made while the ledger service is down wait here and go in once it is back.
-        # One flush at a time, so two callers never append (or drop) the same entry.
-        async with self._audit_lock:
-            while self._pending_audit:
-                if self._launcher_audit is None or not self._up[AUDIT].is_set():
-                    return
-                try:
-                    await self._launcher_audit.append(self._pending_audit[0])
-                except Exception as err:
-                    log.warning(
-                        "ledger not reachable; %d entries wait: %s", len(self._pending_audit), err
-                    )
-                    self._launcher_audit = None
-                    return
-                self._pending_audit.pop(0)
-
-    # ----------------------------------------------------------------- supervisor events
-
-    def _events(self) -> frozenset[str]:
-        events = set()
-        if self._restarting:
-            events.add(EVENT_SERVICE_RESTARTED)
-            # One more event per service, so the alarm can say which ones.
-            events.update(f"{EVENT_SERVICE_RESTARTED}:{name}" for name in self._restarting)
-        if self._ledger_failed:
-            events.add(EVENT_LEDGER_VERIFY_FAILED)
-        return frozenset(events)
-
-    async def _push_events(self) -> None:
-        # The alarm service turns these into alarms; while it is itself down they wait here and
-        # are sent again when it is back.
-        alarms = self._instances.get(ALARMS)
-        if alarms is None or not self._up[ALARMS].is_set():
-            return
-        try:
-            await SupervisorEventsClient(alarms.exports["supervisorEvents"]).set(self._events())
-        except Exception as err:
-            log.warning("could not tell the alarm service about supervisor events: %s", err)
-
-    async def _end_restart_event(self, name: str) -> None:
-        await asyncio.sleep(RESTART_EVENT_HOLD_S)
-        instance = self._instances.get(name)
-        if instance is not None and self._up[name].is_set():
-            self._restarting.discard(name)
-            await self._push_events()
+    # ----------------------------------------------------------------- helpers
 
     async def _verify_ledger_forever(self) -> None:
-        while not self._stopping:
-            audit = self._instances.get(AUDIT)
-            if audit is not None and self._up[AUDIT].is_set():
-                try:
-                    report = (await audit.exports["auditReader"].verify()).report
-                except Exception as err:
-                    log.warning("ledger verification could not run: %s", err)
-                else:
-                    ok, reason = bool(report.ok), str(report.reason)
-                    await self._record(
-                        "ledger.verify",
-                        "ok" if ok else "failed",
-                        {"entries": int(report.entries), "reason": reason},
-                    )
-                    if not ok and not self._ledger_failed:
-                        log.error("the audit ledger failed verification: %s", reason)
-                        self._ledger_failed = True
-                        await self._push_events()
-            await asyncio.sleep(LEDGER_VERIFY_PERIOD_S)
-
-    # ----------------------------------------------------------------- helpers
+        await self._events.verify_ledger_forever()
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.ensure_future(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    def _note_unclean_stop(self) -> None:
-        """A run file left behind means the last launcher never stopped cleanly (SIGKILL, a
-        power cut): say so in the ledger at this start, with what the file knew."""
-        path = self._settings.state_path / "run.json"
-        try:
-            previous = json.loads(path.read_text())
-        except FileNotFoundError:
-            return
-        except (OSError, ValueError) as err:
-            previous = {"unreadable": str(err)}
-        # A second cell on the same state folder is refused elsewhere (its ports, the job
-        # store's lock); a pid here may belong to anything by now, so it proves nothing.
-        pid = previous.get("launcher_pid") if isinstance(previous, dict) else None
-        written_at = path.stat().st_mtime if path.exists() else 0.0
-        log.warning(
-            "the last run did not stop cleanly (launcher pid %s); recorded in the ledger", pid
-        )
-        services = previous.get("services", {}) if isinstance(previous, dict) else {}
-        self._pending_audit.append(
-            AuditEntryDraft(
-                action="launcher.unclean_stop",
-                result="recorded",
-                parameters={
-                    "previous_launcher_pid": pid,
-                    "run_file_written_at": round(written_at, 3),
-                    "services": sorted(services) if isinstance(services, dict) else [],
-                },
-            )
-        )
-
     def _write_run_file(self) -> None:
         path = self._settings.state_path / "run.json"
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.statistics(), indent=2))
         tmp.replace(path)
-
-
-def _port_open(host: str, port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.settimeout(0.2)
-        return probe.connect_ex((host, port)) == 0
 
 
 async def run_until_signalled(settings: Settings) -> int:
@@ -659,19 +420,3 @@ async def run_until_signalled(settings: Settings) -> int:
 def run_cell(settings: Settings) -> int:
     """Run the cell in this process until signalled; returns the exit status."""
     return int(asyncio.run(capnp.run(run_until_signalled(settings))))
-
-
-def _mock_opcua_security_args(settings: Settings) -> list[str]:
-    """`[mockplc] opcua_security` as the mock's flags: its own pki folder under the state dir.
-
-    The mock trusts the first client certificate it meets (the gateway's; sim only) and, when
-    `[plc] opcua_user_file` is set, that user. Only paths travel in argv, never a secret.
-    """
-    if settings.mockplc_opcua_security != "sign_and_encrypt":
-        return []
-    pki = settings.state_path / "mockplc" / "opcua-pki"
-    args = ["--opcua-security", "sign_and_encrypt", "--opcua-pki", str(pki)]
-    args.append("--opcua-trust-on-first-use")
-    if settings.plc_opcua_user_file:
-        args += ["--opcua-user-file", settings.plc_opcua_user_file]
-    return args

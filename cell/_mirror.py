@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Awaitable, Callable, Coroutine
+from collections.abc import Awaitable, Callable
 from typing import Any, Protocol, TypeVar
 
 from cell._alarmcaps import ActiveAlarms, AlarmViewClient
@@ -24,6 +24,7 @@ from cell._errors import CapabilityError
 from cell._feed import Feed
 from cell._runtime import Grants
 from cell._types import CellMode, CellStatus, SafetyReason, SafetySnapshot, StopCause
+from cell._waits import first_of, within
 
 log = logging.getLogger(__name__)
 
@@ -219,13 +220,13 @@ async def keep_mirrored(
         revoked = grants.revoked(name)
         try:
             client = make_client(cap)
-            subscription = await _within(clock, ANSWER_TIMEOUT_S, client.mirror_into(target))
+            subscription = await within(clock, ANSWER_TIMEOUT_S, client.mirror_into(target))
             if lost:
                 log.info("%s is back", name)
                 lost = False
             while True:
-                await _first_of(clock.sleep(LIVENESS_PERIOD_S), revoked.wait())
-                answer = await _within(clock, ANSWER_TIMEOUT_S, client.current())
+                await first_of(clock.sleep(LIVENESS_PERIOD_S), revoked.wait())
+                answer = await within(clock, ANSWER_TIMEOUT_S, client.current())
                 if stalled(answer):
                     log.warning("%s answers but sends nothing; subscribing again", name)
                     break
@@ -249,30 +250,7 @@ async def keep_mirrored(
 async def _cancel(clock: Clock, subscription: FeedSubscription | None) -> None:
     if subscription is not None:
         with contextlib.suppress(TimeoutError):
-            await _within(clock, ANSWER_TIMEOUT_S, subscription.cancel())
-
-
-async def _within(clock: Clock, seconds: float, call: Coroutine[Any, Any, R]) -> R:
-    """Await `call`, but give up (TimeoutError) after `seconds` on the injected clock."""
-    task = asyncio.ensure_future(call)
-    timer = asyncio.ensure_future(clock.sleep(seconds))
-    try:
-        await asyncio.wait([task, timer], return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        timer.cancel()
-    if not task.done():
-        task.cancel()
-        raise TimeoutError(f"no answer within {seconds} s")
-    return task.result()
-
-
-async def _first_of(*waits: Coroutine[Any, Any, Any]) -> None:
-    tasks = [asyncio.ensure_future(w) for w in waits]
-    try:
-        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        for task in tasks:
-            task.cancel()
+            await within(clock, ANSWER_TIMEOUT_S, subscription.cancel())
 
 
 async def mirror_safety(

@@ -2,15 +2,13 @@
 
 Every change goes through the state table (`_machine`), is written to the store in one
 transaction before anything else sees it, then reaches the followers (JobOrders subscribers, the
-sequencer) and the ledger queue. Changes are synchronous, so within the event loop each one is
-atomic: a caller that awaits nothing between reading a job and changing it cannot interleave
-with another change.
+sequencer; `_book_followers`) and the ledger queue (`_book_ledger`). Changes are synchronous, so
+within the event loop each one is atomic: a caller that awaits nothing between reading a job and
+changing it cannot interleave with another change.
 """
 
 from __future__ import annotations
 
-import asyncio
-import collections
 import logging
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
@@ -28,36 +26,15 @@ from cell._jobtypes import (
     Transition,
     TransitionResult,
 )
+from jobs._book_followers import Followers
+from jobs._book_ledger import LedgerDrafts, audit_action
 from jobs._counting import CounterMark, RunCounters
 from jobs._machine import ENTRY, CellMove, Move, plan, plan_cell_move
 from jobs._model import DONE, JOBS_ACTOR, InterruptCause, JobRecord
-from jobs._store import JobStore, JobStoreError
+from jobs._store import JobStore
+from jobs._store_schema import JobStoreError
 
 log = logging.getLogger(__name__)
-
-FOLLOWER_BACKLOG = 1000  # changes a follower may lag behind before it is cut off
-AUDIT_BACKLOG = 10_000  # ledger entries held while the ledger is slow or away
-
-
-class FollowerTooSlow(Exception):
-    """A follower fell more than FOLLOWER_BACKLOG changes behind and was cut off."""
-
-
-class _Follower:
-    def __init__(self) -> None:
-        self.items: collections.deque[JobStatus] = collections.deque()
-        self.cut = False
-        self.ready = asyncio.Event()
-
-    def offer(self, status: JobStatus) -> None:
-        if self.cut:
-            return
-        if len(self.items) >= FOLLOWER_BACKLOG:
-            self.cut = True
-            self.items.clear()
-        else:
-            self.items.append(status)
-        self.ready.set()
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,19 +45,6 @@ class BookStatistics:
     followers: int
     audit_backlog: int
     audit_dropped: int
-
-
-def _snake(name: str) -> str:
-    return "".join(f"_{c.lower()}" if c.isupper() else c for c in name).lstrip("_")
-
-
-def audit_action(transition: Transition | CellMove | str) -> str:
-    """The ledger action of a transition: `job.store_and_start`, `job.suspended`, ..."""
-    if isinstance(transition, Transition):
-        return f"job.{_snake(transition.value)}"
-    if isinstance(transition, CellMove):
-        return f"job.{transition.value}"
-    return f"job.{transition}"
 
 
 class JobBook:
@@ -96,14 +60,11 @@ class JobBook:
     ) -> None:
         self._store = store
         self._clock = clock
-        self._safety = safety
         self._limits = limits
         self._live: dict[str, JobRecord] = {r.job_order_id: r for r in store.load_live()}
         self._listeners: list[Callable[[], None]] = []
-        self._followers: set[_Follower] = set()
-        self._audit: collections.deque[AuditEntryDraft] = collections.deque()
-        self._audit_ready = asyncio.Event()
-        self._audit_dropped = 0
+        self._followers = Followers()
+        self._ledger = LedgerDrafts(safety)
 
     # -- reading ------------------------------------------------------------------------------
 
@@ -127,40 +88,22 @@ class JobBook:
         """Call `listener` (synchronously, without arguments) after every change."""
         self._listeners.append(listener)
 
-    async def follow(self) -> AsyncIterator[JobStatus]:
+    def follow(self) -> AsyncIterator[JobStatus]:
         """Every later change in order; raises FollowerTooSlow when the follower lags too far."""
-        follower = _Follower()
-        self._followers.add(follower)
-        try:
-            while True:
-                while not follower.items and not follower.cut:
-                    follower.ready.clear()
-                    await follower.ready.wait()
-                if follower.cut:
-                    raise FollowerTooSlow(
-                        f"more than {FOLLOWER_BACKLOG} job changes behind; list again"
-                    )
-                yield follower.items.popleft()
-        finally:
-            self._followers.discard(follower)
+        return self._followers.follow()
 
-    async def audit_drafts(self) -> AsyncIterator[AuditEntryDraft]:
+    def audit_drafts(self) -> AsyncIterator[AuditEntryDraft]:
         """The ledger entries of every change and refusal, in order, forever."""
-        while True:
-            while not self._audit:
-                self._audit_ready.clear()
-                await self._audit_ready.wait()
-            yield self._audit.popleft()
+        return self._ledger.drafts()
 
     def requeue_audit(self, draft: AuditEntryDraft) -> None:
         """Put back an entry the ledger did not take, to be sent first."""
-        self._audit.appendleft(draft)
-        self._audit_ready.set()
+        self._ledger.requeue(draft)
 
     @property
     def audit_backlog(self) -> int:
         """Ledger entries not yet handed to the ledger."""
-        return len(self._audit)
+        return self._ledger.backlog
 
     def statistics(self) -> BookStatistics:
         """Counts for the console and /metrics."""
@@ -170,8 +113,8 @@ class JobBook:
         return BookStatistics(
             live_jobs=by_state,
             followers=len(self._followers),
-            audit_backlog=len(self._audit),
-            audit_dropped=self._audit_dropped,
+            audit_backlog=self._ledger.backlog,
+            audit_dropped=self._ledger.dropped,
         )
 
     # -- the changes callers ask for ------------------------------------------------------------
@@ -186,7 +129,7 @@ class JobBook:
         # that says this order cannot be taken, while "Invalid request" is for malformed ones.
         if job_order_id in self._live:
             existing = self._live[job_order_id]
-            return self._refused(
+            return self._ledger.refused(
                 actor,
                 transition,
                 order,
@@ -197,7 +140,7 @@ class JobBook:
                 ),
             )
         if self._store.has_results(job_order_id):
-            return self._refused(
+            return self._ledger.refused(
                 actor,
                 transition,
                 order,
@@ -209,7 +152,7 @@ class JobBook:
                 ),
             )
         if len(self._live) >= self._limits.job_orders_max:
-            return self._refused(
+            return self._ledger.refused(
                 actor,
                 transition,
                 order,
@@ -237,7 +180,7 @@ class JobBook:
         try:
             record = self._store.insert(record)
         except JobStoreError as err:
-            return self._refused(
+            return self._ledger.refused(
                 actor, transition, order, TransitionResult(Refusal.UNABLE_TO_ACCEPT, str(err))
             )
         self._live[job_order_id] = record
@@ -249,15 +192,15 @@ class JobBook:
         job_order_id = order.job_order_id
         record = self._live.get(job_order_id)
         if record is None:
-            return self._refused(
+            return self._ledger.refused(
                 actor, Transition.UPDATE, order, _unknown(job_order_id), record=None
             )
         planned = plan(job_order_id, record.state, Transition.UPDATE)
         if isinstance(planned, TransitionResult):
-            return self._refused(actor, Transition.UPDATE, order, planned, record)
+            return self._ledger.refused(actor, Transition.UPDATE, order, planned, record)
         if record.substate is JobSubstate.READY:
             # Approved and starting right now: the approval covered the order as it was.
-            return self._refused(
+            return self._ledger.refused(
                 actor,
                 Transition.UPDATE,
                 order,
@@ -283,10 +226,10 @@ class JobBook:
         """Carry out Start, RevokeStart, Pause, Resume, Stop, Abort, Cancel or Clear."""
         record = self._live.get(job_order_id)
         if record is None:
-            return self._refused_id(actor, transition, job_order_id, _unknown(job_order_id))
+            return self._ledger.refused_id(actor, transition, job_order_id, _unknown(job_order_id))
         planned = plan(job_order_id, record.state, transition)
         if isinstance(planned, TransitionResult):
-            return self._refused(actor, transition, record.order, planned, record)
+            return self._ledger.refused(actor, transition, record.order, planned, record)
         now = self._clock.wall_ns()
         fields: dict[str, object] = {}
         if transition is Transition.START:
@@ -325,8 +268,8 @@ class JobBook:
         """Put a refusal decided elsewhere (validation) into the ledger; returns it."""
         record = self._live.get(job_order_id)
         if record is not None:
-            return self._refused(actor, transition, record.order, result, record)
-        return self._refused_id(actor, transition, job_order_id, result)
+            return self._ledger.refused(actor, transition, record.order, result, record)
+        return self._ledger.refused_id(actor, transition, job_order_id, result)
 
     # -- the cell's own moves -------------------------------------------------------------------
 
@@ -428,7 +371,7 @@ class JobBook:
         except JobStoreError as err:
             log.error("job %s: %s", record.job_order_id, err)
             if isinstance(what, Transition):
-                return self._refused(
+                return self._ledger.refused(
                     actor, what, record.order, TransitionResult(Refusal.UNABLE_TO_ACCEPT, str(err))
                 )
             raise
@@ -442,97 +385,14 @@ class JobBook:
     def _announce(
         self, record: JobRecord, action: str, actor: Actor, reason: str, move: Move
     ) -> None:
-        parameters: dict[str, object] = {
-            "job_order_id": record.job_order_id,
-            "program": record.order.program,
-            "runs_planned": record.order.runs_planned,
-            "state": record.state.value,
-            "substate": record.substate.value,
-            "reason": reason,
-            "via": actor.service,
-            "terminal": actor.terminal,
-            "runs_completed": record.runs_completed,
-        }
-        if move.number is not None:
-            parameters["isa95_transition"] = move.number
-        if record.removed:
-            parameters["removed"] = True
-        self._queue_audit(action, "ok", actor, parameters, record.approval_id)
+        self._ledger.changed(record, action, actor, reason, move)
         self._publish(record)
 
     def _publish(self, record: JobRecord) -> None:
         status = record.status()
-        for follower in list(self._followers):
-            follower.offer(status)
+        self._followers.offer(status)
         for listener in list(self._listeners):
             listener()
-
-    def _refused(
-        self,
-        actor: Actor,
-        transition: Transition,
-        order: JobOrder,
-        result: TransitionResult,
-        record: JobRecord | None = None,
-    ) -> TransitionResult:
-        parameters: dict[str, object] = {
-            "job_order_id": order.job_order_id,
-            "program": order.program,
-            "refusal": result.refusal.value,
-            "detail": result.detail,
-            "field": result.field_name,
-            "via": actor.service,
-        }
-        if record is not None:
-            parameters["state"] = record.state.value
-            parameters["substate"] = record.substate.value
-        self._queue_audit(
-            audit_action(transition), f"refused: {result.refusal.value}", actor, parameters, ""
-        )
-        return result
-
-    def _refused_id(
-        self, actor: Actor, transition: Transition, job_order_id: str, result: TransitionResult
-    ) -> TransitionResult:
-        parameters: dict[str, object] = {
-            "job_order_id": job_order_id[:200],
-            "refusal": result.refusal.value,
-            "detail": result.detail,
-            "field": result.field_name,
-            "via": actor.service,
-        }
-        self._queue_audit(
-            audit_action(transition), f"refused: {result.refusal.value}", actor, parameters, ""
-        )
-        return result
-
-    def _queue_audit(
-        self,
-        action: str,
-        result: str,
-        actor: Actor,
-        parameters: dict[str, object],
-        approval_id: str,
-    ) -> None:
-        safety = self._safety.latest if self._safety is not None else None
-        draft = AuditEntryDraft(
-            action=action,
-            result=result,
-            person=actor.person,
-            parameters=parameters,
-            cell_mode=safety.mode.value if safety is not None else "",
-            safety_revision=safety.revision if safety is not None else 0,
-            approval_id=approval_id,
-        )
-        if len(self._audit) >= AUDIT_BACKLOG:
-            # Job control must not stop because the ledger is away; the loss is counted and
-            # logged, and the gateway still records every command that reached the PLC.
-            self._audit.popleft()
-            self._audit_dropped += 1
-            if self._audit_dropped == 1 or self._audit_dropped % 1000 == 0:
-                log.error("ledger backlog full: %d job entries dropped", self._audit_dropped)
-        self._audit.append(draft)
-        self._audit_ready.set()
 
 
 def _unknown(job_order_id: str) -> TransitionResult:

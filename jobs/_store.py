@@ -1,7 +1,8 @@
 """The job store: one SQLite database, owned by the jobs process, one transaction a transition.
 
 WAL with `synchronous=FULL`, so a transition the service has answered survives a power cut; the
-schema is migrated step by step by `PRAGMA user_version`. A job's counts are written together
+schema is migrated step by step by `PRAGMA user_version` (`jobs._store_schema`), and jobs are
+written and read as the rows of `jobs._store_rows`. A job's counts are written together
 with the counter mark of its open program run (`jobs._counting`), in one transaction. A lock
 file makes a second process that opens the same store fail at once instead of interleaving its
 writes.
@@ -10,7 +11,6 @@ writes.
 from __future__ import annotations
 
 import fcntl
-import json
 import os
 import sqlite3
 import time
@@ -20,101 +20,28 @@ from pathlib import Path
 from types import TracebackType
 from typing import TypeVar
 
-from cell import Actor
-from cell._jobtypes import (
-    JobOrder,
-    JobParameter,
-    JobResult,
-    JobState,
-    JobSubstate,
-    StateChange,
+from cell._jobtypes import JobState, StateChange
+from jobs._counting import CounterMark
+from jobs._model import JobRecord
+from jobs._store_rows import (
+    INSERT_CHANGE,
+    JOB_ASSIGNMENTS,
+    JOB_COLUMNS,
+    JOB_PLACEHOLDERS,
+    UPSERT_MARK,
+    change_from_row,
+    change_values,
+    job_values,
+    mark_from_row,
+    mark_values,
+    record_from_row,
 )
-from jobs._counting import CounterMark, RunCounters
-from jobs._model import InterruptCause, JobRecord
+from jobs._store_schema import JobStoreError as JobStoreError  # re-exported for its users
+from jobs._store_schema import migrate
 
 T = TypeVar("T")
 
-# Each step moves the schema from version i to i+1 and runs in its own transaction.
-MIGRATIONS: tuple[tuple[str, ...], ...] = (
-    (
-        """CREATE TABLE job (
-            seq INTEGER PRIMARY KEY AUTOINCREMENT,
-            job_order_id TEXT NOT NULL,
-            program INTEGER NOT NULL,
-            runs_planned INTEGER NOT NULL,
-            priority INTEGER NOT NULL,
-            start_time_ns INTEGER NOT NULL,
-            end_time_ns INTEGER NOT NULL,
-            name TEXT NOT NULL,
-            parameters_json TEXT NOT NULL,
-            state TEXT NOT NULL,
-            substate TEXT NOT NULL,
-            runs_completed INTEGER NOT NULL,
-            parts_good INTEGER NOT NULL,
-            parts_bad INTEGER NOT NULL,
-            result TEXT NOT NULL,
-            started_at_ns INTEGER NOT NULL,
-            ended_at_ns INTEGER NOT NULL,
-            approval_id TEXT NOT NULL,
-            stored_at_ns INTEGER NOT NULL,
-            started_by_json TEXT NOT NULL,
-            resume_by_json TEXT NOT NULL,
-            interrupt_cause TEXT NOT NULL,
-            removed_at_ns INTEGER NOT NULL
-        )""",
-        # One live job per id; removed (cancelled, cleared) rows stay for results and audit.
-        "CREATE UNIQUE INDEX job_live_id ON job(job_order_id) WHERE removed_at_ns = 0",
-        """CREATE TABLE job_history (
-            id INTEGER PRIMARY KEY AUTOINCREMENT,
-            job_seq INTEGER NOT NULL REFERENCES job(seq),
-            at_ns INTEGER NOT NULL,
-            state TEXT NOT NULL,
-            substate TEXT NOT NULL,
-            reason TEXT NOT NULL,
-            actor_service TEXT NOT NULL,
-            actor_person TEXT NOT NULL,
-            actor_terminal TEXT NOT NULL
-        )""",
-        "CREATE INDEX job_history_by_job ON job_history(job_seq, id)",
-    ),
-    # JobResults.ended asks by end time; without this it scans every job ever kept.
-    ("CREATE INDEX job_by_ended_at ON job(ended_at_ns) WHERE ended_at_ns > 0",),
-    # The counter mark of a job's open program run (jobs._counting), written in the same
-    # transaction as the job's counts, so that a restart counts on from exactly there.
-    (
-        """CREATE TABLE job_counter_mark (
-            job_seq INTEGER PRIMARY KEY REFERENCES job(seq),
-            run_id TEXT NOT NULL,
-            started INTEGER NOT NULL,
-            cycle_count INTEGER,
-            parts_good INTEGER,
-            parts_bad INTEGER
-        )""",
-    ),
-)
-SCHEMA_VERSION = len(MIGRATIONS)
 ENDED_PAGE = 1000  # JobResults.ended answers at most this many; ask again from the last end time
-
-_JOB_COLUMNS = (
-    "job_order_id, program, runs_planned, priority, start_time_ns, end_time_ns, name, "
-    "parameters_json, state, substate, runs_completed, parts_good, parts_bad, result, "
-    "started_at_ns, ended_at_ns, approval_id, stored_at_ns, started_by_json, resume_by_json, "
-    "interrupt_cause, removed_at_ns"
-)
-_JOB_PLACEHOLDERS = ", ".join("?" for _ in _JOB_COLUMNS.split(","))
-_INSERT_CHANGE = (
-    "INSERT INTO job_history (job_seq, at_ns, state, substate, reason, actor_service, "
-    "actor_person, actor_terminal) VALUES (?, ?, ?, ?, ?, ?, ?, ?)"
-)
-_JOB_ASSIGNMENTS = ", ".join(f"{c.strip()} = ?" for c in _JOB_COLUMNS.split(","))
-_UPSERT_MARK = (
-    "INSERT OR REPLACE INTO job_counter_mark (job_seq, run_id, started, cycle_count, "
-    "parts_good, parts_bad) VALUES (?, ?, ?, ?, ?, ?)"
-)
-
-
-class JobStoreError(Exception):
-    """The job store cannot be opened or written; the message says why."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,156 +56,6 @@ class StoreStatistics:
     transactions: int
     last_transaction_ms: float
     slowest_transaction_ms: float
-
-
-def _actor_json(actor: Actor | None) -> str:
-    if actor is None:
-        return ""
-    values = {"service": actor.service, "person": actor.person, "terminal": actor.terminal}
-    return json.dumps(values)
-
-
-def _actor_from_json(text: str) -> Actor | None:
-    if not text:
-        return None
-    values = json.loads(text)
-    return Actor(
-        service=str(values["service"]),
-        person=str(values.get("person", "")),
-        terminal=str(values.get("terminal", "")),
-    )
-
-
-def _job_values(record: JobRecord) -> tuple[object, ...]:
-    order = record.order
-    parameters = [{"key": p.key, "value": p.value, "unit": p.unit} for p in order.parameters]
-    return (
-        order.job_order_id,
-        order.program,
-        order.runs_planned,
-        order.priority,
-        order.start_time_ns,
-        order.end_time_ns,
-        order.name,
-        json.dumps(parameters),
-        record.state.value,
-        record.substate.value,
-        record.runs_completed,
-        record.parts_good,
-        record.parts_bad,
-        record.result.value,
-        record.started_at_ns,
-        record.ended_at_ns,
-        record.approval_id,
-        record.stored_at_ns,
-        _actor_json(record.started_by),
-        _actor_json(record.resume_by),
-        record.cause.value,
-        record.removed_at_ns,
-    )
-
-
-def _change_values(job_seq: int, change: StateChange) -> tuple[object, ...]:
-    return (
-        job_seq,
-        change.at_ns,
-        change.state.value,
-        change.substate.value,
-        change.reason,
-        change.actor.service,
-        change.actor.person,
-        change.actor.terminal,
-    )
-
-
-def _record_from_row(row: sqlite3.Row, history: tuple[StateChange, ...]) -> JobRecord:
-    order = JobOrder(
-        job_order_id=row["job_order_id"],
-        program=row["program"],
-        runs_planned=row["runs_planned"],
-        priority=row["priority"],
-        start_time_ns=row["start_time_ns"],
-        end_time_ns=row["end_time_ns"],
-        name=row["name"],
-        parameters=tuple(
-            JobParameter(key=p["key"], value=p["value"], unit=p.get("unit", ""))
-            for p in json.loads(row["parameters_json"])
-        ),
-    )
-    return JobRecord(
-        seq=row["seq"],
-        order=order,
-        state=JobState(row["state"]),
-        substate=JobSubstate(row["substate"]),
-        stored_at_ns=row["stored_at_ns"],
-        runs_completed=row["runs_completed"],
-        parts_good=row["parts_good"],
-        parts_bad=row["parts_bad"],
-        result=JobResult(row["result"]),
-        started_at_ns=row["started_at_ns"],
-        ended_at_ns=row["ended_at_ns"],
-        approval_id=row["approval_id"],
-        started_by=_actor_from_json(row["started_by_json"]),
-        resume_by=_actor_from_json(row["resume_by_json"]),
-        cause=InterruptCause(row["interrupt_cause"]),
-        removed_at_ns=row["removed_at_ns"],
-        history=history,
-    )
-
-
-def _change_from_row(row: sqlite3.Row) -> StateChange:
-    return StateChange(
-        at_ns=row["at_ns"],
-        state=JobState(row["state"]),
-        substate=JobSubstate(row["substate"]),
-        reason=row["reason"],
-        actor=Actor(
-            service=row["actor_service"],
-            person=row["actor_person"],
-            terminal=row["actor_terminal"],
-        ),
-    )
-
-
-def _mark_values(job_seq: int, mark: CounterMark) -> tuple[object, ...]:
-    counters = mark.counters
-    return (
-        job_seq,
-        mark.run_id,
-        int(mark.started),
-        None if counters is None else counters.cycles,
-        None if counters is None else counters.good,
-        None if counters is None else counters.bad,
-    )
-
-
-def _mark_from_row(row: sqlite3.Row) -> CounterMark:
-    counters = None
-    if row["cycle_count"] is not None:
-        counters = RunCounters(row["cycle_count"], row["parts_good"], row["parts_bad"])
-    return CounterMark(run_id=row["run_id"], started=bool(row["started"]), counters=counters)
-
-
-def migrate(db: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
-    """Bring the schema up to `target`, one transaction per step; returns the version now."""
-    version = int(db.execute("PRAGMA user_version").fetchone()[0])
-    if version > SCHEMA_VERSION:
-        raise JobStoreError(
-            f"the job store is at schema version {version}, newer than this program "
-            f"({SCHEMA_VERSION}); refusing to touch it"
-        )
-    for step in range(version, target):
-        db.execute("BEGIN IMMEDIATE")
-        try:
-            for statement in MIGRATIONS[step]:
-                db.execute(statement)
-            db.execute(f"PRAGMA user_version = {step + 1}")
-            db.execute("COMMIT")
-        except BaseException:
-            db.execute("ROLLBACK")
-            raise
-        version = step + 1
-    return version
 
 
 class JobStore:
@@ -382,11 +159,11 @@ class JobStore:
 
         def work(db: sqlite3.Connection) -> int:
             seq = db.execute(
-                f"INSERT INTO job ({_JOB_COLUMNS}) VALUES ({_JOB_PLACEHOLDERS})",
-                _job_values(record),
+                f"INSERT INTO job ({JOB_COLUMNS}) VALUES ({JOB_PLACEHOLDERS})",
+                job_values(record),
             ).lastrowid
             assert seq is not None
-            db.executemany(_INSERT_CHANGE, [_change_values(seq, c) for c in record.history])
+            db.executemany(INSERT_CHANGE, [change_values(seq, c) for c in record.history])
             return seq
 
         return replace(record, seq=self._in_transaction(work))
@@ -396,13 +173,13 @@ class JobStore:
 
         def work(db: sqlite3.Connection) -> None:
             updated = db.execute(
-                f"UPDATE job SET {_JOB_ASSIGNMENTS} WHERE seq = ?",
-                (*_job_values(record), record.seq),
+                f"UPDATE job SET {JOB_ASSIGNMENTS} WHERE seq = ?",
+                (*job_values(record), record.seq),
             ).rowcount
             if updated != 1:
                 raise JobStoreError(f"job row {record.seq} ({record.job_order_id!r}) is missing")
             if change is not None:
-                db.execute(_INSERT_CHANGE, _change_values(record.seq, change))
+                db.execute(INSERT_CHANGE, change_values(record.seq, change))
 
         self._in_transaction(work)
 
@@ -411,15 +188,15 @@ class JobStore:
 
         def work(db: sqlite3.Connection) -> None:
             updated = db.execute(
-                f"UPDATE job SET {_JOB_ASSIGNMENTS} WHERE seq = ?",
-                (*_job_values(record), record.seq),
+                f"UPDATE job SET {JOB_ASSIGNMENTS} WHERE seq = ?",
+                (*job_values(record), record.seq),
             ).rowcount
             if updated != 1:
                 raise JobStoreError(f"job row {record.seq} ({record.job_order_id!r}) is missing")
             if mark is None:
                 db.execute("DELETE FROM job_counter_mark WHERE job_seq = ?", (record.seq,))
             else:
-                db.execute(_UPSERT_MARK, _mark_values(record.seq, mark))
+                db.execute(UPSERT_MARK, mark_values(record.seq, mark))
 
         self._in_transaction(work)
 
@@ -430,12 +207,12 @@ class JobStore:
         records = []
         for row in rows:
             history = tuple(
-                _change_from_row(h)
+                change_from_row(h)
                 for h in db.execute(
                     "SELECT * FROM job_history WHERE job_seq = ? ORDER BY id", (row["seq"],)
                 )
             )
-            records.append(_record_from_row(row, history))
+            records.append(record_from_row(row, history))
         return records
 
     def load_live(self) -> list[JobRecord]:
@@ -465,7 +242,7 @@ class JobStore:
             "SELECT m.*, j.job_order_id FROM job_counter_mark m JOIN job j ON j.seq = m.job_seq "
             "ORDER BY m.job_seq"
         )
-        return [(row["job_seq"], row["job_order_id"], _mark_from_row(row)) for row in rows]
+        return [(row["job_seq"], row["job_order_id"], mark_from_row(row)) for row in rows]
 
     def has_results(self, job_order_id: str) -> bool:
         """Whether a removed job with this id ended or was aborted (its id is spent)."""

@@ -8,6 +8,7 @@ from collections.abc import Awaitable, Callable
 from typing import Any, TypeVar
 
 from cell import Clock
+from cell._waits import within
 
 T = TypeVar("T")
 
@@ -28,16 +29,7 @@ class Waits:
 
     async def bounded(self, call: Awaitable[T], seconds: float) -> T:
         """Await `call`, giving up with TimeoutError after `seconds` on the injected clock."""
-        task = asyncio.ensure_future(call)
-        timer = asyncio.ensure_future(self._clock.sleep(seconds))
-        try:
-            await asyncio.wait({task, timer}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            timer.cancel()
-        if not task.done():
-            task.cancel()
-            raise TimeoutError(f"no answer within {seconds:g} s")
-        return task.result()
+        return await within(self._clock, seconds, call)
 
     async def while_wanted(self, wanted: Callable[[], bool], call: Awaitable[T]) -> T | Abandoned:
         """Await `call` for as long as `wanted()` holds; re-checked on every change."""

@@ -3,19 +3,17 @@
 Implements the register map and handshake of DESIGN §4.1. Imports nothing of the supervisor.
 """
 
-from mockplc._cell import (
-    PROGRAMS,
+from mockplc._cell import SimulatedCell
+from mockplc._celltypes import (
     CommandRecord,
     CommandSource,
     FieldInputs,
     ImageFaults,
     LocalStartOutcome,
     OperatingMode,
-    ProgramSpec,
     RunCounters,
     SafetyResetOutcome,
     ScanResult,
-    SimulatedCell,
     SupervisorRequests,
 )
 from mockplc._control import (
@@ -34,6 +32,7 @@ from mockplc._docs import (
 from mockplc._faults import FAULT_SPECS, FaultError, FaultKind, FaultParam, FaultSpec
 from mockplc._journal import JOURNAL_CAPACITY, CommandJournal, JournalEntry
 from mockplc._plc import ControlReply, MockPlc, MockPlcConfig, MockPlcStatistics
+from mockplc._programs import PROGRAMS, ProgramSpec
 from mockplc._registers import (
     MAP_VERSION_VALUE,
     REGISTER_COUNT,

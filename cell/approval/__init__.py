@@ -1,54 +1,53 @@
 """The operator-approval service: requests, signatures, leases and the identity store."""
 
+from cell.approval._accounts import (
+    IdentityError,
+    InvalidUserError,
+    UnknownUserError,
+    UserExistsError,
+    default_hasher,
+    normalize_user_name,
+    sim_hasher,
+)
+from cell.approval._approvalpolicy import (
+    ASK_ROLES,
+    POLICIES,
+    REVOKE_ROLES,
+    SIGN_ROLES,
+    ActionPolicy,
+)
 from cell.approval._cli import add_user_commands, run_user_command
 from cell.approval._db import StoreError
+from cell.approval._frames import CommandPort, FrameIssuer
 from cell.approval._identity import (
     NO_USERS,
     SIM_USERS,
     WRONG_CREDENTIALS,
     Authentication,
+    IdentityService,
+    SessionPolicy,
+)
+from cell.approval._identitystore import IdentityStore, identity_db_path
+from cell.approval._leaseregistry import LeaseRegistry
+from cell.approval._leases import CycleLease
+from cell.approval._leaseterms import ExecutionLog, LeaseEnd, LeasePolicy, ProgramTiming
+from cell.approval._motion import GuardPolicy, MotionGuard
+from cell.approval._passwordlimits import (
     AuthFailure,
     CredentialUse,
-    IdentityError,
-    IdentityService,
-    IdentityStore,
-    InvalidUserError,
     LoginLimiter,
     LoginLimits,
     NameLimiter,
-    SessionPolicy,
     SignatureLimits,
-    UnknownUserError,
-    UserExistsError,
-    default_hasher,
-    identity_db_path,
-    normalize_user_name,
-    sim_hasher,
 )
-from cell.approval._leases import (
-    CommandPort,
-    CycleLease,
-    ExecutionLog,
-    FrameIssuer,
-    LeaseEnd,
-    LeasePolicy,
-    LeaseRegistry,
-    ProgramTiming,
+from cell.approval._preconditions import (
     alarm_precondition,
     cell_precondition,
     fault_reset_precondition,
     positively_stopped,
 )
-from cell.approval._motion import GuardPolicy, MotionGuard
-from cell.approval._requests import (
-    ASK_ROLES,
-    INTERRUPTED,
-    POLICIES,
-    REVOKE_ROLES,
-    SIGN_ROLES,
-    ActionPolicy,
-    ApprovalService,
-)
+from cell.approval._recovery import INTERRUPTED
+from cell.approval._requests import ApprovalService
 from cell.approval._store import ApprovalStore, approvals_db_path
 from cell.approval._useradmin import UserAdminService
 

@@ -19,16 +19,15 @@ from typing import Final, TextIO
 from argon2 import PasswordHasher
 
 from cell._approvaltypes import UserInfo
-from cell.approval._db import StoreError
-from cell.approval._identity import (
+from cell.approval._accounts import (
     IdentityError,
-    IdentityStore,
     InvalidUserError,
     check_new_password,
     default_hasher,
-    identity_db_path,
     parse_roles,
 )
+from cell.approval._db import StoreError
+from cell.approval._identitystore import IdentityStore, identity_db_path
 
 EXIT_OK: Final = 0
 EXIT_REFUSED: Final = 1

@@ -22,8 +22,8 @@ from typing import Any
 from cell._clock import Clock
 from cell._feed import Feed
 from cell._types import AuditEntryDraft, CellStatus, CommandKind, CommandOutcome, SafetySnapshot
+from cell.approval._frames import CommandPort, FrameIssuer
 from cell.approval._identity import Recorder
-from cell.approval._leases import CommandPort, FrameIssuer
 
 log = logging.getLogger(__name__)
 

@@ -34,14 +34,11 @@ from cell._types import (
     CommandResult,
     SafetySnapshot,
 )
-from cell.approval._identity import (
-    IdentityService,
-    IdentityStore,
-    default_hasher,
-    identity_db_path,
-    sim_hasher,
-)
-from cell.approval._leases import FrameIssuer, LeasePolicy, ProgramTiming
+from cell.approval._accounts import default_hasher, sim_hasher
+from cell.approval._frames import FrameIssuer
+from cell.approval._identity import IdentityService
+from cell.approval._identitystore import IdentityStore, identity_db_path
+from cell.approval._leaseterms import LeasePolicy, ProgramTiming
 from cell.approval._requests import ApprovalService
 from cell.approval._store import ApprovalStore, approvals_db_path
 from cell.approval._useradmin import UserAdminService

@@ -19,16 +19,15 @@ from collections.abc import Callable
 
 from cell._approvaltypes import AdminRefusal, AdminResult, Role, UserInfo, UserListing
 from cell._types import AuditEntryDraft
-from cell.approval._identity import (
-    IdentityService,
-    IdentityStore,
+from cell.approval._accounts import (
     InvalidUserError,
-    Recorder,
     UserExistsError,
     check_new_password,
     normalize_user_name,
     valid_user_name,
 )
+from cell.approval._identity import IdentityService, Recorder
+from cell.approval._identitystore import IdentityStore
 
 log = logging.getLogger(__name__)
 

@@ -46,7 +46,7 @@ import contextlib
 import datetime
 import logging
 from collections import deque
-from collections.abc import Awaitable, Coroutine
+from collections.abc import Coroutine
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol, TypeVar
 
@@ -66,7 +66,8 @@ from cell import (
     Clock,
     Role,
 )
-from gateways.mes._security import current_user, may_acknowledge
+from cell._waits import first_of, within
+from gateways.mes._users import current_user, may_acknowledge
 
 log = logging.getLogger(__name__)
 
@@ -253,7 +254,7 @@ class ConditionManager:
         while True:
             self._wake.clear()
             try:
-                alarms = await _within(self._clock, POLL_TIMEOUT_S, self._alarms.active())
+                alarms = await within(self._clock, POLL_TIMEOUT_S, self._alarms.active())
             except (CapabilityError, TimeoutError) as err:
                 if not failing:
                     log.warning(
@@ -269,7 +270,7 @@ class ConditionManager:
                     await self.show(alarms)
                 except Exception:
                     log.exception("showing the alarm list as conditions failed")
-            await _first_of(self._clock.sleep(POLL_PERIOD_S), self._wake.wait())
+            await first_of(self._clock.sleep(POLL_PERIOD_S), self._wake.wait())
 
     async def show(self, alarms: list[AlarmInfo]) -> None:
         """Bring the conditions up to date with one reading of the alarm list."""
@@ -451,7 +452,7 @@ class ConditionManager:
         """`call`'s answer within ACK_TIMEOUT_S, or TimeoutError with the call going on in the
         background (up to LATE_ACK_S, its outcome logged)."""
         task = asyncio.ensure_future(call)
-        await _first_of(self._clock.sleep(ACK_TIMEOUT_S), asyncio.shield(task))
+        await first_of(self._clock.sleep(ACK_TIMEOUT_S), asyncio.shield(task))
         if task.done():
             return task.result()
         log.warning(
@@ -464,7 +465,7 @@ class ConditionManager:
 
     async def _late_answer(self, what: str, task: asyncio.Future[Any]) -> None:
         try:
-            result = await _within(self._clock, LATE_ACK_S, task)
+            result = await within(self._clock, LATE_ACK_S, task)
         except TimeoutError:
             log.warning("%s: given up after %.0f s", what, LATE_ACK_S)
         except Exception as err:
@@ -492,28 +493,3 @@ def _check_ack_arguments(inputs: tuple[ua.Variant, ...]) -> ua.CallMethodResult 
     return ua.CallMethodResult(
         StatusCode=ua.StatusCode(ua.StatusCodes.BadInvalidArgument), InputArgumentResults=results
     )
-
-
-async def _within(clock: Clock, seconds: float, work: Awaitable[T]) -> T:
-    """`work`'s answer, or TimeoutError (the work cancelled) after `seconds` on the clock."""
-    task = asyncio.ensure_future(work)
-    timer = asyncio.ensure_future(clock.sleep(seconds))
-    try:
-        await asyncio.wait([task, timer], return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        timer.cancel()
-    if not task.done():
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await task
-        raise TimeoutError(f"no answer within {seconds} s")
-    return task.result()
-
-
-async def _first_of(*waits: Awaitable[Any]) -> None:
-    tasks = [asyncio.ensure_future(w) for w in waits]
-    try:
-        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        for task in tasks:
-            task.cancel()

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
 from cell import CapabilityError, Clock, JobState, JobStatus, JobSubstate
+from cell._waits import first_of, within
 
 log = logging.getLogger(__name__)
 
@@ -351,7 +352,7 @@ class JobFeed:
         """Subscribe, reconcile, then follow until the stream ends; why it ended."""
         stream = _Stream()
         try:
-            subscription = await _within(
+            subscription = await within(
                 self._clock, ANSWER_TIMEOUT_S, self._jobs.subscribe(self._receiver(stream))
             )
         except (CapabilityError, TimeoutError) as err:
@@ -365,7 +366,7 @@ class JobFeed:
             stream.open = False
             self._following = False
             with contextlib.suppress(TimeoutError):
-                await _within(self._clock, ANSWER_TIMEOUT_S, subscription.cancel())
+                await within(self._clock, ANSWER_TIMEOUT_S, subscription.cancel())
 
     def _receiver(self, stream: _Stream) -> Callable[[JobStatus], Awaitable[None]]:
         async def on_change(job: JobStatus) -> None:
@@ -383,7 +384,7 @@ class JobFeed:
         """List and reconcile, then wait for the end of the stream; why it ended."""
         known_before = self._mirror.lives()
         try:
-            listed = await _within(self._clock, ANSWER_TIMEOUT_S, self._jobs.list())
+            listed = await within(self._clock, ANSWER_TIMEOUT_S, self._jobs.list())
         except (CapabilityError, TimeoutError) as err:
             return f"cannot list the jobs: {err or 'no answer in time'}"
         self._put(_Listing(listed, known_before))
@@ -391,11 +392,12 @@ class JobFeed:
         if self._lost:
             log.info("job changes followed again")
             self._lost = False
-        return await _first_of(
+        ended: str = await first_of(
             self._until(subscription.ended(), "the jobs service's grant was revoked"),
             self._until(stream.overflowed.wait(), f"more than {self._inbox_max} changes queued"),
             self._probe(),
         )
+        return ended
 
     async def _probe(self) -> str:
         """Read the list every period; return once something it showed is a period overdue."""
@@ -409,7 +411,7 @@ class JobFeed:
                 )
             known_before = self._mirror.lives()
             try:
-                listed = await _within(self._clock, ANSWER_TIMEOUT_S, self._jobs.list())
+                listed = await within(self._clock, ANSWER_TIMEOUT_S, self._jobs.list())
             except (CapabilityError, TimeoutError):
                 suspects = None  # slow or away: that is for ended() and the next probe
                 continue
@@ -455,30 +457,3 @@ class JobFeed:
                     log.exception("emitting a job status event failed: %s", event.message)
                 else:
                     self._events += 1
-
-
-async def _within(clock: Clock, seconds: float, work: Awaitable[T]) -> T:
-    """`work`'s answer, or TimeoutError (the work cancelled) after `seconds` on the clock."""
-    task = asyncio.ensure_future(work)
-    timer = asyncio.ensure_future(clock.sleep(seconds))
-    try:
-        await asyncio.wait([task, timer], return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        timer.cancel()
-    if not task.done():
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await task
-        raise TimeoutError(f"no answer within {seconds} s")
-    return task.result()
-
-
-async def _first_of(*waits: Awaitable[T]) -> T:
-    """The result of whichever of `waits` finishes first; the others are cancelled."""
-    tasks = [asyncio.ensure_future(w) for w in waits]
-    try:
-        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        for task in tasks:
-            task.cancel()
-    return next(iter(done)).result()

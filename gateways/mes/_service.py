@@ -37,10 +37,11 @@ from cell import (
 from cell._freshgrant import FreshGrant
 from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
 from cell._runtime import BuildService
+from gateways.mes._accounts import follow_accounts
 from gateways.mes._diagnostics import follow_diagnostics
 from gateways.mes._nodesets import NodeSetsMissing, missing_files, nodeset_dir
-from gateways.mes._security import follow_accounts, follow_trust_store
 from gateways.mes._server import MesModel, MesServer, load_model
+from gateways.mes._truststore import follow_trust_store
 
 log = logging.getLogger(__name__)
 

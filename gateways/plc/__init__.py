@@ -4,12 +4,7 @@ The Modbus and OPC UA drivers live in private modules; this package re-exports t
 The process and capability wiring (`_service`, `__main__`) adapts these classes to Cap'n Proto.
 """
 
-from gateways.plc._commands import (
-    CommandExecutor,
-    CommandStatistics,
-    Recorder,
-    next_cmd_seq,
-)
+from gateways.plc._commands import CommandExecutor, CommandStatistics, Recorder
 from gateways.plc._errors import (
     MODBUS_EXCEPTION_TEXT,
     PlcError,
@@ -20,6 +15,7 @@ from gateways.plc._errors import (
     PlcStatusRefusal,
     PlcTimeoutError,
 )
+from gateways.plc._handshake import next_cmd_seq
 from gateways.plc._link import LinkStatistics, ModbusPlcLink, PlcLink
 from gateways.plc._opcua_link import OpcUaPlcLink
 from gateways.plc._opcua_security import OpcUaClientSecurity, PlcUser, read_user_file

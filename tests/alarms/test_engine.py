@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from alarms._definitions import DEFINITIONS, apply_overrides
-from alarms._engine import AlarmEngine, PointSnapshot
+from alarms._engine import AlarmEngine
+from alarms._snapshots import PointSnapshot
 from cell import (
     ActionRefusal,
     AlarmAction,

@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 
 from alarms._definitions import AlarmDefinition, AlarmInputs
-from alarms._engine import AlarmEngine, PointSnapshot, ShelveSnapshot
+from alarms._engine import AlarmEngine
 from alarms._journal import SCHEMA_VERSION, journal_path, open_journal
+from alarms._snapshots import PointSnapshot, ShelveSnapshot
 from cell import AlarmPriority, AlarmState, FakeClock, JournalEntry, JournalQuery
 from tests.alarms.alarm_support import running_status, snapshot
 

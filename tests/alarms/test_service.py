@@ -16,9 +16,9 @@ import capnp
 import pytest
 
 from alarms._definitions import DEFINITIONS
-from alarms._engine import PointSnapshot
 from alarms._journal import journal_path, open_journal
 from alarms._service import START_SETTLE_S, AlarmService
+from alarms._snapshots import PointSnapshot
 from cell import (
     ActionRefusal,
     ActiveAlarms,

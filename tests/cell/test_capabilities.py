@@ -31,7 +31,8 @@ from cell import (
     ServiceUnavailable,
     schema,
 )
-from cell._launcher import Launcher, _Host
+from cell._launcher import Launcher
+from cell._launcher_host import _Host
 from cell.audit import ledger_paths, search, verify
 from tests.mockplc_client import MockPlc
 

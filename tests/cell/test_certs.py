@@ -129,7 +129,7 @@ def test_certs_init_list_trust_reject_end_to_end(tmp_path: Path) -> None:
     ]
     assert all(c.by.startswith("cli:") for c in changes)
 
-    from gateways.mes._security import ledger_trust_changes
+    from gateways.mes._truststore import ledger_trust_changes
 
     ledger: list[AuditEntryDraft] = []
 
@@ -150,7 +150,7 @@ def test_a_ledger_failure_keeps_the_change_in_the_outbox(tmp_path: Path) -> None
     async def broken(draft: AuditEntryDraft) -> int:
         raise RuntimeError("ledger down")
 
-    from gateways.mes._security import ledger_trust_changes
+    from gateways.mes._truststore import ledger_trust_changes
 
     with pytest.raises(RuntimeError):
         asyncio.run(ledger_trust_changes(store, broken))

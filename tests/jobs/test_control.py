@@ -18,7 +18,7 @@ from cell._jobtypes import (
     Transition,
 )
 from jobs import FollowerTooSlow, JobBook, JobOrderControl, JobStore
-from jobs._book import FOLLOWER_BACKLOG
+from jobs._book_followers import FOLLOWER_BACKLOG
 from tests.jobs.conftest import MES, OPERATOR, Harness, order, safe, settle
 
 pytestmark = pytest.mark.timeout(10)

@@ -12,7 +12,7 @@ from cell import FakeClock
 from cell._jobtypes import JobParameter, JobState, JobSubstate, Refusal, StateChange, Transition
 from jobs import JobBook, JobRecord, JobStore, JobStoreError
 from jobs._counting import CounterMark, RunCounters
-from jobs._store import MIGRATIONS, SCHEMA_VERSION, migrate
+from jobs._store_schema import MIGRATIONS, SCHEMA_VERSION, migrate
 from tests.jobs.conftest import MES, OPERATOR, Harness, order, settle
 
 pytestmark = pytest.mark.timeout(10)

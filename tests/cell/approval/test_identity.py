@@ -24,7 +24,7 @@ from cell.approval import (
     default_hasher,
     sim_hasher,
 )
-from cell.approval._identity import CredentialUse
+from cell.approval._passwordlimits import CredentialUse
 from tests.cell.approval.conftest import FakeLedger, cheap_hasher
 
 

@@ -11,7 +11,9 @@ from asyncua.crypto.permission_rules import UserRole
 from asyncua.server.internal_session import SessionState
 
 from cell import FakeClock, Role
-from gateways.mes._security import MesUser, _UaUser, end_revoked_sessions
+from gateways.mes._accounts import end_revoked_sessions
+from gateways.mes._sessions import _UaUser
+from gateways.mes._users import MesUser
 
 
 class _Session:

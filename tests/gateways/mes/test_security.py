@@ -28,14 +28,10 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 from cell import FakeClock, LoginResult, Role, Settings, SystemClock, load_settings
 from cell._certs import CertificateStore, create_application_certificate, thumbprint_of
 from cell._types import AuditEntryDraft
-from cell.approval._identity import IdentityService, IdentityStore
-from gateways.mes._security import (
-    LOGIN_TIMEOUT_S,
-    MesUser,
-    configure_security,
-    current_user,
-    ledger_trust_changes,
-)
+from cell.approval import IdentityService, IdentityStore
+from gateways.mes._security import configure_security
+from gateways.mes._truststore import ledger_trust_changes
+from gateways.mes._users import LOGIN_TIMEOUT_S, MesUser, current_user
 from tests.conftest import free_port
 
 pytestmark = [pytest.mark.asyncio(loop_scope="module"), pytest.mark.timeout(120)]

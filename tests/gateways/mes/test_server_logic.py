@@ -28,7 +28,8 @@ from cell import (
 )
 from cell._jobtypes import Refusal
 from gateways.mes import _server as server_module
-from gateways.mes._server import MesServer, item_state_of, operation_mode_of
+from gateways.mes._cellstate import item_state_of, operation_mode_of
+from gateways.mes._server import MesServer
 
 RS_OK, RS_INVALID_STATE, RS_UNABLE, RS_LATE = 1, 1 << 3, 1 << 4, 1 << 33
 

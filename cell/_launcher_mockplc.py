@@ -1,0 +1,67 @@
+"""The mock PLC as the launcher starts it for `cell run --sim`: its command line and its ports.
+
+The mock runs as a child process of its own (`python -m mockplc serve`), started before the
+services so that the PLC gateway finds it; the launcher waits until every port it serves is open.
+"""
+
+from __future__ import annotations
+
+import socket
+
+from cell._config import Settings, default_mockplc_control
+
+
+def mock_plc_ports(settings: Settings) -> list[int]:
+    """The TCP ports the mock serves: Modbus, and OPC UA when the gateway uses it."""
+    # The mock serves OPC UA only when the gateway uses it: asyncua costs ~0.7 s CPU to start.
+    ports = [settings.plc_port]
+    if settings.plc_protocol == "opcua":
+        ports.append(settings.mockplc_opcua_port)
+    return ports
+
+
+def mock_plc_argv(settings: Settings, python: str) -> list[str]:
+    """The mock's command line: where it listens, its control socket and its seed."""
+    control = settings.mockplc_control or default_mockplc_control()
+    opcua_args: list[str] = []
+    if settings.plc_protocol == "opcua":
+        opcua_args = ["--opcua-port", str(settings.mockplc_opcua_port)]
+        opcua_args += _mock_opcua_security_args(settings)
+    return [
+        python,
+        "-m",
+        "mockplc",
+        "serve",
+        "--address",
+        settings.plc_host,
+        "--port",
+        str(settings.plc_port),
+        *opcua_args,
+        "--control",
+        control,
+        "--seed",
+        str(settings.mockplc_seed),
+    ]
+
+
+def port_open(host: str, port: int) -> bool:
+    """Whether something accepts TCP connections on host:port now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.settimeout(0.2)
+        return probe.connect_ex((host, port)) == 0
+
+
+def _mock_opcua_security_args(settings: Settings) -> list[str]:
+    """`[mockplc] opcua_security` as the mock's flags: its own pki folder under the state dir.
+
+    The mock trusts the first client certificate it meets (the gateway's; sim only) and, when
+    `[plc] opcua_user_file` is set, that user. Only paths travel in argv, never a secret.
+    """
+    if settings.mockplc_opcua_security != "sign_and_encrypt":
+        return []
+    pki = settings.state_path / "mockplc" / "opcua-pki"
+    args = ["--opcua-security", "sign_and_encrypt", "--opcua-pki", str(pki)]
+    args.append("--opcua-trust-on-first-use")
+    if settings.plc_opcua_user_file:
+        args += ["--opcua-user-file", settings.plc_opcua_user_file]
+    return args

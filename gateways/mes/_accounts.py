@@ -1,0 +1,80 @@
+"""The account re-check: OPC UA sessions end when their account no longer allows them.
+
+A password session is authorised once, at activation, but lives in this process; every
+`ACCOUNT_CHECK_S` each one is checked against its account (`identity.account_roles`), and one
+whose account was disabled or whose OPC UA roles changed is closed and ledgered.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from asyncua import Server
+from asyncua.server.internal_session import SessionState
+
+from cell import Clock, Role
+from cell._waits import within
+from gateways.mes._securityledger import Recorder, _Ledger
+from gateways.mes._sessions import _mes_user_of
+from gateways.mes._users import LOGIN_TIMEOUT_S, OPCUA_ROLES, IdentityPort
+
+log = logging.getLogger(__name__)
+
+# How often open password sessions are checked against their account (disabled, roles).
+ACCOUNT_CHECK_S = 5.0
+
+
+async def follow_accounts(
+    server: Server, identity: IdentityPort, clock: Clock, record: Recorder | None = None
+) -> None:
+    """Every `ACCOUNT_CHECK_S`, end the OPC UA sessions whose account no longer holds what it
+    logged in with (`end_revoked_sessions`); runs until cancelled."""
+    ledger = _Ledger(record, clock)
+    while True:
+        await clock.sleep(ACCOUNT_CHECK_S)
+        await end_revoked_sessions(server, identity, clock, ledger)
+
+
+async def end_revoked_sessions(
+    server: Server, identity: IdentityPort, clock: Clock, ledger: _Ledger | None = None
+) -> int:
+    """End every password session whose account was disabled or whose OPC UA roles changed;
+    how many were ended.
+
+    Disabling an account ends its identity sessions at once, but an OPC UA session lives in
+    this process and was authorised once, at activation. While the identity service does not
+    answer, sessions are kept (and it is logged): a check that cannot be made ends nothing.
+    """
+    sessions = list(getattr(server.iserver, "_external_sessions", {}).values())
+    roles_now: dict[str, frozenset[Role]] = {}
+    ended = 0
+    for session in sessions:
+        user = _mes_user_of(getattr(session, "user", None))
+        if user is None or user.via != "password" or session.state == SessionState.Closed:
+            continue
+        if user.name not in roles_now:
+            try:
+                roles = await within(clock, LOGIN_TIMEOUT_S, identity.account_roles(user.name))
+            except Exception as err:
+                log.warning("cannot re-check the OPC UA account %r now: %s", user.name, err)
+                continue
+            roles_now[user.name] = roles & OPCUA_ROLES
+        if roles_now[user.name] == user.roles:
+            continue
+        why = "disabled or without an OPC UA role" if not roles_now[user.name] else "roles changed"
+        log.warning(
+            "ending the OPC UA session of %s: the account is %s",
+            user.name,
+            why,
+            extra={"user": user.name, "terminal": user.terminal},
+        )
+        await session.close_session(True)
+        ended += 1
+        if ledger is not None:
+            await ledger.note(
+                "opcua.session_ended",
+                "ok",
+                person=user.name,
+                parameters={"reason": why, "terminal": user.terminal},
+            )
+    return ended

@@ -17,6 +17,9 @@ The OPC UA PLC link has a store of its own under `<state_dir>/opcua/plc-pki/`
 made by `cell certs init --plc-client` (apart from the MES server's, so each is renewed and
 trusted on its own), and the PLC server certificates it pins; its changes share the outbox.
 
+The operator console's HTTPS pair (`cell certs init --web`, under `<state_dir>/web/tls/`) is
+made by `cell/_webtls.py`; it is no OPC UA certificate and has no trust store.
+
 Only the `cryptography` package is used here: protocol libraries stay inside `gateways/`.
 A certificate is named by the SHA-256 of its DER bytes, in lower-case hex ("thumbprint").
 """
@@ -537,7 +540,8 @@ def add_certs_commands(
     """Add `certs init|list|trust|reject` to a parser's subcommands; return its parser."""
     certs = subparsers.add_parser(
         "certs",
-        help="the MES OPC UA server's certificate and the client certificates it trusts",
+        help="the MES OPC UA server's certificate and the client certificates it trusts; "
+        "the console's HTTPS pair (init --web)",
         description="Manage the OPC UA trust store under <state-dir>/opcua/pki. Changes to "
         "trust are copied into the audit ledger by the MES gateway when it next looks "
         "(within seconds when it runs, at its next start otherwise). "
@@ -558,6 +562,18 @@ def add_certs_commands(
         "--application-uri",
         default="",
         help="default urn:<host>:cell-supervisor:mes (with --plc-client: ...:plc-client)",
+    )
+    init.add_argument(
+        "--web",
+        action="store_true",
+        help="the operator console's HTTPS certificate and key (ECDSA P-256, self-signed) in "
+        "<state-dir>/web/tls, for [web] tls_cert and tls_key",
+    )
+    init.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="with --web: take the state directory and the [web] host from this config file",
     )
     commands.add_parser("list", help="the trusted and rejected client certificates")
     trust = commands.add_parser("trust", help="trust a rejected certificate or a certificate file")
@@ -591,6 +607,16 @@ def _when(moment: datetime.datetime) -> str:
 
 def run_certs_command(args: argparse.Namespace) -> int:
     """Run a parsed `certs` command; 0 done, 1 refused, 2 usage error; never a traceback."""
+    if getattr(args, "config", None) is not None and not getattr(args, "web", False):
+        print("cell certs: --config is for --web", file=sys.stderr)
+        return EXIT_USAGE
+    if getattr(args, "web", False):
+        if getattr(args, "plc", False) or args.application_uri:
+            print("cell certs: --web makes the console's pair alone", file=sys.stderr)
+            return EXIT_USAGE
+        from cell._webtls import run_web_init
+
+        return run_web_init(args)
     state_dir = Path(getattr(args, "state_dir", None) or DEFAULT_STATE_DIR)
     if getattr(args, "plc", False):
         return _run_plc_command(args, PlcCertificateStore(state_dir))

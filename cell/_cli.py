@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "certs":
         from cell._certs import run_certs_command
 
-        if getattr(args, "state_dir", None) is None:
+        # `init --web --config FILE` takes the state directory from the file, unless given.
+        if getattr(args, "state_dir", None) is None and getattr(args, "config", None) is None:
             args.state_dir = Path(Settings().state_dir)
         return run_certs_command(args)
     parser.error(f"unknown command {args.command}")

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from cell._certs import CertificateError, PlcCertificateStore, read_private_text
+from cell._webtls import WebTlsError, check_web_tls_files, is_loopback_host
 
 
 class ConfigError(Exception):
@@ -61,6 +62,10 @@ class Settings:
     web_host: str = "127.0.0.1"
     web_port: int = 8080
     web_tls_in_front: bool = False
+    # `[web] tls_cert` and `[web] tls_key`: PEM files the console serves HTTPS with (both or
+    # neither; the key readable by its owner only). `cell certs init --web` makes a pair.
+    web_tls_cert: str = ""
+    web_tls_key: str = ""
     # How long the console's control seat stays with a holder who does nothing.
     web_seat_idle_s: int = 300
     opcua_host: str = "127.0.0.1"
@@ -133,6 +138,8 @@ _TOML_SECTIONS = {
         "host": "web_host",
         "port": "web_port",
         "tls_in_front": "web_tls_in_front",
+        "tls_cert": "web_tls_cert",
+        "tls_key": "web_tls_key",
         "seat_idle_s": "web_seat_idle_s",
     },
     "opcua": {
@@ -367,6 +374,7 @@ def _check(settings: Settings) -> None:
     if settings.plc_protocol not in {"modbus", "opcua"}:
         raise ConfigError(f"plc protocol {settings.plc_protocol!r}: expected modbus or opcua")
     _check_plc_opcua(settings)
+    _check_web_tls(settings)
     if not 5 <= settings.opcua_session_timeout_s <= 3600:
         raise ConfigError(
             f"opcua session_timeout_s: {settings.opcua_session_timeout_s} outside 5..3600"
@@ -379,6 +387,23 @@ def _check(settings: Settings) -> None:
         )
     if not 5 <= settings.poll_period_ms <= 1000:
         raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
+
+
+def _check_web_tls(settings: Settings) -> None:
+    """The console's TLS: a usable pair when given, and TLS required off the loopback."""
+    try:
+        check_web_tls_files(settings.web_tls_cert, settings.web_tls_key)
+    except WebTlsError as err:
+        raise ConfigError(str(err)) from err
+    if settings.sim or settings.web_tls_cert or settings.web_tls_in_front:
+        return
+    if not is_loopback_host(settings.web_host):
+        # A password or session cookie never crosses a network in clear.
+        raise ConfigError(
+            f"[web] host {settings.web_host} is not a loopback address, so the console needs "
+            "TLS: set [web] tls_cert and tls_key (`cell certs init --web` makes a pair), or "
+            "[web] tls_in_front = true when a reverse proxy terminates TLS in front of it"
+        )
 
 
 OPCUA_SECURITY_MODES = frozenset({"none", "sign_and_encrypt"})

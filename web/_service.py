@@ -134,6 +134,8 @@ class _AuditReader:
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Start the HTTP console on the configured address; stop it on the way out."""
     settings = context.settings
+    # The launcher's config check has made sure the pair is usable (cell/_webtls.py).
+    tls = bool(settings.web_tls_cert and settings.web_tls_key)
     secret = load_or_create_secret(secret_path(settings.state_path))
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
@@ -166,7 +168,8 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         stop=StopRelay(stop),
         secret=secret,
         clock=context.clock,
-        secure_cookies=settings.web_tls_in_front,
+        # Secure whenever the browser speaks HTTPS: to this server, or to a proxy in front.
+        secure_cookies=tls or settings.web_tls_in_front,
         seat_idle_s=settings.web_seat_idle_s,
         record=context.recorder(),
     )
@@ -179,6 +182,8 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         access_log=False,
         lifespan="on",
         timeout_graceful_shutdown=1,
+        ssl_certfile=settings.web_tls_cert if tls else None,
+        ssl_keyfile=settings.web_tls_key if tls else None,
     )
     server = _EmbeddedServer(config)
     serving = context.tasks.create_task(server.serve())
@@ -188,7 +193,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                 f"the console could not listen on {settings.web_host}:{settings.web_port}"
             )
         await context.clock.sleep(0.02)
-    log.info("console listening", extra={"url": f"http://{settings.web_host}:{settings.web_port}/"})
+    scheme = "https" if tls else "http"
+    url = f"{scheme}://{settings.web_host}:{settings.web_port}/"
+    log.info("console listening", extra={"url": url})
     try:
         yield Exports()
     finally:

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from cell._certs import CertificateError, PlcCertificateStore, read_private_text
-from cell._webtls import WebTlsError, check_web_tls_files, is_loopback_host
+from cell._webtls import WebTlsError, WebTlsUnreadable, check_web_tls_files, is_loopback_host
 
 
 class ConfigError(Exception):
@@ -393,6 +393,8 @@ def _check_web_tls(settings: Settings) -> None:
     """The console's TLS: a usable pair when given, and TLS required off the loopback."""
     try:
         check_web_tls_files(settings.web_tls_cert, settings.web_tls_key)
+    except WebTlsUnreadable:
+        pass  # the files are the console user's: the web service checks them itself at start
     except WebTlsError as err:
         raise ConfigError(str(err)) from err
     if settings.sim or settings.web_tls_cert or settings.web_tls_in_front:

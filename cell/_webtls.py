@@ -51,6 +51,11 @@ class WebTlsError(Exception):
     """The console's TLS files cannot be used; the message names the setting and the fix."""
 
 
+class WebTlsUnreadable(WebTlsError):
+    """This process may not look at the pair (a launcher without CAP_DAC_READ_SEARCH, the files
+    in the console user's own 0700 folder): the console checks it again as its own user."""
+
+
 @dataclass(frozen=True, slots=True)
 class WebCertificate:
     """The console's certificate as `cell certs init --web` reports it."""
@@ -99,11 +104,21 @@ def check_web_tls_files(cert: str, key: str) -> None:
         return
     cert_path, key_path = Path(cert), Path(key)
     try:
-        info = cert_path.stat()
-    except FileNotFoundError as err:
-        raise WebTlsError(
-            f"[web] tls_cert {cert_path} does not exist (`cell certs init --web` makes a pair)"
+        _check_pair(cert_path, key_path)
+    except PermissionError as err:
+        raise WebTlsUnreadable(
+            f"[web] tls_cert/tls_key: {err.filename}: permission denied"
         ) from err
+
+
+def _check_pair(cert_path: Path, key_path: Path) -> None:
+    for setting, path in (("tls_cert", cert_path), ("tls_key", key_path)):
+        # exists() raises PermissionError when a folder on the way may not be searched.
+        if not path.exists():
+            raise WebTlsError(
+                f"[web] {setting} {path} does not exist (`cell certs init --web` makes a pair)"
+            )
+    info = cert_path.stat()
     if not stat.S_ISREG(info.st_mode) or info.st_size > _MAX_PEM_BYTES:
         raise WebTlsError(f"[web] tls_cert {cert_path} is not a PEM certificate file")
     try:

@@ -15,6 +15,7 @@ from cell import (
     Feed,
     SafetySnapshot,
     ServiceContext,
+    ServiceStartError,
     mirror_safety,
     mirror_status,
     unknown_safety,
@@ -36,6 +37,7 @@ from cell._caps import StopClient
 from cell._freshgrant import FreshGrant
 from cell._jobcaps import JobOrdersClient
 from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
+from cell._webtls import WebTlsError, check_web_tls_files
 from web._app import create_app
 from web._programs import give_programs
 from web._secret import load_or_create_secret, secret_path
@@ -134,8 +136,14 @@ class _AuditReader:
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Start the HTTP console on the configured address; stop it on the way out."""
     settings = context.settings
-    # The launcher's config check has made sure the pair is usable (cell/_webtls.py).
     tls = bool(settings.web_tls_cert and settings.web_tls_key)
+    if tls:
+        # Again, as the console's own user: a launcher started as root may not read the pair
+        # in this service's folder, and a refusal here is one line, not uvicorn's traceback.
+        try:
+            check_web_tls_files(settings.web_tls_cert, settings.web_tls_key)
+        except WebTlsError as err:
+            raise ServiceStartError(str(err)) from err
     secret = load_or_create_secret(secret_path(settings.state_path))
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())

@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import shutil
 import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -17,6 +20,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cell import ConfigError, Settings, load_settings
 from cell._cli import main
 from cell._webtls import create_web_certificate, fingerprint_of, is_loopback_host
+from tests.conftest import ROOT
 
 # Documentation addresses (RFC 5737): nothing is ever sent to them; only the config is read.
 OPERATOR_NETWORK_HOST = "192.0.2.20"
@@ -146,6 +150,53 @@ def test_an_encrypted_key_is_refused_without_asking_for_a_passphrase(
 def test_a_file_that_is_no_certificate_is_refused(tmp_path: Path, pair: tuple[Path, Path]) -> None:
     message = _refusal(tmp_path, f'tls_cert = "{pair[1]}"\ntls_key = "{pair[1]}"')
     assert "is not a PEM certificate" in message
+
+
+_BLIND_ROOT_CHECK = """
+from cell import load_settings
+from cell._webtls import WebTlsUnreadable, check_web_tls_files
+settings = load_settings(None, {"web_host": HOST, "web_tls_cert": CERT, "web_tls_key": KEY})
+print("accepted", settings.web_tls_cert)
+try:
+    check_web_tls_files(CERT, KEY)
+except WebTlsUnreadable as err:
+    print("unreadable", err)
+"""
+
+
+@pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("setpriv") is None,
+    reason="needs root and setpriv to run the check as a root without CAP_DAC_*",
+)
+def test_a_launcher_that_may_not_read_the_pair_leaves_the_check_to_the_console(
+    pair: tuple[Path, Path],
+) -> None:
+    # The launcher runs as root without CAP_DAC_OVERRIDE or CAP_DAC_READ_SEARCH (deploy/), so
+    # it cannot look into the console user's 0700 folder; the web service runs the same check
+    # as that user before it serves (web/_service.py), and refuses there in one line.
+    cert, key = pair
+    os.chown(cert.parent, 65534, 65534)
+    script = f"HOST, CERT, KEY = {OPERATOR_NETWORK_HOST!r}, {str(cert)!r}, {str(key)!r}\n"
+    done = subprocess.run(
+        [
+            "setpriv",
+            "--bounding-set=-dac_override,-dac_read_search",
+            "--inh-caps=-all",
+            sys.executable,
+            "-c",
+            script + _BLIND_ROOT_CHECK,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr
+    accepted, unreadable = done.stdout.strip().splitlines()
+    assert accepted == f"accepted {cert}"
+    assert unreadable.startswith("unreadable [web] tls_cert/tls_key:")
+    assert unreadable.endswith("permission denied")
 
 
 # ------------------------------------------------------------------ cell certs init --web

@@ -24,7 +24,6 @@ from cell import (
     ActiveAlarms,
     Actor,
     AlarmAction,
-    AlarmActionsServer,
     AlarmInfo,
     AlarmKpis,
     AlarmViewServer,
@@ -40,6 +39,7 @@ from cell import (
     SafetySnapshot,
     ServiceContext,
     SupervisorEventsServer,
+    alarm_actions_minter,
     mirror_safety,
     mirror_status,
     unknown_safety,
@@ -329,7 +329,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         yield Exports(
             servers={
                 "alarmView": AlarmViewServer(service.alarms, service, context.tasks),
-                "alarmActions": AlarmActionsServer(service, _SessionCheck(context)),
+                "alarmActionsMinter": alarm_actions_minter(
+                    service, context.recorder(), _SessionCheck(context)
+                ),
                 "supervisorEvents": SupervisorEventsServer(service),
             }
         )

@@ -14,6 +14,7 @@ from cell._alarmcaps import (
     AlarmViewServer,
     SupervisorEventsClient,
     SupervisorEventsServer,
+    alarm_actions_minter,
 )
 from cell._alarmtypes import (
     ActionRefusal,
@@ -72,6 +73,7 @@ from cell._approvaltypes import (
 )
 from cell._auditcaps import AuditReaderClient
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
+from cell._binding import FORGED_ACTION, HolderBinding
 from cell._caps import (
     AuditWriterClient,
     CellCommandClient,
@@ -84,6 +86,7 @@ from cell._caps import (
     SafetyStateServer,
     StopClient,
     StopServer,
+    stop_minter,
 )
 from cell._clock import Clock, FakeClock, SystemClock
 from cell._config import ConfigError, ProgramSpec, Settings, load_settings
@@ -96,6 +99,7 @@ from cell._jobcaps import (
     JobResultsClient,
     JobResultsHandler,
     JobResultsServer,
+    job_orders_minter,
 )
 from cell._jobtypes import (
     JOB_ORDER_LIMITS,
@@ -129,6 +133,7 @@ from cell._types import (
 )
 
 __all__ = [
+    "FORGED_ACTION",
     "JOB_ORDER_LIMITS",
     "ActionRefusal",
     "ActionResult",
@@ -190,6 +195,7 @@ __all__ = [
     "Feed",
     "FeedSubscription",
     "Grants",
+    "HolderBinding",
     "IdentityClient",
     "IdentityHandler",
     "IdentityServer",
@@ -245,6 +251,8 @@ __all__ = [
     "UserAdminServer",
     "UserInfo",
     "UserListing",
+    "alarm_actions_minter",
+    "job_orders_minter",
     "journal_csv",
     "load_settings",
     "mirror_safety",
@@ -252,5 +260,6 @@ __all__ = [
     "run_service",
     "schema",
     "sort_for_operator",
+    "stop_minter",
     "unknown_safety",
 ]

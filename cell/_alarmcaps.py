@@ -25,6 +25,7 @@ from cell._alarmtypes import (
     JournalQuery,
 )
 from cell._approvaltypes import Role, Session
+from cell._binding import HolderBinding, Recorder, minter_server
 from cell._caps import FeedSubscription, SubscriptionServer, TaskSpawner, _push_feed
 from cell._errors import rpc_call
 from cell._feed import Feed
@@ -259,12 +260,16 @@ SessionVerifier = Callable[[str], Awaitable[Session | None]]
 
 
 class AlarmActionsServer(schema.alarms.AlarmActions.Server):  # type: ignore[misc]
-    """Serves a handler as the AlarmActions capability."""
+    """Serves a handler as the AlarmActions capability of one holder (`binding`)."""
 
     def __init__(
-        self, handler: AlarmActionsHandler, sessions: SessionVerifier | None = None
+        self,
+        handler: AlarmActionsHandler,
+        binding: HolderBinding,
+        sessions: SessionVerifier | None = None,
     ) -> None:
         self._handler = handler
+        self._binding = binding
         self._sessions = sessions
 
     async def act(
@@ -280,7 +285,13 @@ class AlarmActionsServer(schema.alarms.AlarmActions.Server):  # type: ignore[mis
         **_: Any,
     ) -> None:
         """Take one action on behalf of the actor."""
-        person = wire.actor_from_wire(actor)
+        bound = await self._binding.bind(wire.actor_from_wire(actor), "act")
+        if isinstance(bound, str):
+            _context.results.done = False
+            _context.results.reason = bound
+            _context.results.refusal = _REFUSAL_TO_WIRE[ActionRefusal.FORGED]
+            return
+        person = bound
         # A role name this side does not know is dropped, never widened.
         known = frozenset(_ROLES_BY_NAME[str(r)] for r in roles if str(r) in _ROLES_BY_NAME)
         if self._sessions is not None:
@@ -307,6 +318,18 @@ class AlarmActionsServer(schema.alarms.AlarmActions.Server):  # type: ignore[mis
         _context.results.done = result.done
         _context.results.reason = result.reason
         _context.results.refusal = _REFUSAL_TO_WIRE[result.refusal] if result.refusal else ""
+
+
+def alarm_actions_minter(
+    handler: AlarmActionsHandler, record: Recorder, sessions: SessionVerifier | None = None
+) -> Any:
+    """The AlarmActionsMinter the alarm service exports: one AlarmActions bound to each holder."""
+    return minter_server(
+        schema.alarms.AlarmActionsMinter,
+        lambda holder: AlarmActionsServer(
+            handler, HolderBinding("alarmActions", holder, record), sessions
+        ),
+    )
 
 
 # ----------------------------------------------------------------------------- client side

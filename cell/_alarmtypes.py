@@ -68,6 +68,8 @@ class ActionRefusal(enum.Enum):
     NOT_SHELVED = "not_shelved"
     ALREADY_OUT_OF_SERVICE = "already_out_of_service"
     NOT_OUT_OF_SERVICE = "not_out_of_service"
+    # The call named another service than the holder the capability was granted to.
+    FORGED = "forged"
     UNAVAILABLE = "unavailable"
 
 

@@ -105,6 +105,8 @@ class Signature:
     meaning: str  # "approve" or "reject"
     comment: str = ""
     terminal: str = ""
+    # The service the signature came through: the desk's holder, from the grant (never the wire).
+    via: str = ""
 
 
 @dataclass(frozen=True, slots=True)

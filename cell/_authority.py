@@ -54,11 +54,23 @@ ALARMS = "alarms"
 MES = "gateways.mes"
 WEB = "web"
 
-# `supervisorEvents` (served by alarms) is held by the launcher alone, like `auditMinter`: it is
+# `supervisorEvents` (served by alarms) is held by the launcher alone, like the minters: it is
 # how service restarts and ledger-verify failures become alarms.
-# `auditWriter` is minted by the launcher per service through `cell.audit`'s AuditMinter, so each
-# writer carries its holder's name; that is why its issuer reads `cell.audit` but each holder gets
-# its own.
+#
+# Capabilities minted per holder (`MINTED`): the issuer serves a minter, which only the launcher
+# holds, and the launcher asks it for a capability bound to each holder's name. So the writer of
+# `auditWriter` carries its holder's name, and `jobOrders`, `approvalRequests`, `approvalDesk`,
+# `alarmActions` and `stop` know which service relays each call from the grant, never from the
+# caller's `Actor.service` (DESIGN §2: the service that acts resolves who asks). That is why such
+# a grant's issuer serves the minter, not the capability itself.
+MINTED: dict[str, str] = {
+    "auditWriter": "auditMinter",
+    "jobOrders": "jobOrdersMinter",
+    "approvalRequests": "approvalRequestsMinter",
+    "approvalDesk": "approvalDeskMinter",
+    "alarmActions": "alarmActionsMinter",
+    "stop": "stopMinter",
+}
 AUTHORITY: tuple[ServiceSpec, ...] = (
     ServiceSpec(
         name=AUDIT,
@@ -72,7 +84,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
         name=PLC,
         module="gateways.plc",
         holds=(_g("auditWriter", AUDIT),),
-        serves=("safetyState", "cellStatus", "cellCommand", "stop"),
+        serves=("safetyState", "cellStatus", "cellCommand", "stopMinter"),
         network="to the PLC only",
         purpose="the only connection to the PLC",
     ),
@@ -87,7 +99,12 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("alarmView", ALARMS, late=True),
             _g("auditWriter", AUDIT),
         ),
-        serves=("approvalDesk", "approvalRequests", "identity", "userAdmin"),
+        serves=(
+            "approvalDeskMinter",
+            "approvalRequestsMinter",
+            "identity",
+            "userAdmin",
+        ),
         network="none",
         purpose="operator approval, identity store, mints cycle leases",
     ),
@@ -99,9 +116,12 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("cellStatus", PLC),
             _g("safetyState", PLC),
             _g("stop", PLC),
+            # The person behind a job call comes from their identity session, which jobs
+            # resolves itself (DESIGN §2); the caller's name for them is not believed.
+            _g("identity", APPROVAL),
             _g("auditWriter", AUDIT),
         ),
-        serves=("jobOrders", "jobResults"),
+        serves=("jobOrdersMinter", "jobResults"),
         network="none",
         purpose="job store and sequencer",
     ),
@@ -114,7 +134,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("identity", APPROVAL),
             _g("auditWriter", AUDIT),
         ),
-        serves=("alarmView", "alarmActions", "supervisorEvents"),
+        serves=("alarmView", "alarmActionsMinter", "supervisorEvents"),
         network="none",
         purpose="ISA-18.2 alarm engine and journal",
     ),
@@ -164,6 +184,19 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
 # input (web pages, MES requests, job logic) may hold one; a test checks the table against this.
 PHYSICAL_CAPABILITIES = frozenset({"cellCommand", "driveCommand"})
 INTERPRETING_SERVICES = frozenset({JOBS, MES, WEB, ALARMS})
+
+
+def served_as(capability: str) -> str:
+    """What the issuer of a granted capability serves: its minter when it is minted per holder."""
+    return MINTED.get(capability, capability)
+
+
+def relayed_by(holder: str) -> frozenset[str]:
+    """The services that `holder` relays requests for: those holding a capability it issues.
+
+    The jobs service asks for approval on behalf of the web and the MES gateway (which hold its
+    JobOrders); it may name them as a request's service, and no other."""
+    return frozenset(s.name for s in AUTHORITY for g in s.holds if g.issuer == holder)
 
 
 def service(name: str) -> ServiceSpec:

@@ -15,6 +15,7 @@ from typing import Any, Protocol
 
 from cell import _schema as schema
 from cell import _wire as wire
+from cell._binding import HolderBinding, Recorder, minter_server
 from cell._errors import rpc_call
 from cell._feed import Feed
 from cell._types import (
@@ -160,15 +161,29 @@ class CellCommandServer(schema.cell.CellCommand.Server):  # type: ignore[misc]
 
 
 class StopServer(schema.cell.Stop.Server):  # type: ignore[misc]
-    """Serves the stop-only attenuation of a CommandHandler."""
+    """Serves the stop-only attenuation of a CommandHandler to one holder (`binding`).
 
-    def __init__(self, handler: CommandHandler) -> None:
+    A stop is never refused, not even for a forged actor: stopping is always safe, and a holder
+    could stop under its own name anyway. It is carried out under the holder's name, and the
+    forgery goes to the ledger."""
+
+    def __init__(self, handler: CommandHandler, binding: HolderBinding) -> None:
         self._handler = handler
+        self._binding = binding
 
     async def stop(self, source: Any, reason: str, _context: Any, **_: Any) -> None:
         """A normal cycle stop."""
-        result = await self._handler.stop(wire.actor_from_wire(source), str(reason))
+        actor = await self._binding.correct(wire.actor_from_wire(source), "stop")
+        result = await self._handler.stop(actor, str(reason))
         wire.result_to_wire(result, _context.results.init("result"))
+
+
+def stop_minter(handler: CommandHandler, record: Recorder) -> Any:
+    """The StopMinter the PLC gateway exports: one Stop bound to each holder."""
+    return minter_server(
+        schema.cell.StopMinter,
+        lambda holder: StopServer(handler, HolderBinding("stop", holder, record)),
+    )
 
 
 class FeedSubscription:

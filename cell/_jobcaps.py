@@ -15,6 +15,7 @@ from typing import Any, Protocol
 
 from cell import _schema as schema
 from cell import _wire as wire
+from cell._binding import HolderBinding, Recorder, minter_server
 from cell._caps import FeedSubscription, SubscriptionServer, TaskSpawner
 from cell._errors import rpc_call
 from cell._feed import Feed
@@ -107,22 +108,38 @@ async def _push_changes(
 
 
 class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
-    """Serves a JobOrdersHandler as the JobOrders capability."""
+    """Serves a JobOrdersHandler as the JobOrders capability of one holder (`binding`).
 
-    def __init__(self, handler: JobOrdersHandler, tasks: TaskSpawner) -> None:
+    Every call that names an actor is bound first: its service is the holder's, and a call that
+    names another service is refused (and ledgered) before the handler sees it."""
+
+    def __init__(
+        self, handler: JobOrdersHandler, tasks: TaskSpawner, binding: HolderBinding
+    ) -> None:
         self._handler = handler
         self._tasks = tasks
+        self._binding = binding
+
+    async def _bound(self, actor: Any, method: str) -> Actor | TransitionResult:
+        bound = await self._binding.bind(wire.actor_from_wire(actor), method)
+        return invalid(bound, "actor.service") if isinstance(bound, str) else bound
 
     async def submit(self, actor: Any, order: Any, start: bool, _context: Any, **_: Any) -> None:
         """Store or StoreAndStart."""
-        result = await self._handler.submit(
-            wire.actor_from_wire(actor), order_from_wire(order), bool(start)
-        )
+        who = await self._bound(actor, "submit")
+        if isinstance(who, Actor):
+            result = await self._handler.submit(who, order_from_wire(order), bool(start))
+        else:
+            result = who
         result_to_wire(result, _context.results.init("result"))
 
     async def update(self, actor: Any, order: Any, _context: Any, **_: Any) -> None:
         """Update a job order."""
-        result = await self._handler.update(wire.actor_from_wire(actor), order_from_wire(order))
+        who = await self._bound(actor, "update")
+        if isinstance(who, Actor):
+            result = await self._handler.update(who, order_from_wire(order))
+        else:
+            result = who
         result_to_wire(result, _context.results.init("result"))
 
     async def control(
@@ -130,12 +147,13 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
     ) -> None:
         """Any other transition."""
         kind = TRANSITION_FROM_WIRE.get(str(transition))
-        if kind is None:
+        who = await self._bound(actor, "control")
+        if not isinstance(who, Actor):
+            result = who
+        elif kind is None:
             result = invalid(f"unknown transition {transition!s}", "transition")
         else:
-            result = await self._handler.control(
-                wire.actor_from_wire(actor), str(jobOrderId), kind, str(reason)
-            )
+            result = await self._handler.control(who, str(jobOrderId), kind, str(reason))
         result_to_wire(result, _context.results.init("result"))
 
     async def list(self, _context: Any, **_: Any) -> None:
@@ -154,12 +172,21 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
 
     async def cellStopped(self, actor: Any, reason: str, _context: Any, **_: Any) -> None:
         """The cell was stopped from outside the jobs service."""
-        result = await self._handler.cell_stopped(wire.actor_from_wire(actor), str(reason)[:200])
+        who = await self._bound(actor, "cellStopped")
+        if isinstance(who, Actor):
+            result = await self._handler.cell_stopped(who, str(reason)[:200])
+        else:
+            result = who
         result_to_wire(result, _context.results.init("result"))
 
     async def requestFaultReset(self, actor: Any, _context: Any, **_: Any) -> None:
         """Ask for a robot fault reset behind approval."""
-        result, approval_id = await self._handler.request_fault_reset(wire.actor_from_wire(actor))
+        who = await self._bound(actor, "requestFaultReset")
+        approval_id = ""
+        if isinstance(who, Actor):
+            result, approval_id = await self._handler.request_fault_reset(who)
+        else:
+            result = who
         result_to_wire(result, _context.results.init("result"))
         _context.results.approvalId = approval_id
 
@@ -173,6 +200,14 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
 
         task = self._tasks.create_task(_push_changes(self._handler.follow(), push))
         _context.results.subscription = SubscriptionServer(task)
+
+
+def job_orders_minter(handler: JobOrdersHandler, tasks: TaskSpawner, record: Recorder) -> Any:
+    """The JobOrdersMinter the jobs service exports: one JobOrders bound to each holder."""
+    return minter_server(
+        schema.jobs.JobOrdersMinter,
+        lambda holder: JobOrdersServer(handler, tasks, HolderBinding("jobOrders", holder, record)),
+    )
 
 
 class JobResultsServer(schema.jobs.JobResults.Server):  # type: ignore[misc]

@@ -1,7 +1,9 @@
 """The capability wrappers the launcher hands out, and their revocation when a service ends.
 
 Each grant of the authority table goes over wrapped in a revocable membrane (`cell._membrane`).
-When a service dies or stops, every wrapper it held and every wrapper of what it served is cut,
+A capability minted per holder (`cell._authority.MINTED`) is first minted for the holder by its
+issuer's minter, which only the launcher holds, so the issuer knows who relays each call. When
+a service dies or stops, every wrapper it held and every wrapper of what it served is cut,
 and the surviving holders are told at once, so they fail closed before their next call.
 """
 
@@ -12,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cell import _schema as schema
-from cell._authority import ServiceSpec
+from cell._authority import MINTED, ServiceSpec
 from cell._launcher_host import Instance
 from cell._membrane import Revoker, revocable
 
@@ -23,6 +25,16 @@ class _Wrapper:
     issuer: str
     holder: str
     capability: str
+
+
+async def _target(issuer: Instance, capability: str, holder: str) -> Any:
+    """The issuer's capability for `holder`: minted for it when the table says so."""
+    minter = MINTED.get(capability)
+    if minter is None:
+        return issuer.exports[capability]
+    if minter == "auditMinter":
+        return (await issuer.exports[minter].writerFor(holder)).writer
+    return (await issuer.exports[minter].forHolder(holder)).cap
 
 
 class GrantWrappers:
@@ -48,10 +60,7 @@ class GrantWrappers:
         issuer = self._instances.get(grant.issuer)
         if issuer is None or not issuer.ready.is_set():
             raise LookupError(f"{grant.issuer} is not up; {capability} cannot be granted yet")
-        if capability == "auditWriter":
-            target = (await issuer.exports["auditMinter"].writerFor(holder)).writer
-        else:
-            target = issuer.exports[capability]
+        target = await _target(issuer, capability, holder)
         interface = schema.CAPABILITY_INTERFACES[capability]
         label = f"{capability} from {grant.issuer} to {holder}"
         wrapper, revoker = revocable(interface, target, label)

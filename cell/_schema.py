@@ -47,4 +47,10 @@ CAPABILITY_INTERFACES: dict[str, Any] = {
     "identity": identity.Identity,
     "supervisorEvents": alarms.SupervisorEvents,
     "userAdmin": identity.UserAdmin,
+    "jobOrdersMinter": jobs.JobOrdersMinter,
+    "approvalRequestsMinter": approval.ApprovalRequestsMinter,
+    "approvalDeskMinter": approval.ApprovalDeskMinter,
+    "alarmActionsMinter": alarms.AlarmActionsMinter,
+    "stopMinter": cell.StopMinter,
+    "certificateSessions": identity.CertificateSessions,
 }

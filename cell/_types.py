@@ -262,11 +262,15 @@ class CellStatus:
 
 @dataclass(frozen=True, slots=True)
 class Actor:
-    """Who issues a request: the relaying service and the person behind it."""
+    """Who issues a request: the relaying service and the person behind it.
+
+    `session` is the person's identity session, from which the service that acts resolves the
+    person itself; it is never logged, stored or shown (no repr, not compared)."""
 
     service: str
     person: str = ""
     terminal: str = ""
+    session: str = field(default="", repr=False, compare=False)
 
 
 class CommandKind(enum.Enum):

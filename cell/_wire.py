@@ -171,11 +171,17 @@ def actor_to_wire(actor: Actor, msg: Any) -> None:
     msg.service = actor.service
     msg.person = actor.person
     msg.terminal = actor.terminal
+    msg.session = actor.session
 
 
 def actor_from_wire(msg: Any) -> Actor:
     """Read an Actor struct."""
-    return Actor(service=str(msg.service), person=str(msg.person), terminal=str(msg.terminal))
+    return Actor(
+        service=str(msg.service),
+        person=str(msg.person),
+        terminal=str(msg.terminal),
+        session=str(msg.session),
+    )
 
 
 def frame_to_wire(frame: CommandFrame, msg: Any) -> None:

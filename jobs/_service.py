@@ -29,7 +29,7 @@ from cell import (
 )
 from cell._approvalcaps import ApprovalRequestsClient, ApprovalTicketClient, AskResult
 from cell._approvaltypes import ApprovalRequest
-from cell._jobcaps import JobOrdersServer, JobResultsServer
+from cell._jobcaps import JobResultsServer, job_orders_minter
 from jobs._book import JobBook
 from jobs._control import JobOrderControl
 from jobs._faultreset import FaultResetAsker
@@ -133,7 +133,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             )
             yield Exports(
                 servers={
-                    "jobOrders": JobOrdersServer(control, context.tasks),
+                    "jobOrdersMinter": job_orders_minter(
+                        control, context.tasks, context.recorder()
+                    ),
                     "jobResults": JobResultsServer(control),
                 }
             )

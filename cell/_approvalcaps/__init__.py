@@ -24,7 +24,12 @@ from cell._approvalcaps._approvalwire import (
     signature_from_wire,
     signature_to_wire,
 )
-from cell._approvalcaps._desk import ApprovalDeskClient, ApprovalDeskHandler, ApprovalDeskServer
+from cell._approvalcaps._desk import (
+    ApprovalDeskClient,
+    ApprovalDeskHandler,
+    ApprovalDeskServer,
+    approval_desk_minter,
+)
 from cell._approvalcaps._identity import IdentityClient, IdentityHandler, IdentityServer
 from cell._approvalcaps._identitywire import (
     admin_result_from_wire,
@@ -54,6 +59,7 @@ from cell._approvalcaps._requests import (
     AskOutcome,
     AskResult,
     TicketHandler,
+    approval_requests_minter,
 )
 from cell._approvalcaps._useradmin import UserAdminClient, UserAdminHandler, UserAdminServer
 
@@ -82,6 +88,8 @@ __all__ = [
     "UserAdminServer",
     "admin_result_from_wire",
     "admin_result_to_wire",
+    "approval_desk_minter",
+    "approval_requests_minter",
     "decision_from_wire",
     "decision_to_wire",
     "lease_info_from_wire",

@@ -7,6 +7,7 @@ signature is a `Decision`, not an exception.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Protocol
 
 from cell import _schema as schema
@@ -22,6 +23,7 @@ from cell._approvalcaps._approvalwire import (
     signature_to_wire,
 )
 from cell._approvaltypes import ApprovalRecord, Decision, LeaseInfo, PendingApprovals, Signature
+from cell._binding import HolderBinding, Recorder, minter_server
 from cell._errors import rpc_call
 
 
@@ -54,10 +56,12 @@ class ApprovalDeskHandler(Protocol):
 
 
 class ApprovalDeskServer(schema.approval.ApprovalDesk.Server):  # type: ignore[misc]
-    """Serves an ApprovalDeskHandler as the ApprovalDesk capability."""
+    """Serves an ApprovalDeskHandler as the ApprovalDesk capability of one holder (`binding`):
+    every signature is recorded as given through that holder, whatever the caller says."""
 
-    def __init__(self, handler: ApprovalDeskHandler) -> None:
+    def __init__(self, handler: ApprovalDeskHandler, binding: HolderBinding) -> None:
         self._handler = handler
+        self._binding = binding
 
     async def pending(self, _context: Any, **_: Any) -> None:
         """The queue and the safety state now."""
@@ -83,7 +87,8 @@ class ApprovalDeskServer(schema.approval.ApprovalDesk.Server):  # type: ignore[m
 
     async def sign(self, approvalId: str, signature: Any, _context: Any, **_: Any) -> None:
         """Verify and decide."""
-        decision = await self._handler.sign(str(approvalId), signature_from_wire(signature))
+        signed = dataclasses.replace(signature_from_wire(signature), via=self._binding.holder)
+        decision = await self._handler.sign(str(approvalId), signed)
         decision_to_wire(decision, _context.results.init("decision"))
 
     async def leases(self, _context: Any, **_: Any) -> None:
@@ -95,10 +100,18 @@ class ApprovalDeskServer(schema.approval.ApprovalDesk.Server):  # type: ignore[m
 
     async def revokeLease(self, leaseId: str, signature: Any, _context: Any, **_: Any) -> None:
         """End a lease on a signature."""
-        signed = signature_from_wire(signature)
+        signed = dataclasses.replace(signature_from_wire(signature), via=self._binding.holder)
         done, reason = await self._handler.revoke_lease(str(leaseId), signed)
         _context.results.done = done
         _context.results.reason = reason
+
+
+def approval_desk_minter(handler: ApprovalDeskHandler, record: Recorder) -> Any:
+    """The ApprovalDeskMinter the approval service exports: one ApprovalDesk per holder."""
+    return minter_server(
+        schema.approval.ApprovalDeskMinter,
+        lambda holder: ApprovalDeskServer(handler, HolderBinding("approvalDesk", holder, record)),
+    )
 
 
 class ApprovalDeskClient:

@@ -6,6 +6,8 @@ Servers adapt an `ApprovalRequestsHandler` and its `TicketHandler`s; clients ret
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -18,6 +20,7 @@ from cell._approvalcaps._approvalwire import (
 )
 from cell._approvalcaps._lease import CycleLeaseClient, CycleLeaseServer, LeaseGrant, LeaseOffer
 from cell._approvaltypes import ApprovalRecord, ApprovalRequest
+from cell._binding import HolderBinding, Recorder, minter_server, via_of
 from cell._errors import rpc_call
 
 
@@ -83,14 +86,40 @@ class ApprovalTicketServer(schema.approval.ApprovalTicket.Server):  # type: igno
 
 
 class ApprovalRequestsServer(schema.approval.ApprovalRequests.Server):  # type: ignore[misc]
-    """Serves an ApprovalRequestsHandler as the ApprovalRequests capability."""
+    """Serves an ApprovalRequestsHandler as the ApprovalRequests capability of one holder.
 
-    def __init__(self, handler: ApprovalRequestsHandler) -> None:
+    The requester's service is the holder's (or one it relays for), from the grant. `via` says
+    which service a request came through: a relay (the jobs service, asking on behalf of the web
+    and the MES gateway, which hold its JobOrders) names one of the services it relays for; any
+    other holder's requests are labelled by the holder. A request that names another service,
+    or a `via` the holder may not give, is refused and ledgered."""
+
+    def __init__(self, handler: ApprovalRequestsHandler, binding: HolderBinding) -> None:
         self._handler = handler
+        self._binding = binding
+
+    async def _bound(self, request: ApprovalRequest) -> ApprovalRequest | str:
+        binding = self._binding
+        requester = await binding.bind(request.requester, "ask")
+        if isinstance(requester, str):
+            return requester
+        if requester.service == binding.holder and binding.relays_for:
+            allowed = sorted({via_of(service) for service in binding.relays_for})
+        else:
+            allowed = [via_of(requester.service)]
+        via = request.via or (allowed[0] if len(allowed) == 1 else "")
+        if via not in allowed:
+            return await binding.forged(requester, "ask", f"via {request.via}")
+        return dataclasses.replace(request, requester=requester, via=via)
 
     async def ask(self, request: Any, _context: Any, **_: Any) -> None:
         """Check and record a request."""
-        outcome = await self._handler.ask(request_from_wire(request))
+        bound = await self._bound(request_from_wire(request))
+        if isinstance(bound, str):
+            _context.results.accepted = False
+            _context.results.reason = bound
+            return
+        outcome = await self._handler.ask(bound)
         _context.results.accepted = outcome.accepted
         _context.results.reason = outcome.reason
         _context.results.approvalId = outcome.approval_id
@@ -103,6 +132,20 @@ class ApprovalRequestsServer(schema.approval.ApprovalRequests.Server):  # type: 
         _context.results.found = handler is not None
         if handler is not None:
             _context.results.ticket = ApprovalTicketServer(handler)
+
+
+def approval_requests_minter(
+    handler: ApprovalRequestsHandler, record: Recorder, relays: Callable[[str], frozenset[str]]
+) -> Any:
+    """The ApprovalRequestsMinter the approval service exports: one ApprovalRequests per holder,
+    which may name as the requester's service itself or one of `relays(holder)`."""
+    return minter_server(
+        schema.approval.ApprovalRequestsMinter,
+        lambda holder: ApprovalRequestsServer(
+            handler,
+            HolderBinding("approvalRequests", holder, record, relays_for=relays(holder)),
+        ),
+    )
 
 
 class ApprovalTicketClient:

@@ -15,11 +15,12 @@ from collections.abc import AsyncIterator, Iterable
 
 from cell._alarmcaps import ActiveAlarms
 from cell._approvalcaps import (
-    ApprovalDeskServer,
-    ApprovalRequestsServer,
     IdentityServer,
     UserAdminServer,
+    approval_desk_minter,
+    approval_requests_minter,
 )
+from cell._authority import relayed_by
 from cell._caps import CellCommandClient
 from cell._clock import Clock
 from cell._config import ProgramSpec
@@ -174,8 +175,10 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             )
             yield Exports(
                 servers={
-                    "approvalDesk": ApprovalDeskServer(approvals),
-                    "approvalRequests": ApprovalRequestsServer(approvals),
+                    "approvalDeskMinter": approval_desk_minter(approvals, record),
+                    "approvalRequestsMinter": approval_requests_minter(
+                        approvals, record, relayed_by
+                    ),
                     "identity": IdentityServer(identity),
                     "userAdmin": UserAdminServer(
                         UserAdminService(identity, identity_store, record)

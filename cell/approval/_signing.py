@@ -95,6 +95,7 @@ class Signing:
                     "detail": text,
                     "meaning": meaning,
                     "terminal": terminal,
+                    "signed_via": signature.via,
                     "approval_id": approval_id[:MAX_TEXT],
                 },
             )
@@ -175,7 +176,12 @@ class Signing:
                     decided,
                     decided.request,
                     person=person,
-                    extra={"comment": comment, "terminal": terminal, "meaning": meaning},
+                    extra={
+                        "comment": comment,
+                        "terminal": terminal,
+                        "meaning": meaning,
+                        "signed_via": signature.via,
+                    },
                 )
             except Exception as err:
                 log.error("signature refused: the ledger did not take it (%s)", err)
@@ -236,6 +242,7 @@ class Signing:
             "lease_id": lease_id[:MAX_TEXT],
             "comment": signature.comment[:MAX_COMMENT],
             "terminal": signature.terminal[:MAX_TEXT],
+            "signed_via": signature.via,
         }
         if refusal or lease is None:
             await self._audit.plain_entry_quietly(

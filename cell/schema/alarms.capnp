@@ -139,3 +139,9 @@ interface SupervisorEvents {
   set @0 (events :List(Text)) -> ();
   # The whole set in force now (e.g. `supervisor.service_restarted`); an event not named is over.
 }
+
+interface AlarmActionsMinter {
+  # Holding this cap grants authority to mint an AlarmActions bound to any service name. Only the
+  # launcher holds it (one per holder): an action's relaying service comes from the binding.
+  forHolder @0 (holder :Text) -> (cap :AlarmActions);
+}

@@ -167,3 +167,16 @@ interface ApprovalDesk {
   revokeLease @5 (leaseId :Text, signature :Signature) -> (done :Bool, reason :Text);
   # A supervisor, an admin or the lease's approver may revoke; it stops the cycle.
 }
+
+interface ApprovalRequestsMinter {
+  # Holding this cap grants authority to mint an ApprovalRequests bound to any service name. Only
+  # the launcher holds it (one per holder): the approval service takes the relaying service and
+  # `via` from the binding, never from the request.
+  forHolder @0 (holder :Text) -> (cap :ApprovalRequests);
+}
+
+interface ApprovalDeskMinter {
+  # Holding this cap grants authority to mint an ApprovalDesk bound to any service name. Only
+  # the launcher holds it (one per holder): signatures are recorded as made through that service.
+  forHolder @0 (holder :Text) -> (cap :ApprovalDesk);
+}

@@ -156,3 +156,9 @@ interface Stop {
   # waits for approval, is idempotent, and grants nothing else.
   stop @0 (source :Common.Actor, reason :Text) -> (result :CommandResult);
 }
+
+interface StopMinter {
+  # Holding this cap grants authority to mint a Stop bound to any service name. Only the launcher
+  # holds it (one per holder): a stop is recorded as asked by the holder it was minted for.
+  forHolder @0 (holder :Text) -> (cap :Stop);
+}

@@ -9,6 +9,12 @@ struct Actor {
   # The authenticated user name, or empty when no person is involved.
   terminal @2 :Text;
   # Where the person sat (a console session id, an OPC UA session, `cli`); empty if none.
+  session @3 :Text;
+  # The identity session the person acts under (a console login, the identity session opened
+  # when an OPC UA user was verified). The service that acts resolves `person` and the roles from
+  # it with the identity service itself; a name the caller writes in `person` is not believed.
+  # Never logged or stored. The service itself is never taken from `service`: it is the holder
+  # the capability was minted for, and a call naming another is refused and ledgered.
 }
 
 interface Subscription {

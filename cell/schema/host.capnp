@@ -31,6 +31,14 @@ struct Capabilities {
   identity @15 :Identity.Identity;
   supervisorEvents @16 :Alarms.SupervisorEvents;
   userAdmin @17 :Identity.UserAdmin;
+  # The per-holder minters (see `cell._authority.MINTED`): exported by their issuer, held only
+  # by the launcher, which mints each holder its own bound capability.
+  jobOrdersMinter @18 :Jobs.JobOrdersMinter;
+  approvalRequestsMinter @19 :Approval.ApprovalRequestsMinter;
+  approvalDeskMinter @20 :Approval.ApprovalDeskMinter;
+  alarmActionsMinter @21 :Alarms.AlarmActionsMinter;
+  stopMinter @22 :Cell.StopMinter;
+  certificateSessions @23 :Identity.CertificateSessions;
 }
 
 interface ServiceHost {

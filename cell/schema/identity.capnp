@@ -113,3 +113,14 @@ interface UserAdmin {
   # Replace the user's roles; applies to their open sessions at their next check. An admin
   # keeps their own admin role, and the last enabled admin keeps theirs.
 }
+
+interface CertificateSessions {
+  # Holding this cap grants authority to open an identity session for an X.509 user whose
+  # certificate the holder verified itself (only the OPC UA gateway sees the user token's
+  # signature over its secure channel, so no other service could check it). The identity
+  # service bounds what the holder can vouch for: never a name that is an account of the
+  # identity store (so never an operator, supervisor or admin), never a role beyond `mes` or
+  # `viewer`, and the session ends like any other (logout, expiry). Only gateways.mes holds it.
+  open @0 (name :Text, role :Role, thumbprint :Text, terminal :Text) -> (result :LoginResult);
+  # A session for the certificate user `name`; refused (ok=false, with the reason) otherwise.
+}

@@ -176,3 +176,10 @@ interface JobResults {
   ended @1 (sinceNs :Int64) -> (jobs :List(JobStatus));
   # Jobs that ended or were aborted at or after the given wall-clock time, oldest first.
 }
+
+interface JobOrdersMinter {
+  # Holding this cap grants authority to mint a JobOrders bound to any service name. Only the
+  # launcher holds it: it mints one per holder of the authority table, so the jobs service knows
+  # which service relays each call from the grant, never from `Actor.service`.
+  forHolder @0 (holder :Text) -> (cap :JobOrders);
+}

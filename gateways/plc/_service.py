@@ -27,7 +27,7 @@ from cell import (
     SafetyStateServer,
     ServiceContext,
     Settings,
-    StopServer,
+    stop_minter,
 )
 from cell._certs import PlcCertificateStore
 from gateways.plc._commands import CommandExecutor
@@ -110,7 +110,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                 "safetyState": SafetyStateServer(safety, context.tasks),
                 "cellStatus": CellStatusServer(status, context.tasks),
                 "cellCommand": CellCommandServer(executor),
-                "stop": StopServer(executor),
+                "stopMinter": stop_minter(executor, context.recorder()),
             }
         )
 

@@ -34,6 +34,7 @@ from cell import (
     CellStatus,
     FakeClock,
     Feed,
+    HolderBinding,
     JournalQuery,
     Role,
     SafetyReason,
@@ -100,7 +101,8 @@ async def harness(tmp_path: Path) -> AsyncIterator[Harness]:
         service = AlarmService(DEFINITIONS, journal, clock, record)
         runner = asyncio.create_task(service.run(safety, status))
         view = schema.alarms.AlarmView._new_client(AlarmViewServer(service.alarms, service, tasks))
-        actions = schema.alarms.AlarmActions._new_client(AlarmActionsServer(service))
+        binding = HolderBinding("alarmActions", "web", record)
+        actions = schema.alarms.AlarmActions._new_client(AlarmActionsServer(service, binding))
         yield Harness(
             safety,
             status,

@@ -8,9 +8,16 @@ from cell import schema
 from cell._authority import (
     AUTHORITY,
     INTERPRETING_SERVICES,
+    JOBS,
+    MES,
+    MINTED,
     PHYSICAL_CAPABILITIES,
     PLC,
+    WEB,
+    relayed_by,
     render_markdown,
+    served_as,
+    service,
     splice_into,
     start_order,
 )
@@ -43,8 +50,23 @@ def test_every_grant_names_a_service_that_serves_it() -> None:
     served = {(s.name, c) for s in AUTHORITY for c in s.serves}
     for spec in AUTHORITY:
         for grant in spec.holds:
-            issuer_cap = "auditMinter" if grant.capability == "auditWriter" else grant.capability
-            assert (grant.issuer, issuer_cap) in served, f"{spec.name}: {grant}"
+            assert (grant.issuer, served_as(grant.capability)) in served, f"{spec.name}: {grant}"
+
+
+def test_actor_caps_are_minted_per_holder_and_only_the_launcher_holds_minters() -> None:
+    # Who relays a call comes from the grant (DESIGN §2): each holder gets its own bound cap.
+    takes_actor = {"jobOrders", "approvalRequests", "approvalDesk", "alarmActions", "stop"}
+    assert takes_actor | {"auditWriter"} == set(MINTED)
+    held = {g.capability for s in AUTHORITY for g in s.holds}
+    served = {c for s in AUTHORITY for c in s.serves}
+    for capability, minter in MINTED.items():
+        assert minter in served and capability not in served, capability
+        assert minter not in held, f"only the launcher may hold {minter}"
+
+
+def test_jobs_reaches_identity_and_relays_for_the_holders_of_its_job_orders() -> None:
+    assert "identity" in {g.capability for g in service(JOBS).holds}
+    assert relayed_by(JOBS) == {WEB, MES}
 
 
 def test_every_capability_name_is_a_field_of_the_host_bundle() -> None:

@@ -16,6 +16,7 @@ from cell import (
     ApprovalState,
     CommandKind,
     CommandOutcome,
+    HolderBinding,
     IdentityClient,
     IdentityServer,
     RemoteFailure,
@@ -23,9 +24,11 @@ from cell import (
     Signature,
     schema,
 )
+from cell._authority import relayed_by
 from cell.approval import ApprovalService, IdentityService
 from tests.cell.approval.conftest import (
     Cell,
+    FakeLedger,
     approve,
     estop_snapshot,
     run_request,
@@ -42,14 +45,20 @@ class Clients:
 
 
 @pytest.fixture
-async def clients(approvals: ApprovalService, identity: IdentityService) -> AsyncIterator[Clients]:
+async def clients(
+    approvals: ApprovalService, identity: IdentityService, ledger: FakeLedger
+) -> AsyncIterator[Clients]:
+    relay = HolderBinding("approvalRequests", "jobs", ledger, relays_for=relayed_by("jobs"))
+    desk = HolderBinding("approvalDesk", "web", ledger)
     async with capnp.kj_loop():
         yield Clients(
             ApprovalRequestsClient(
-                schema.approval.ApprovalRequests._new_client(ApprovalRequestsServer(approvals))
+                schema.approval.ApprovalRequests._new_client(
+                    ApprovalRequestsServer(approvals, relay)
+                )
             ),
             ApprovalDeskClient(
-                schema.approval.ApprovalDesk._new_client(ApprovalDeskServer(approvals))
+                schema.approval.ApprovalDesk._new_client(ApprovalDeskServer(approvals, desk))
             ),
             IdentityClient(schema.identity.Identity._new_client(IdentityServer(identity))),
         )

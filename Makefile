@@ -9,13 +9,18 @@ PACKAGES := cell gateways jobs alarms mockplc web
 
 .PHONY: setup run test lint typecheck contracts pytest bench docs clean system-packages
 
-setup: $(STAMP) system-packages nodesets
+setup: $(STAMP) system-packages nodesets users
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)
+
+# As root (systemd installs, CI), one Unix user per service; idempotent, silent when present.
+.PHONY: users
+users: $(STAMP)
+	@if [ "$$(id -u)" = 0 ]; then $(BIN)/cell setup users >/dev/null; fi
 
 # Debian packages the tests use: Chromium for the browser tests, mbpoll as an independent
 # Modbus client. Installed only when missing, so a second `make setup` does nothing.

@@ -30,6 +30,13 @@ _RUN_FLAGS = {
 }
 
 
+def _add_settings_flags(command: argparse.ArgumentParser) -> None:
+    """--config and the flags on top of it, as `cell run` takes them."""
+    command.add_argument("--config", type=Path, default=None, help="TOML config file")
+    for key, (flag, kind, text) in _RUN_FLAGS.items():
+        command.add_argument(flag, dest=key, type=kind, default=None, help=text)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cell",
@@ -43,15 +50,25 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--sim", action="store_true", help="also start the mock PLC and simulated cell"
     )
-    run.add_argument("--config", type=Path, default=None, help="TOML config file")
-    for key, (flag, kind, text) in _RUN_FLAGS.items():
-        run.add_argument(flag, dest=key, type=kind, default=None, help=text)
+    _add_settings_flags(run)
 
     commands.add_parser(
         "mockplc",
         help="run or drive the mock PLC: serve | inject KIND ... | clear KIND|--all | status",
         add_help=False,
     )
+
+    sandbox = commands.add_parser(
+        "sandbox", help="show what each service may reach, or run a command confined as one"
+    )
+    sandbox.add_argument("action", choices=["show", "exec"], help="show | exec SERVICE -- CMD")
+    sandbox.add_argument("service", nargs="?", default=None, help="exec: the service to be")
+    sandbox.epilog = "exec: cell sandbox exec SERVICE [FLAGS] -- COMMAND [ARG ...]"
+    sandbox.add_argument("--sim", action="store_true", help="as `cell run --sim` would run it")
+    _add_settings_flags(sandbox)
+
+    setup = commands.add_parser("setup", help="machine setup: `cell setup users` (as root)")
+    setup.add_argument("what", choices=["users"], help="users: one Unix user per service")
 
     docs = commands.add_parser("docs", help="print generated documentation")
     docs.add_argument("which", choices=["authority"], help="authority: the table as built")
@@ -78,14 +95,27 @@ def main(argv: list[str] | None = None) -> int:
         # The mock is its own program (it imports nothing of the supervisor); hand over to it.
         os.execv(sys.executable, [sys.executable, "-m", "mockplc", *args_list[1:]])
     parser = _parser()
+    # `cell sandbox exec SERVICE [flags] -- COMMAND ...`: what follows `--` is the command.
+    command: list[str] = []
+    if args_list[:1] == ["sandbox"] and "--" in args_list:
+        split = args_list.index("--")
+        args_list, command = args_list[:split], args_list[split + 1 :]
     args = parser.parse_args(args_list)
+    args.argv = command
     if args.command == "run":
         return _run(args)
+    if args.command == "setup":
+        return _setup_users()
+    if args.command == "sandbox":
+        return _sandbox(args)
     if args.command == "docs":
+        from cell import _osgrants
+
         if args.write is None:
-            sys.stdout.write(render_markdown())
+            sys.stdout.write(render_markdown() + "\n" + _osgrants.render_markdown())
         else:
-            args.write.write_text(splice_into(args.write.read_text()))
+            text = splice_into(args.write.read_text())
+            args.write.write_text(_osgrants.splice_into(text))
         return 0
     if args.command == "audit":
         from cell.audit import run_audit_command
@@ -110,13 +140,54 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
-def _run(args: argparse.Namespace) -> int:
+def _settings(args: argparse.Namespace, command: str) -> Settings | None:
     overrides = {key: getattr(args, key) for key in _RUN_FLAGS}
     overrides["sim"] = bool(args.sim)
     try:
-        settings = load_settings(args.config, overrides)
+        return load_settings(args.config, overrides)
     except ConfigError as err:
-        print(f"cell run: {err}", file=sys.stderr)
+        print(f"cell {command}: {err}", file=sys.stderr)
+        return None
+
+
+def _setup_users() -> int:
+    from cell._serviceusers import ServiceUsersError, service_users, setup_users
+
+    try:
+        made = setup_users()
+    except ServiceUsersError as err:
+        print(f"cell setup users: {err}", file=sys.stderr)
+        return 2
+    for name, (uid, _gid) in service_users().items():
+        print(f"{name}: uid {uid}" + (" (created)" if uid in _uids(made) else ""))
+    return 0
+
+
+def _uids(users: list[str]) -> set[int]:
+    import pwd
+
+    return {pwd.getpwnam(user).pw_uid for user in users}
+
+
+def _sandbox(args: argparse.Namespace) -> int:
+    from cell._sandboxcli import exec_confined, show
+
+    settings = _settings(args, "sandbox")
+    if settings is None:
+        return 2
+    if args.action == "show":
+        sys.stdout.write(show(settings))
+        return 0
+    argv = args.argv
+    if not args.service or not argv:
+        print("cell sandbox exec: usage: cell sandbox exec SERVICE -- COMMAND [ARG ...]")
+        return 2
+    return exec_confined(args.service, settings, argv)
+
+
+def _run(args: argparse.Namespace) -> int:
+    settings = _settings(args, "run")
+    if settings is None:
         return 2
     if not settings.sim and args.config is None:
         print(

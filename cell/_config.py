@@ -103,6 +103,9 @@ class Settings:
     # `[programs]`: the robot programs the cell may run, by number, with names and cycle times.
     programs: tuple[ProgramSpec, ...] = SIM_PROGRAMS
     approval_expiry_s: int = 600
+    # `[security] allow_unconfined`: outside --sim, a service the kernel cannot confine (no
+    # Landlock, an ABI without TCP or scope rules) refuses to start unless this is true.
+    security_allow_unconfined: bool = False
     # The `[alarms.overrides."<key>"]` tables of the config file, as JSON, for the alarms service.
     alarm_overrides_json: str = ""
     # The `[mes.certificate_users]` table (SHA-256 thumbprint -> {name, role}), as JSON, for the
@@ -160,6 +163,7 @@ _TOML_SECTIONS = {
         "opcua_policy": "plc_opcua_policy",
         "opcua_user_file": "plc_opcua_user_file",
     },
+    "security": {"allow_unconfined": "security_allow_unconfined"},
     "mockplc": {
         "opcua_port": "mockplc_opcua_port",
         "control": "mockplc_control",

@@ -39,6 +39,9 @@ from cell._launcher_grants import GrantWrappers
 from cell._launcher_host import Instance, _Host
 from cell._launcher_ledger import LedgerQueue
 from cell._launcher_mockplc import mock_plc_argv, mock_plc_ports, port_open
+from cell._launcher_sockets import close_slot, open_listener, serve_slot
+from cell._sandbox import ensure_state_folders, settings_for
+from cell._serviceusers import missing_users, prepare_launch, service_users
 
 log = logging.getLogger("cell.launcher")
 
@@ -85,7 +88,6 @@ class Launcher:
         self._grants = GrantWrappers(table, self._instances, self._up)
         self._restarts: dict[str, int] = {spec.name: 0 for spec in table}
         self._run_dir = Path()
-        self._settings_path = Path()
         self._mock: asyncio.subprocess.Process | None = None
         self._stopping = False
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -93,6 +95,8 @@ class Launcher:
         self._log_files: dict[str, Any] = {}
         # Processes spawned ahead of their turn at start-up, waiting for their socket.
         self._prestarted: dict[str, asyncio.subprocess.Process] = {}
+        # As root with the service users in place: each service's (uid, gid).
+        self._users: dict[str, tuple[int, int]] = {}
         self._events = SupervisorEvents(
             self._instances, self._up, self._ledger, stopping=lambda: self._stopping
         )
@@ -104,14 +108,23 @@ class Launcher:
         started = time.monotonic()
         self._ledger.note_unclean_stop(self._settings.state_path)
         self._settings.log_dir.mkdir(parents=True, exist_ok=True)
+        self._users = self._service_users()
+        # As root with service users, each walks to its own folder here: /run, not root's
+        # XDG_RUNTIME_DIR, and the folder itself lets them pass but not list (0711).
+        runtime = ("/run" if os.access("/run", os.W_OK) else "/tmp") if self._users else None
         self._run_dir = Path(
-            tempfile.mkdtemp(prefix="cell-run-", dir=os.environ.get("XDG_RUNTIME_DIR"))
+            tempfile.mkdtemp(prefix="cell-run-", dir=runtime or os.environ.get("XDG_RUNTIME_DIR"))
         )
-        os.chmod(self._run_dir, 0o700)
-        self._settings_path = self._run_dir / "settings.json"
-        fd = os.open(self._settings_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as out:
-            out.write(self._settings.to_json())
+        os.chmod(self._run_dir, 0o711 if self._users else 0o700)
+        ensure_state_folders(self._settings)
+        # Each service gets its own folder here (its socket, its settings: the PLC's address
+        # only to the PLC gateway); as root, that folder is its user's and nobody else's.
+        for spec in self._table:
+            folder = self._run_dir / spec.name
+            folder.mkdir(mode=0o700)
+            fd = os.open(self._settings_file(spec), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "w") as out:
+                out.write(settings_for(spec.name, self._settings).to_json())
         order = list(start_order() if self._table is AUTHORITY else self._table)
         try:
             # Every service's process is spawned at once, so each loads its code while those
@@ -204,20 +217,15 @@ class Launcher:
         instance = Instance(spec=spec, generation=generation)
         self._instances[spec.name] = instance
         socket_path = self._socket_path(spec)
-        with contextlib.suppress(FileNotFoundError):
-            socket_path.unlink()
-
-        async def on_connect(stream: Any) -> None:
-            if instance.connected:
-                return  # one connection per service instance; anything else is refused
-            instance.connected = True
-            server = capnp.TwoPartyServer(stream, bootstrap=_Host(self, instance))
-            await server.on_disconnect()
-
-        instance.server = await capnp.AsyncIoStream.create_unix_server(on_connect, str(socket_path))
-        os.chmod(socket_path, 0o600)
+        instance.listener = open_listener(socket_path, owner=self._users.get(spec.name))
+        instance.accepting = asyncio.ensure_future(
+            serve_slot(
+                instance, self._uid_of(spec), lambda: _Host(self, instance), self._ledger.record
+            )
+        )
         prestarted = self._prestarted.pop(spec.name, None) if generation == 1 else None
         instance.process = prestarted or await self._spawn_service(spec)
+        instance.spawned.set_result(instance.process)
         instance.started_at = time.monotonic()
         exited = asyncio.ensure_future(instance.process.wait())
         ready = asyncio.ensure_future(instance.ready.wait())
@@ -260,10 +268,38 @@ class Launcher:
         self._write_run_file()
 
     def _socket_path(self, spec: ServiceSpec) -> Path:
-        return self._run_dir / f"{spec.name}.sock"
+        # A folder per service: only that service's user may enter it.
+        return self._run_dir / spec.name / "host.sock"
+
+    def _settings_file(self, spec: ServiceSpec) -> Path:
+        return self._run_dir / spec.name / "settings.json"
+
+    def _service_users(self) -> dict[str, tuple[int, int]]:
+        """As root: the (uid, gid) each service runs as; {} when every service runs as us."""
+        if os.geteuid() != 0:
+            return {}
+        missing = missing_users()
+        if not missing:
+            return service_users()
+        if not self._settings.sim:
+            raise LaunchError(
+                f"running as root, but the service users {', '.join(missing)} do not exist: "
+                "run `cell setup users` (each service runs as its own user)"
+            )
+        log.warning(
+            "sim as root without service users (%s): every service runs as root with its "
+            "capabilities dropped; run `cell setup users`",
+            ", ".join(missing),
+        )
+        return {}
+
+    def _uid_of(self, spec: ServiceSpec) -> int:
+        return self._users[spec.name][0] if spec.name in self._users else os.getuid()
 
     async def _spawn_service(self, spec: ServiceSpec) -> asyncio.subprocess.Process:
         """Spawn a service's process; it connects to its socket as soon as that exists."""
+        if spec.name in self._users:
+            return await self._spawn_as_user(spec, *self._users[spec.name])
         process = await asyncio.create_subprocess_exec(
             self._python,
             "-m",
@@ -271,12 +307,41 @@ class Launcher:
             "--host-socket",
             str(self._socket_path(spec)),
             "--settings",
-            str(self._settings_path),
+            str(self._settings_file(spec)),
             stdin=asyncio.subprocess.DEVNULL,
             stdout=asyncio.subprocess.DEVNULL,
             stderr=asyncio.subprocess.PIPE,
             preexec_fn=_die_with_parent,
         )
+        self._spawn(self._pump_log(spec.name, process))
+        return process
+
+    async def _spawn_as_user(
+        self, spec: ServiceSpec, uid: int, gid: int
+    ) -> asyncio.subprocess.Process:
+        """Spawn a service as its own user, handed descriptors for all it must reach."""
+        launch = prepare_launch(
+            spec.name,
+            spec.module,
+            settings_for(spec.name, self._settings),
+            self._run_dir / spec.name,
+            uid,
+            gid,
+        )
+        try:
+            process = await asyncio.create_subprocess_exec(
+                *launch.argv,
+                env=launch.env,
+                cwd="/",
+                pass_fds=launch.fds,
+                stdin=asyncio.subprocess.DEVNULL,
+                stdout=asyncio.subprocess.DEVNULL,
+                stderr=asyncio.subprocess.PIPE,
+                # Its mount namespace and its user, in the child before it executes Python.
+                preexec_fn=launch.enter,
+            )
+        finally:
+            launch.close()
         self._spawn(self._pump_log(spec.name, process))
         return process
 
@@ -291,8 +356,7 @@ class Launcher:
         name = instance.spec.name
         self._up[name].clear()
         cut = await self._grants.revoke_for(name, f"{name} exited with code {code}")
-        if instance.server is not None:
-            instance.server.close()
+        close_slot(instance)
         log.error(
             "service died; its capabilities are revoked and it will be restarted",
             extra={"service_name": name, "exit_code": code, "revoked": cut},
@@ -320,8 +384,7 @@ class Launcher:
         code = None
         if instance.process is not None:
             code = await self._terminate_process(instance.process)
-        if instance.server is not None:
-            instance.server.close()
+        close_slot(instance)
         return code
 
     async def _terminate_process(self, process: asyncio.subprocess.Process) -> int:

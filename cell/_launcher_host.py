@@ -9,6 +9,7 @@ says when it is ready and waits on it for revocations.
 from __future__ import annotations
 
 import asyncio
+import socket
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -26,7 +27,14 @@ class Instance:
     spec: ServiceSpec
     generation: int
     process: asyncio.subprocess.Process | None = None
-    server: asyncio.AbstractServer | None = None
+    # The listening socket in the service's own folder of the run directory, and its RPC end.
+    listener: socket.socket | None = None
+    rpc: Any = None
+    accepting: asyncio.Task[None] | None = None
+    # The process spawned for this slot, once it exists: only it may connect (SO_PEERCRED).
+    spawned: asyncio.Future[asyncio.subprocess.Process] = field(
+        default_factory=lambda: asyncio.get_running_loop().create_future()
+    )
     exports: dict[str, Any] = field(default_factory=dict)
     ready: asyncio.Event = field(default_factory=asyncio.Event)
     revoked_names: list[str] = field(default_factory=list)

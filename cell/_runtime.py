@@ -29,6 +29,7 @@ from cell._clock import Clock, SystemClock
 from cell._config import Settings
 from cell._errors import CapabilityError, CapabilityRevoked, rpc_call
 from cell._logging import configure_logging
+from cell._sandbox import Confinement, UnconfinedRefused, confine
 from cell._types import AuditEntryDraft
 
 log = logging.getLogger(__name__)
@@ -108,6 +109,8 @@ class ServiceContext:
     clock: Clock
     grants: Grants
     tasks: ServiceTasks
+    # What the kernel enforces on this process (`cell._sandbox.confine`).
+    confinement: Confinement | None = None
 
     def audit(self) -> AuditWriterClient:
         """The ledger writer minted for this service."""
@@ -169,6 +172,11 @@ BuildService = Callable[[ServiceContext], AbstractAsyncContextManager[Exports]]
 PrepareService = Callable[[Settings], Awaitable[BuildService]]
 
 
+def _main_module() -> str:
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    return str(spec.name) if spec is not None else ""
+
+
 def _parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description="a cell supervisor service (started by `cell run`)"
@@ -194,10 +202,20 @@ def run_service(
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     configure_logging(name)
     settings = Settings.from_json(Path(args.settings).read_text())
+    # Confined before anything else runs: no capability, no thread, no connection yet.
+    try:
+        confinement = confine(name, settings, module=_main_module())
+    except UnconfinedRefused as unconfined:
+        log.error("service %s cannot start: %s", name, unconfined)
+        sys.exit(2)
     refusals: list[ServiceStartError] = []
     try:
         try:
-            asyncio.run(capnp.run(_serve(name, build, prepare, settings, Path(args.host_socket))))
+            asyncio.run(
+                capnp.run(
+                    _serve(name, build, prepare, settings, Path(args.host_socket), confinement)
+                )
+            )
         except* ServiceStartError as group:  # from prepare, or from build inside the TaskGroup
             refusals.extend(e for e in group.exceptions if isinstance(e, ServiceStartError))
     except KeyboardInterrupt:
@@ -217,6 +235,7 @@ async def _serve(
     prepare: PrepareService | None,
     settings: Settings,
     socket_path: Path,
+    confinement: Confinement,
 ) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -237,7 +256,7 @@ async def _serve(
     grants = Grants(caps, granted, host)
     async with asyncio.TaskGroup() as group:
         tasks = ServiceTasks(group)
-        context = ServiceContext(name, settings, SystemClock(), grants, tasks)
+        context = ServiceContext(name, settings, SystemClock(), grants, tasks, confinement)
         tasks.create_task(grants.follow_revocations())
         async with build(context) as exports:
             bundle = schema.host.Capabilities.new_message()
@@ -245,7 +264,10 @@ async def _serve(
                 setattr(bundle, cap_name, server)
             await host.export(bundle)
             await host.ready()
-            log.info("service ready", extra={"holds": sorted(granted)})
+            log.info(
+                "service ready",
+                extra={"holds": sorted(granted), "confinement": confinement.as_dict()},
+            )
             launcher_gone = asyncio.ensure_future(client.on_disconnect())
             stop_wait = asyncio.ensure_future(stop.wait())
             done, _ = await asyncio.wait({launcher_gone, stop_wait}, return_when="FIRST_COMPLETED")

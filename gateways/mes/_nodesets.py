@@ -34,7 +34,8 @@ ISA95_URI = "http://opcfoundation.org/UA/ISA95-JOBCONTROL_V2/"
 JOBS_URI = "http://opcfoundation.org/UA/Machinery/Jobs/"
 
 # The checkout's folder, where `make setup` puts the files; CELL_NODESETS_DIR overrides it.
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "share" / "nodesets"
+# Absolute, not resolved: the service may reach its code only through descriptor links.
+DEFAULT_DIR = Path(os.path.abspath(__file__)).parents[2] / "share" / "nodesets"
 
 _DESIGN_TOOL_ONLY = re.compile(
     r'<UA(?P<kind>\w+)\s[^>]*DesignToolOnly="true"[^>]*>.*?</UA(?P=kind)>\s*', flags=re.S

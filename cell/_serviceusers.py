@@ -1,0 +1,261 @@
+"""One Unix user per service when the launcher runs as root, reached through descriptors.
+
+`cell setup users` creates the users of the OS grants table (`cell-audit`, `cell-plc`, ...),
+system accounts with no home and no login shell; it is idempotent, and `make setup` runs it as
+root. A launcher started as root with those users present runs each service as its own user
+(`ServiceLaunch`): the state folders of a service are chowned to it (0700), and the service is
+handed, as open descriptors, everything it must reach, so no folder on the way has to be opened
+up to it. That matters because the interpreter, the virtual environment, the checkout and the
+state folder may all sit under a home folder of mode 0700 (`/root` here and in CI), which a
+service user cannot traverse. The launcher, as root, opens:
+
+- the interpreter binary (executed as `/proc/self/fd/N`) and the Python home (PYTHONHOME, and
+  its `lib/` for libpython);
+- the virtual environment's site-packages and each of the project's package folders (a folder
+  of symbolic links `code/cell -> /proc/self/fd/N`, on PYTHONPATH);
+- the service's own state folders (a folder of links `state/audit -> /proc/self/fd/N`, handed
+  over as the service's state folder);
+- the service's own folder of the run directory (owned by it, 0700), with its settings and
+  its launcher socket.
+
+`/proc/self/fd/N` is resolved by the kernel from the descriptor, not by walking the path, so the
+folders above it need not be reachable; what the service can reach is the folder itself, then
+its own Landlock ruleset narrows it further.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import os
+import pwd
+import shutil
+import signal
+import subprocess
+import sys
+import sysconfig
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cell._config import Settings
+from cell._osgrants import OS_GRANTS, os_row
+from cell._sandbox import PROJECT_PACKAGES
+
+NOLOGIN = next(
+    (p for p in ("/usr/sbin/nologin", "/sbin/nologin", "/bin/false") if Path(p).exists()),
+    "/bin/false",
+)
+
+
+class ServiceUsersError(Exception):
+    """The service users cannot be created or used; the message says what to do."""
+
+
+def service_users() -> dict[str, tuple[int, int]]:
+    """(uid, gid) of each service's user that exists, by service name."""
+    found: dict[str, tuple[int, int]] = {}
+    for name, row in OS_GRANTS.items():
+        try:
+            entry = pwd.getpwnam(row.user)
+        except KeyError:
+            continue
+        found[name] = (entry.pw_uid, entry.pw_gid)
+    return found
+
+
+def missing_users() -> list[str]:
+    """The service users this machine does not have yet."""
+    have = service_users()
+    return [row.user for name, row in OS_GRANTS.items() if name not in have]
+
+
+def setup_users() -> list[str]:
+    """Create the missing service users (system accounts, own group, no home, no login)."""
+    if os.geteuid() != 0:
+        raise ServiceUsersError("creating users needs root: run `sudo cell setup users`")
+    useradd = shutil.which("useradd")
+    if useradd is None:
+        raise ServiceUsersError("useradd is not installed (Debian: apt-get install passwd)")
+    made = []
+    for name, row in OS_GRANTS.items():
+        try:
+            pwd.getpwnam(row.user)
+            continue
+        except KeyError:
+            pass
+        result = subprocess.run(
+            [
+                useradd,
+                "--system",
+                "--user-group",
+                "--no-create-home",
+                "--home-dir",
+                "/nonexistent",
+                "--shell",
+                NOLOGIN,
+                "--comment",
+                f"cell supervisor service {name}",
+                row.user,
+            ],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if result.returncode != 0:
+            raise ServiceUsersError(f"useradd {row.user} failed: {result.stderr.strip()}")
+        made.append(row.user)
+    return made
+
+
+def own_state_folders(name: str, settings: Settings) -> list[Path]:
+    """The state folders of one service, absolute (not resolved through symbolic links)."""
+    state = Path(os.path.abspath(settings.state_dir))
+    return [state / sub for sub in os_row(name).state]
+
+
+def chown_tree(folder: Path, uid: int, gid: int) -> None:
+    """Give a service's state folder and all in it to its user; the folder itself 0700."""
+    os.chown(folder, uid, gid)
+    os.chmod(folder, 0o700)
+    for root, dirs, files in os.walk(folder):
+        for entry in dirs + files:
+            os.lchown(os.path.join(root, entry), uid, gid)
+
+
+@dataclass
+class ServiceLaunch:
+    """How one process of a service is started as its own user; close() after the spawn."""
+
+    argv: list[str]
+    env: dict[str, str]
+    uid: int
+    gid: int
+    settings: Settings
+    folder: Path
+    fds: list[int] = field(default_factory=list)
+    # (real state folder, where the service sees it), bind-mounted in its own mount namespace.
+    binds: list[tuple[Path, Path]] = field(default_factory=list)
+
+    def close(self) -> None:
+        """Close the launcher's copies of the descriptors handed over."""
+        for fd in self.fds:
+            os.close(fd)
+        self.fds.clear()
+
+    def enter(self) -> None:
+        """In the child, before exec: its own mount namespace with its state folders bound
+        under its run folder, then its user, then death with the launcher."""
+        _check(_libc.unshare(_CLONE_NEWNS), "unshare(CLONE_NEWNS)")
+        _check(_libc.mount(None, b"/", None, _MS_REC | _MS_PRIVATE, None), "mount(private /)")
+        for real, seen in self.binds:
+            _check(
+                _libc.mount(bytes(real), bytes(seen), None, _MS_BIND | _MS_REC, None),
+                f"bind {real}",
+            )
+        os.setgroups([])
+        os.setresgid(self.gid, self.gid, self.gid)
+        os.setresuid(self.uid, self.uid, self.uid)
+        _libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+_libc = ctypes.CDLL(None, use_errno=True)
+_CLONE_NEWNS = 0x00020000
+_MS_BIND = 4096
+_MS_REC = 16384
+_MS_PRIVATE = 1 << 18
+_PR_SET_PDEATHSIG = 1
+
+
+def _check(result: int, what: str) -> None:
+    if result != 0:
+        code = ctypes.get_errno()
+        raise OSError(code, f"{what}: {os.strerror(code)}")
+
+
+def _open_dir(path: Path) -> int:
+    return os.open(path, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
+
+
+def _relink(view: Path, entries: list[tuple[str, int]]) -> None:
+    if view.exists():
+        shutil.rmtree(view)
+    view.mkdir(mode=0o755)
+    for relative, fd in entries:
+        (view / relative).symlink_to(f"/proc/self/fd/{fd}")
+
+
+def prepare_launch(
+    name: str,
+    module: str,
+    settings: Settings,
+    folder: Path,
+    uid: int,
+    gid: int,
+) -> ServiceLaunch:
+    """Open what service `name` needs, lay out its folder in the run directory, and return
+    the command line, environment, descriptors and binds to spawn it with as `uid`:`gid`."""
+    import cell
+
+    fds: list[int] = []
+
+    def opened(path: Path) -> int:
+        fd = _open_dir(path) if path.is_dir() else os.open(path, os.O_PATH | os.O_CLOEXEC)
+        fds.append(fd)
+        return fd
+
+    try:
+        home = opened(Path(sys.base_prefix))
+        interpreter = opened(Path(os.path.realpath(sys.executable)))
+        site = opened(Path(sysconfig.get_paths()["purelib"]))
+        project = Path(os.path.abspath(cell.__file__)).parent.parent
+        packages = [p for p in (*PROJECT_PACKAGES, module.split(".")[0], "share") if p]
+        code = [(p, opened(project / p)) for p in dict.fromkeys(packages) if (project / p).exists()]
+        _relink(folder / "code", code)
+        # The service sees its state folders at <its run folder>/state/<sub>, bound there in
+        # its own mount namespace: real folders on a path it can walk (SQLite resolves paths).
+        view = folder / "state"
+        if view.exists():
+            shutil.rmtree(view)
+        view.mkdir(mode=0o700)
+        binds = []
+        for sub, real in _state_pairs(name, settings):
+            (real / "tmp").mkdir(mode=0o700, parents=True, exist_ok=True)
+            chown_tree(real, uid, gid)
+            (view / sub).mkdir(mode=0o700, parents=True)
+            binds.append((real, view / sub))
+        handed = dataclasses.replace(settings, state_dir=str(view))
+        settings_path = folder / "settings.json"
+        descriptor = os.open(settings_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(descriptor, "w") as out:
+            out.write(handed.to_json())
+        for entry in folder.rglob("*"):
+            os.lchown(entry, uid, gid)
+        os.chown(folder, uid, gid)
+        os.chmod(folder, 0o700)
+    except BaseException:
+        for fd in fds:
+            os.close(fd)
+        raise
+    env = {
+        **{k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "LD_"))},
+        "PYTHONHOME": f"/proc/self/fd/{home}",
+        "PYTHONPATH": f"{folder}/code:/proc/self/fd/{site}",
+        "PYTHONNOUSERSITE": "1",
+        "PYTHONDONTWRITEBYTECODE": "1",
+        "LD_LIBRARY_PATH": f"/proc/self/fd/{home}/lib",
+        "HOME": str(view),
+    }
+    argv = [
+        f"/proc/self/fd/{interpreter}",
+        "-m",
+        module,
+        "--host-socket",
+        str(folder / "host.sock"),
+        "--settings",
+        str(settings_path),
+    ]
+    return ServiceLaunch(argv, env, uid, gid, handed, folder, fds, binds)
+
+
+def _state_pairs(name: str, settings: Settings) -> list[tuple[str, Path]]:
+    return list(zip(os_row(name).state, own_state_folders(name, settings), strict=True))

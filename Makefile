@@ -85,6 +85,7 @@ bench: setup
 	$(BIN)/python -m bench.plc_opcua
 	$(BIN)/python -m bench.mes_store
 	$(BIN)/python -m bench.fail_closed
+	$(BIN)/python -m bench.confinement
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md

@@ -16,8 +16,15 @@ from pathlib import Path
 import capnp
 from pymodbus.client import AsyncModbusTcpClient
 
-from bench._support import estop_latencies, pct, print_table, safety_state, sim_settings
-from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, schema
+from bench._support import (
+    estop_latencies,
+    pct,
+    print_table,
+    safety_state,
+    select_durations,
+    sim_settings,
+)
+from cell import Actor, schema
 from cell._approvalcaps import ApprovalDeskClient, ApprovalRequestsClient
 from cell._approvaltypes import ApprovalAction, ApprovalRequest, Signature
 from cell._launcher import Launcher
@@ -81,26 +88,7 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
 
         # Command path: a program selection through CellCommand (launcher hop, frame checks,
         # ledger append, FC16 write, read-back, ack wait) against the bare read.
-        wrapper = await launcher._wrap_grant("cell.approval", "cellCommand")
-        command = CellCommandClient(schema.cell.CellCommand._new_client(wrapper))
-        durations: list[float] = []
-        current = await safety.current()
-        for seq in range(1, rounds + 1):
-            now = time.monotonic_ns()
-            frame = CommandFrame(
-                seq=seq,
-                issued_ns=now,
-                deadline_ns=now + 2_000_000_000,
-                mode=CellMode.AUTO,
-                source=Actor("bench", "bench"),
-                approval_id=f"bench-{seq}",
-                safety_revision=current.revision,
-            )
-            t0 = time.perf_counter()
-            result = await command.execute(CommandKind.SELECT_PROGRAM, frame, program=1 + seq % 5)
-            durations.append(time.perf_counter() - t0)
-            if not result.accepted:
-                raise RuntimeError(f"select refused in the bench: {result}")
+        durations = await select_durations(launcher, safety, rounds)
         med = statistics.median(durations)
         rows.append(
             (

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cell import Settings, schema
+from cell import Actor, CellCommandClient, CellMode, CommandFrame, CommandKind, Settings, schema
 from cell._caps import SafetyStateClient
 from cell._feed import Feed
 from cell._launcher import Launcher
@@ -107,3 +107,32 @@ async def estop_latencies(
         await asyncio.wait_for(wait_feed(True), 5)
     await subscription.cancel()
     return latencies
+
+
+async def select_durations(
+    launcher: Launcher, safety: SafetyStateClient, rounds: int, first_seq: int = 1
+) -> list[float]:
+    """Seconds of each program selection through CellCommand, as cell.approval holds it: the
+    launcher hop, the gateway's frame checks, its ledger append, the FC16 write, the read-back
+    and the PLC's acknowledgement."""
+    wrapper = await launcher._wrap_grant("cell.approval", "cellCommand")
+    command = CellCommandClient(schema.cell.CellCommand._new_client(wrapper))
+    durations: list[float] = []
+    current = await safety.current()
+    for seq in range(first_seq, first_seq + rounds):
+        now = time.monotonic_ns()
+        frame = CommandFrame(
+            seq=seq,
+            issued_ns=now,
+            deadline_ns=now + 2_000_000_000,
+            mode=CellMode.AUTO,
+            source=Actor("bench", "bench"),
+            approval_id=f"bench-{seq}",
+            safety_revision=current.revision,
+        )
+        t0 = time.perf_counter()
+        result = await command.execute(CommandKind.SELECT_PROGRAM, frame, program=1 + seq % 5)
+        durations.append(time.perf_counter() - t0)
+        if not result.accepted:
+            raise RuntimeError(f"select refused in the bench: {result}")
+    return durations

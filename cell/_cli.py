@@ -51,6 +51,13 @@ def _parser() -> argparse.ArgumentParser:
         "--sim", action="store_true", help="also start the mock PLC and simulated cell"
     )
     _add_settings_flags(run)
+    run.add_argument(
+        "--unconfined",
+        dest="security_confine",
+        action="store_false",
+        default=None,
+        help="sim only: the services skip their OS confinement (benchmarks, diagnosis)",
+    )
 
     commands.add_parser(
         "mockplc",
@@ -143,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
 def _settings(args: argparse.Namespace, command: str) -> Settings | None:
     overrides = {key: getattr(args, key) for key in _RUN_FLAGS}
     overrides["sim"] = bool(args.sim)
+    overrides["security_confine"] = getattr(args, "security_confine", None)
     try:
         return load_settings(args.config, overrides)
     except ConfigError as err:

@@ -106,6 +106,9 @@ class Settings:
     # `[security] allow_unconfined`: outside --sim, a service the kernel cannot confine (no
     # Landlock, an ABI without TCP or scope rules) refuses to start unless this is true.
     security_allow_unconfined: bool = False
+    # `cell run --sim --unconfined` (the simulator only, for benchmarks and diagnosis): the
+    # services skip their confinement; the console says "unconfined". Refused outside --sim.
+    security_confine: bool = True
     # The `[alarms.overrides."<key>"]` tables of the config file, as JSON, for the alarms service.
     alarm_overrides_json: str = ""
     # The `[mes.certificate_users]` table (SHA-256 thumbprint -> {name, role}), as JSON, for the
@@ -389,6 +392,8 @@ def _check(settings: Settings) -> None:
         raise ConfigError(
             f"plc data_age_limit_ms: {settings.plc_data_age_limit_ms} outside 50..2000"
         )
+    if not settings.security_confine and not settings.sim:
+        raise ConfigError("--unconfined is for the simulator only (cell run --sim --unconfined)")
     if not 5 <= settings.poll_period_ms <= 1000:
         raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
 

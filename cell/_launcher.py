@@ -467,7 +467,8 @@ async def run_until_signalled(settings: Settings) -> int:
     try:
         async with Launcher(settings) as launcher:
             print(
-                f"cell ready in {launcher.ready_after_s:.1f} s: console http://{settings.web_host}:"
+                f"cell ready in {launcher.ready_after_s:.1f} s: console "
+                f"{'https' if settings.web_tls_cert else 'http'}://{settings.web_host}:"
                 f"{settings.web_port}/  (not a safety function; Ctrl-C stops everything)",
                 file=sys.stderr,
                 flush=True,

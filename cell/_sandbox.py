@@ -101,6 +101,8 @@ class Confinement:
     @property
     def state(self) -> str:
         """The word the console shows: confined, partly confined or unconfined."""
+        if self.not_enforced and not self.enforced:
+            return "unconfined"
         if not self.not_enforced:
             return "confined"
         return "partly confined" if self.enforced else "unconfined"
@@ -140,7 +142,8 @@ def code_paths(module: str = "", state_dir: str = "") -> list[Path]:
     paths.append(root / "share")
     for prefix in (sys.prefix, sys.base_prefix, sys.exec_prefix, sys.base_exec_prefix):
         paths.append(Path(os.path.abspath(prefix)))
-    paths.append(Path(os.path.realpath(sys.executable)).parent)
+    if sys.executable:  # "" would make realpath the working folder
+        paths.append(Path(os.path.realpath(sys.executable)).parent)
     state = os.path.abspath(state_dir) if state_dir else ""
     for entry in sys.path:
         folder = os.path.abspath(entry) if entry else ""
@@ -231,6 +234,13 @@ def confine(
     abi = landlock.abi_version() if abi is None else abi
     grants = service_grants(name, settings, module)
     report = Confinement(service=name, abi=abi, uid=os.geteuid())
+    if not settings.security_confine and settings.sim:
+        if become is not None:
+            become()
+            report.uid = os.geteuid()
+        report.not_enforced.append("everything: the cell runs --unconfined (sim)")
+        log.warning("service %s runs unconfined: --unconfined (sim only)", name)
+        return report
     missing = _what_is_missing(abi)
     if missing and not settings.sim and not settings.security_allow_unconfined:
         raise UnconfinedRefused(

@@ -63,6 +63,14 @@ def service_users() -> dict[str, tuple[int, int]]:
     return found
 
 
+def runs_as_service_user(name: str) -> bool:
+    """Whether this process runs as service `name`'s own user (not root, not a shared uid)."""
+    try:
+        return pwd.getpwuid(os.geteuid()).pw_name == os_row(name).user != ""
+    except KeyError:
+        return False
+
+
 def missing_users() -> list[str]:
     """The service users this machine does not have yet."""
     have = service_users()

@@ -13,7 +13,7 @@ from typing import TypeVar
 from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import CellStatus, SafetySnapshot
-from web._models import StatusOut, status_from
+from web._models import ConfinementOut, StatusOut, status_from
 
 T = TypeVar("T")
 
@@ -46,6 +46,8 @@ class StatusHub:
         self._safety = safety
         self._cell = cell
         self._job: Feed[JobStatus | None] = Feed(None) if job is None else job
+        # Set once at start (`web._confinement.give_confinement`); part of every status.
+        self.confinement: ConfinementOut | None = None
         self._status = self._combined()
         self._status_json = self._status.model_dump_json()
         self._version = 0
@@ -149,7 +151,12 @@ class StatusHub:
             self._refresh()
 
     def _combined(self) -> StatusOut:
-        return status_from(self._safety.latest, self._cell.latest, self._job.latest)
+        return status_from(
+            self._safety.latest,
+            self._cell.latest,
+            self._job.latest,
+            confinement=self.confinement,
+        )
 
     def _refresh(self) -> None:
         status = self._combined()

@@ -58,6 +58,20 @@ class LinkOut(_Response):
     since: datetime | None = Field(description="When the link last went up or down (UTC).")
 
 
+class ConfinementOut(_Response):
+    """What the kernel enforces on the console's process (every service confines itself the
+    same way, on the same kernel); the console shows a warning unless it reads "confined"."""
+
+    state: Literal["confined", "partly confined", "unconfined"]
+    landlock_abi: int = Field(description="The kernel's Landlock ABI; 0: no Landlock.")
+    enforced: list[str]
+    not_enforced: list[str] = Field(description="What this kernel cannot enforce, in words.")
+    own_user: bool = Field(
+        description="True when each service runs as its own Unix user (a launcher run as root "
+        "with the service users); false when every service shares the launcher's uid."
+    )
+
+
 class CurrentJobOut(_Response):
     """The job the cell is running, or the one it would run next."""
 
@@ -77,6 +91,9 @@ class StatusOut(_Response):
     safety: SafetyOut
     cell: CellOut
     link: LinkOut
+    confinement: ConfinementOut | None = Field(
+        default=None, description="How the operating system confines the services."
+    )
     job: CurrentJobOut | None = Field(
         default=None,
         description=(
@@ -91,6 +108,7 @@ def status_from(
     cell: CellStatus,
     job: JobStatus | None = None,
     now_mono_ns: int | None = None,
+    confinement: ConfinementOut | None = None,
 ) -> StatusOut:
     """Combine the latest safety snapshot, cell status and current job into the status shape.
 
@@ -122,6 +140,7 @@ def status_from(
             since=wall_time(cell.link_since_ns),
         ),
         job=None if job is None else current_job_out(job),
+        confinement=confinement,
     )
 
 

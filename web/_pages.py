@@ -31,6 +31,7 @@ async def status_page(request: Request, caller: CallerDep, console: ConsoleDep) 
         console.cell.latest,
         console.current_job.latest,
         console.clock.monotonic_ns(),
+        confinement=console.hub.confinement,
     )
     return console.templates.TemplateResponse(
         request,

@@ -37,8 +37,10 @@ from cell._caps import StopClient
 from cell._freshgrant import FreshGrant
 from cell._jobcaps import JobOrdersClient
 from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
+from cell._serviceusers import runs_as_service_user
 from cell._webtls import WebTlsError, check_web_tls_files
 from web._app import create_app
+from web._confinement import give_confinement
 from web._programs import give_programs
 from web._secret import load_or_create_secret, secret_path
 from web._server import ConsoleServer
@@ -182,6 +184,11 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         record=context.recorder(),
     )
     give_programs(app, settings.programs)
+    if context.confinement is not None:
+        # Its own user: a root launcher started it as cell-web (`cell setup users`).
+        give_confinement(
+            app, context.confinement.as_dict(), own_user=runs_as_service_user(context.name)
+        )
     config = uvicorn.Config(
         app,
         host=settings.web_host,

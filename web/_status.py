@@ -20,4 +20,5 @@ async def read_status(console: ConsoleDep) -> StatusOut:
         console.cell.latest,
         console.current_job.latest,
         console.clock.monotonic_ns(),
+        confinement=console.hub.confinement,
     )

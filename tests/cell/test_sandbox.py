@@ -348,3 +348,12 @@ def test_as_root_every_service_runs_as_its_own_user_and_owns_its_files(cell: Run
     identity = Path(cell.settings.state_dir) / "approval" / "identity.sqlite3"
     assert pwd.getpwuid(identity.stat().st_uid).pw_name == "cell-approval"
     assert (identity.parent.stat().st_mode & 0o777) == 0o700
+
+
+def test_the_console_shows_the_cell_confined(cell: RunningCell) -> None:
+    body = cell.status()
+    confinement: Any = body["confinement"]
+    assert confinement["state"] == "confined", confinement
+    assert confinement["landlock_abi"] >= 6
+    assert confinement["not_enforced"] == []
+    assert confinement["own_user"] is (os.geteuid() == 0)

@@ -59,6 +59,7 @@ async def test_status_of_a_safe_running_cell(viewer: LoggedIn, feeds: Feeds) -> 
         },
         "link": {"up": True, "since": LINK_SINCE_ISO},
         "job": None,
+        "confinement": None,
     }
 
 
@@ -165,6 +166,7 @@ async def test_openapi_describes_status_and_docs_pages_are_off(client: httpx.Asy
     assert set(schema["components"]["schemas"]["StatusOut"]["properties"]) == {
         "safety",
         "cell",
+        "confinement",
         "link",
         "job",
     }

@@ -104,6 +104,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             "approvalRequestsMinter",
             "identity",
             "userAdmin",
+            "certificateSessions",
         ),
         network="none",
         purpose="operator approval, identity store, mints cycle leases",
@@ -152,6 +153,9 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("stop", PLC),
             # OPC UA user names and passwords are checked by the identity service, never here.
             _g("identity", APPROVAL),
+            # An X.509 user verified here gets an identity session (never as an account, never
+            # beyond mes or viewer), so jobs resolves the person as for a password user.
+            _g("certificateSessions", APPROVAL),
             _g("auditWriter", AUDIT),
         ),
         serves=(),

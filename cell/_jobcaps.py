@@ -107,22 +107,38 @@ async def _push_changes(
             await close()
 
 
+PersonResolver = Callable[[Actor, str], Awaitable[Actor | str]]
+"""Resolves who is behind a call from the identity session it carries (`Actor.session`): the
+actor with the session's person, or why not (the resolver records a refusal itself)."""
+
+
 class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
     """Serves a JobOrdersHandler as the JobOrders capability of one holder (`binding`).
 
     Every call that names an actor is bound first: its service is the holder's, and a call that
-    names another service is refused (and ledgered) before the handler sees it."""
+    names another service is refused (and ledgered) before the handler sees it. With `resolve`
+    the person comes from the call's identity session, never from `Actor.person`."""
 
     def __init__(
-        self, handler: JobOrdersHandler, tasks: TaskSpawner, binding: HolderBinding
+        self,
+        handler: JobOrdersHandler,
+        tasks: TaskSpawner,
+        binding: HolderBinding,
+        resolve: PersonResolver | None = None,
     ) -> None:
         self._handler = handler
         self._tasks = tasks
         self._binding = binding
+        self._resolve = resolve
 
     async def _bound(self, actor: Any, method: str) -> Actor | TransitionResult:
         bound = await self._binding.bind(wire.actor_from_wire(actor), method)
-        return invalid(bound, "actor.service") if isinstance(bound, str) else bound
+        if isinstance(bound, str):
+            return invalid(bound, "actor.service")
+        if self._resolve is None:
+            return bound
+        resolved = await self._resolve(bound, method)
+        return invalid(resolved, "actor.session") if isinstance(resolved, str) else resolved
 
     async def submit(self, actor: Any, order: Any, start: bool, _context: Any, **_: Any) -> None:
         """Store or StoreAndStart."""
@@ -202,11 +218,19 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
         _context.results.subscription = SubscriptionServer(task)
 
 
-def job_orders_minter(handler: JobOrdersHandler, tasks: TaskSpawner, record: Recorder) -> Any:
-    """The JobOrdersMinter the jobs service exports: one JobOrders bound to each holder."""
+def job_orders_minter(
+    handler: JobOrdersHandler,
+    tasks: TaskSpawner,
+    record: Recorder,
+    resolve: PersonResolver | None = None,
+) -> Any:
+    """The JobOrdersMinter the jobs service exports: one JobOrders bound to each holder, whose
+    calls name their person through `resolve` (the jobs service's identity check)."""
     return minter_server(
         schema.jobs.JobOrdersMinter,
-        lambda holder: JobOrdersServer(handler, tasks, HolderBinding("jobOrders", holder, record)),
+        lambda holder: JobOrdersServer(
+            handler, tasks, HolderBinding("jobOrders", holder, record), resolve
+        ),
     )
 
 

@@ -17,7 +17,7 @@ from cell._alarmtypes import (
     JournalEntry,
     JournalQuery,
 )
-from cell._approvalcaps import IdentityClient
+from cell._approvalcaps import CertificateSessionsClient, IdentityClient
 from cell._approvaltypes import LoginResult, Role, Session
 from cell._caps import StopClient
 from cell._freshgrant import FreshGrant
@@ -113,10 +113,24 @@ class StopRelay:
 
 
 class IdentityRelay:
-    """Logs people in and checks their sessions through the current identity grant."""
+    """Logs people in and checks their sessions through the current identity grant (and opens
+    certificate users' sessions through `certificates`, where the holder has that grant)."""
 
-    def __init__(self, grant: FreshGrant[IdentityClient]) -> None:
+    def __init__(
+        self,
+        grant: FreshGrant[IdentityClient],
+        certificates: FreshGrant[CertificateSessionsClient] | None = None,
+    ) -> None:
         self._grant = grant
+        self._certificates = certificates
+
+    async def open_certificate_session(
+        self, name: str, role: Role, thumbprint: str, terminal: str
+    ) -> LoginResult:
+        """Relay: the identity service bounds what a verified certificate may be."""
+        if self._certificates is None:
+            return LoginResult(ok=False, reason="this service holds no CertificateSessions")
+        return await self._certificates.client.open(name, role, thumbprint, terminal)
 
     async def login(self, username: str, password: str, terminal: str) -> LoginResult:
         """Relay: the identity service checks the password, never the calling process."""

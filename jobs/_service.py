@@ -31,6 +31,7 @@ from cell._approvalcaps import ApprovalRequestsClient, ApprovalTicketClient, Ask
 from cell._approvaltypes import ApprovalRequest
 from cell._jobcaps import JobResultsServer, job_orders_minter
 from jobs._book import JobBook
+from jobs._callers import CallerResolver, GrantedSessionCheck
 from jobs._control import JobOrderControl
 from jobs._faultreset import FaultResetAsker
 from jobs._sequencer import Sequencer
@@ -107,6 +108,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
     )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
+    record = context.recorder()
     with JobStore(store_path(context.settings.state_dir)) as store:
         book = JobBook(store, context.clock, safety=safety)
         approvals = _Approvals(context)
@@ -134,7 +136,10 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             yield Exports(
                 servers={
                     "jobOrdersMinter": job_orders_minter(
-                        control, context.tasks, context.recorder()
+                        control,
+                        context.tasks,
+                        record,
+                        CallerResolver(GrantedSessionCheck(context), record, context.clock),
                     ),
                     "jobResults": JobResultsServer(control),
                 }

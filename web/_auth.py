@@ -78,7 +78,13 @@ class Caller:
     @property
     def actor(self) -> Actor:
         """Who the request is made for, as other services record it."""
-        return Actor(service=SERVICE_NAME, person=self.session.username, terminal=self.terminal)
+        # The session goes with it: the service that acts resolves the person from it itself.
+        return Actor(
+            service=SERVICE_NAME,
+            person=self.session.username,
+            terminal=self.terminal,
+            session=self.session.token,
+        )
 
 
 async def authorise(

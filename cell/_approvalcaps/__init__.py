@@ -24,6 +24,11 @@ from cell._approvalcaps._approvalwire import (
     signature_from_wire,
     signature_to_wire,
 )
+from cell._approvalcaps._certsessions import (
+    CertificateSessionsClient,
+    CertificateSessionsHandler,
+    CertificateSessionsServer,
+)
 from cell._approvalcaps._desk import (
     ApprovalDeskClient,
     ApprovalDeskHandler,
@@ -74,6 +79,9 @@ __all__ = [
     "ApprovalTicketServer",
     "AskOutcome",
     "AskResult",
+    "CertificateSessionsClient",
+    "CertificateSessionsHandler",
+    "CertificateSessionsServer",
     "CycleLeaseClient",
     "CycleLeaseServer",
     "IdentityClient",

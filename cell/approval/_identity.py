@@ -24,6 +24,7 @@ from cell._approvaltypes import LoginResult, Role, Session
 from cell._clock import Clock
 from cell._types import AuditEntryDraft
 from cell.approval._accounts import MAX_PASSWORD_LENGTH, MAX_USER_NAME_LENGTH, normalize_user_name
+from cell.approval._certsessions import CERTIFICATE_ROLES, CertificateSessionBook
 from cell.approval._identitystore import IdentityStore
 from cell.approval._passwordlimits import (
     LOCKED_TEXT,
@@ -121,6 +122,9 @@ class IdentityService:
             CredentialUse.REVOCATION: NameLimiter(signing, "wrong passwords at revoking"),
         }
         self._sessions = sessions or SessionPolicy()
+        self._certificates = CertificateSessionBook(
+            clock, self._sessions.inactivity_s, self._sessions.absolute_s
+        )
         # Each argon2 check takes 64 MiB and ~80 ms of a core; a flood must queue, not fan out.
         # Signatures and revocations have slots of their own, so they never queue behind it.
         self._hash_slots = {
@@ -278,6 +282,64 @@ class IdentityService:
             return None
         return user.roles
 
+    def requester_roles(self, username: str) -> frozenset[Role] | None:
+        """The roles a requester holds now: an enabled account's, or a certificate user's as
+        the OPC UA gateway last vouched for it; None for anyone else."""
+        roles = self.roles_of(username)
+        if roles is not None or self._store.user(username) is not None:
+            return roles
+        role = self._certificates.vouched_role(username)
+        return frozenset({role}) if role is not None else None
+
+    async def open_certificate_session(
+        self, name: str, role: Role, thumbprint: str, terminal: str
+    ) -> LoginResult:
+        """A session for an X.509 user the OPC UA gateway verified; refused for a name of an
+        account, a role beyond mes or viewer, or a ledger that cannot record it."""
+        username = normalize_user_name(name)[:MAX_USER_NAME_LENGTH]
+        terminal = terminal[:128]
+        parameters: dict[str, object] = {
+            "thumbprint": thumbprint[:64],
+            "terminal": terminal,
+            "role": role.value,
+        }
+        refusal = ""
+        if not username or len(name.strip()) > MAX_USER_NAME_LENGTH:
+            refusal = "a certificate user needs a name of 1 to 64 characters"
+        elif role not in CERTIFICATE_ROLES:
+            refusal = f"a certificate user may be mes or viewer, not {role.value}"
+        elif self._store.user(username) is not None:
+            refusal = (
+                f"{username!r} is an account of the identity store; a certificate cannot act "
+                "as an account"
+            )
+        if refusal:
+            await self._record_quietly(
+                AuditEntryDraft(
+                    action="identity.certificate_session_refused",
+                    result="refused",
+                    person=username,
+                    parameters=parameters | {"reason": refusal},
+                )
+            )
+            return LoginResult(ok=False, reason=refusal)
+        session = self._certificates.open(username, role, thumbprint[:64], terminal)
+        try:
+            await self._record(
+                AuditEntryDraft(
+                    action="identity.certificate_session",
+                    result="ok",
+                    person=username,
+                    parameters=parameters,
+                )
+            )
+        except Exception as err:
+            self._certificates.end(session.token)
+            log.error("certificate session of %r refused: the ledger did not take it", username)
+            log.debug("ledger error: %s", err)
+            return LoginResult(ok=False, reason=LEDGER_DOWN)
+        return LoginResult(ok=True, session=session)
+
     # -- sessions --------------------------------------------------------------------------
 
     async def login(self, username: str, password: str, terminal: str) -> LoginResult:
@@ -334,6 +396,9 @@ class IdentityService:
         """
         if not token or len(token) > _TOKEN_MAX_LENGTH:
             return None
+        certificate = self._certificates.find(token, touch)
+        if certificate is not None:
+            return certificate
         row = self._store.find_session(token)
         if row is None:
             return None
@@ -351,7 +416,7 @@ class IdentityService:
         """End a session; idempotent, and recorded when there was one."""
         if not token or len(token) > _TOKEN_MAX_LENGTH:
             return
-        username = self._store.end_session(token)
+        username = self._certificates.end(token) or self._store.end_session(token)
         if username:
             await self._record_quietly(
                 AuditEntryDraft(action="identity.logout", result="ok", person=username)
@@ -360,6 +425,7 @@ class IdentityService:
     def end_expired_sessions(self) -> int:
         """Delete sessions past either expiry (they are refused anyway; this keeps it small)."""
         now_ns = self._clock.wall_ns()
+        self._certificates.end_expired()
         return self._store.end_sessions_before(
             now_ns - round(self._sessions.absolute_s * 1e9),
             now_ns - round(self._sessions.inactivity_s * 1e9),

@@ -233,7 +233,7 @@ class ApprovalService:
             request,
             policies=self._policies,
             programs=self._programs,
-            roles_of=self._identity.roles_of,
+            roles_of=self._identity.requester_roles,
         ) or request_precondition(
             request.action, self._safety.latest, self._status.latest, self._alarms.latest
         )

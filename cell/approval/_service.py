@@ -15,6 +15,7 @@ from collections.abc import AsyncIterator, Iterable
 
 from cell._alarmcaps import ActiveAlarms
 from cell._approvalcaps import (
+    CertificateSessionsServer,
     IdentityServer,
     UserAdminServer,
     approval_desk_minter,
@@ -180,6 +181,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                         approvals, record, relayed_by
                     ),
                     "identity": IdentityServer(identity),
+                    "certificateSessions": CertificateSessionsServer(identity),
                     "userAdmin": UserAdminServer(
                         UserAdminService(identity, identity_store, record)
                     ),

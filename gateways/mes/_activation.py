@@ -45,6 +45,7 @@ from gateways.mes._truststore import _ClientCertificates
 from gateways.mes._users import (
     ALARM_ACK_ROLES,
     ANONYMOUS,
+    JOB_ROLES,
     LOGIN_TIMEOUT_S,
     OPCUA_ROLES,
     CertificateUser,
@@ -260,7 +261,8 @@ class _Activation:
                 return _Verdict(
                     "certificate", None, "a user certificate needs an encrypted channel"
                 )
-            return self._certificate_verdict(session, token, params, peer)
+            verdict = self._certificate_verdict(session, token, params, peer)
+            return await self._with_certificate_session(verdict, peer)
         if isinstance(token, ua.AnonymousIdentityToken) or (
             isinstance(token, ua.ExtensionObject) and token.TypeId == ua.NodeId(ua.ObjectIds.Null)
         ):
@@ -292,6 +294,30 @@ class _Activation:
         user = MesUser(entry.name, frozenset({entry.role}), "certificate", f"opcua:{peer}")
         return _Verdict("certificate", user, certificate=der)
 
+    async def _with_certificate_session(self, verdict: _Verdict, peer: str) -> _Verdict:
+        """A certificate user who may change jobs gets an identity session, which the identity
+        service opens on this gateway's word (never for an account's name, never beyond mes);
+        the jobs service resolves the person from it. Refused when it cannot be opened."""
+        user = verdict.user
+        if user is None or not user.may_change_jobs:
+            return verdict
+        role = next(iter(user.roles))
+        thumbprint = thumbprint_of(verdict.certificate)
+        try:
+            result = await within(
+                self._clock,
+                LOGIN_TIMEOUT_S,
+                self._identity.open_certificate_session(
+                    user.name, role, thumbprint, f"opcua:{peer}"
+                ),
+            )
+        except Exception as err:
+            log.error("the identity service did not open a certificate session: %s", err)
+            return _Verdict("certificate", None, "the identity service is not available")
+        if not result.ok or result.session is None:
+            return _Verdict("certificate", None, result.reason or "no identity session")
+        return replace(verdict, user=replace(user, identity_token=result.session.token))
+
     async def _password_user(
         self, username: str, password: str, peer: str
     ) -> tuple[MesUser | None, str]:
@@ -311,8 +337,9 @@ class _Activation:
             return None, result.reason or "refused by the identity service"
         session = result.session
         roles = session.roles & OPCUA_ROLES
-        # Kept only for users who may act on alarms: the alarm service verifies it itself.
-        keep = bool(roles & ALARM_ACK_ROLES)
+        # Kept for users who may act on jobs or alarms: the jobs and alarm services resolve the
+        # person from it themselves.
+        keep = bool(roles & (ALARM_ACK_ROLES | JOB_ROLES))
         if not keep:
             try:
                 await within(self._clock, LOGIN_TIMEOUT_S, self._identity.logout(session.token))

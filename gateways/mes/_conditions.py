@@ -425,7 +425,12 @@ class ConditionManager:
             )
             return ua.StatusCode(ua.StatusCodes.BadUserAccessDenied)
         text = str(getattr(comment, "Text", "") or "") if comment is not None else ""
-        actor = Actor(service=SERVICE, person=user.name, terminal=(user.terminal or "opcua")[:128])
+        actor = Actor(
+            service=SERVICE,
+            person=user.name,
+            terminal=(user.terminal or "opcua")[:128],
+            session=user.identity_token,
+        )
         what = f"Acknowledge {condition.key} by {user.name}"
         try:
             result = await self._bounded(

@@ -38,10 +38,11 @@ The contract the server module codes against:
 
 `follow_accounts(server, identity, clock, record=None)`
     A task of the service: every `ACCOUNT_CHECK_S` (5 s) each open password session is checked
-    against its account (`identity.account_roles`); a session whose account was disabled or
-    whose OPC UA roles changed is closed (`opcua.session_ended` in the ledger), so the client's
-    next request fails and its reconnect logs in afresh. X.509 and anonymous sessions are
-    configured, not accounts, and are not re-checked.
+    against its account (`identity.account_roles`) and its kept identity session
+    (`identity.check`); a session whose account was disabled, whose OPC UA roles changed or
+    whose identity session ended is closed (`opcua.session_ended` in the ledger), so the client's
+    next request fails and its reconnect logs in afresh. X.509 and anonymous users are
+    configured, not accounts: only an X.509 user's kept identity session is re-checked.
 
 `MesUser(name, roles, via)` and `current_user() -> MesUser | None`
     The user of the session whose Call is being served, for use inside an **async** method
@@ -63,11 +64,16 @@ The contract the server module codes against:
     alarm service ranks them; it checks again itself). Over OPC UA that is `admin` alone.
 
 `MesUser.identity_token`
-    The identity service's session token of a password user who may acknowledge alarms, kept
-    for the OPC UA session's life so the alarm service can verify the person and roles itself;
-    "" for every other user (their identity session is closed at once, as before). It is logged
-    out when the OPC UA session closes (by the client or by the session timeout), when the
-    session is activated for another user, and at once when the activation fails.
+    The identity service's session token of a user who may change jobs or acknowledge alarms,
+    kept for the OPC UA session's life and sent with every job and alarm call
+    (`Actor.session`), so the jobs and alarm services resolve the person and roles themselves
+    (never from the name this gateway writes); "" for every other user (their identity session
+    is closed at once). For a password user it is the session the login opened; for an X.509
+    user who may change jobs, the identity service opens one through `CertificateSessions` on
+    this gateway's word (only it sees the token signature), never for a name that is an
+    account and never beyond `mes`. It is logged out when the OPC UA session closes (by the
+    client or by the session timeout), when the session is activated for another user, and at
+    once when the activation fails; the account re-check keeps it alive meanwhile.
 
 The places where this module hooks into asyncua 2.1.0, each covered by the tests (re-check them
 on every asyncua upgrade): `iserver.asyncio_transports` (to wrap each new connection's
@@ -82,10 +88,11 @@ Roles over OPC UA: only `mes`, `viewer` and `admin` accounts may log in; operato
 supervisors are console people and are refused here, as the console refuses MES-only accounts.
 The identity session opened to check the password is closed at once (the OPC UA session is this
 gateway's, and the identity service keeps the login in the ledger), except for users who may
-acknowledge alarms: theirs is kept as `MesUser.identity_token` (above). An OPC UA session idle
-longer than the identity service's inactivity limit (15 min) outlives that token; an alarm
-action is then refused until the client logs in again. Sessions still open when the server
-stops are not logged out; the identity service expires them.
+change jobs or acknowledge alarms: theirs is kept as `MesUser.identity_token` (above). The
+account re-check (every 5 s) also checks that session, which refreshes its inactivity timer;
+once it has ended (its 12 h absolute expiry, a logout, an approval-service restart for a
+certificate user's) the OPC UA session is closed and the client's reconnect logs in afresh.
+Sessions still open when the server stops are not logged out; the identity service expires them.
 
 Where the parts live: users, roles and the caller in gateways/mes/_users.py; the client
 certificates and the trust-store outbox in gateways/mes/_truststore.py; the session class, the

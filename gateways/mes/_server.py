@@ -258,7 +258,13 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
         user = current_user()
         if user is None:  # not a client's call; may_call has refused those already
             return Actor(service=SERVICE, person="unknown", terminal="opcua")
-        return Actor(service=SERVICE, person=user.name, terminal=(user.terminal or "opcua")[:128])
+        # The identity session goes with it: jobs resolves the person from it, not from the name.
+        return Actor(
+            service=SERVICE,
+            person=user.name,
+            terminal=(user.terminal or "opcua")[:128],
+            session=user.identity_token,
+        )
 
     # -- bounded calls ----------------------------------------------------------------------
 

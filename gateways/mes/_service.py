@@ -34,6 +34,7 @@ from cell import (
     mirror_status,
     unknown_safety,
 )
+from cell._approvalcaps import CertificateSessionsClient
 from cell._freshgrant import FreshGrant
 from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
 from cell._runtime import BuildService
@@ -133,12 +134,13 @@ async def build(context: ServiceContext, model: MesModel | None = None) -> Async
     results = FreshGrant(context, "jobResults", JobResultsClient)
     stop = FreshGrant(context, "stop", StopClient)
     identity = FreshGrant(context, "identity", IdentityClient)
+    certificates = FreshGrant(context, "certificateSessions", CertificateSessionsClient)
     alarm_view = FreshGrant(context, "alarmView", AlarmViewClient)
     alarm_actions = FreshGrant(context, "alarmActions", AlarmActionsClient)
-    for grant in (orders, results, stop, identity, alarm_view, alarm_actions):
+    for grant in (orders, results, stop, identity, certificates, alarm_view, alarm_actions):
         context.tasks.create_task(grant.keep_fresh())
     record = context.recorder()
-    accounts = IdentityRelay(identity)
+    accounts = IdentityRelay(identity, certificates)
     server = MesServer(
         settings,
         _Jobs(orders, results, context.grants.revoked("jobOrders")),

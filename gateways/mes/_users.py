@@ -13,7 +13,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
-from cell import LoginResult, Role, Settings
+from cell import LoginResult, Role, Session, Settings
 
 Via = Literal["password", "certificate", "anonymous"]
 
@@ -57,6 +57,16 @@ class IdentityPort(Protocol):
         """The roles of an enabled account; empty for an unknown or disabled one."""
         ...
 
+    async def check(self, token: str, touch: bool = True) -> Session | None:
+        """The identity session behind a token (refreshed when `touch`); None when not valid."""
+        ...
+
+    async def open_certificate_session(
+        self, name: str, role: Role, thumbprint: str, terminal: str
+    ) -> LoginResult:
+        """An identity session for an X.509 user this gateway verified (CertificateSessions)."""
+        ...
+
 
 @dataclass(frozen=True, slots=True)
 class MesUser:
@@ -66,7 +76,8 @@ class MesUser:
     roles: frozenset[Role]
     via: Via
     terminal: str = ""  # "opcua:<client address>", for the records of what this user asks
-    # The identity session kept for alarm actions (gateways/mes/_security.py); never logged.
+    # The identity session kept for job and alarm calls, from which the jobs and alarm services
+    # resolve the person themselves (gateways/mes/_security.py); never logged.
     identity_token: str = field(default="", repr=False, compare=False)
 
     @property

@@ -64,7 +64,9 @@ def test_actor_caps_are_minted_per_holder_and_only_the_launcher_holds_minters() 
         assert minter not in held, f"only the launcher may hold {minter}"
 
 
-def test_jobs_reaches_identity_and_relays_for_the_holders_of_its_job_orders() -> None:
+def test_jobs_reaches_identity_and_only_the_mes_gateway_vouches_for_certificate_users() -> None:
+    holders = {s.name for s in AUTHORITY for g in s.holds if g.capability == "certificateSessions"}
+    assert holders == {MES}
     assert "identity" in {g.capability for g in service(JOBS).holds}
     assert relayed_by(JOBS) == {WEB, MES}
 

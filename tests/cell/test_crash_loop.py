@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import capnp
 import pytest
 
-from cell import Actor, CapabilityError, Settings, schema
+from cell import CapabilityError, Settings, schema
 from cell._approvalcaps import ApprovalDeskClient
 from cell._approvaltypes import Signature
 from cell._jobcaps import JobOrdersClient
@@ -29,6 +29,7 @@ from cell._jobtypes import JobOrder, JobState, Transition
 from cell._launcher import Launcher
 from cell.audit import LedgerRecord, ledger_paths, search, verify
 from tests.cell_flow import cross_check, supervisor_commands
+from tests.identity_support import logged_in
 from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(600)
@@ -95,7 +96,7 @@ async def test_sigkill_at_random_points_never_executes_an_approval_twice(
     rng = random.Random(20261212)
     desk = _Holder(launcher, "web", "approvalDesk", ApprovalDeskClient)
     jobs = _Holder(launcher, "web", "jobOrders", JobOrdersClient)
-    requester = Actor(service="web", person="op1", terminal="crash-loop")
+    requester = await logged_in(launcher, terminal="crash-loop")
     victims_killed: Counter[str] = Counter()
 
     for round_no in range(KILLS):

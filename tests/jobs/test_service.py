@@ -17,7 +17,6 @@ from typing import Any
 import pytest
 
 from cell import (
-    Actor,
     ApprovalDeskClient,
     CapabilityError,
     JobOrdersClient,
@@ -29,11 +28,11 @@ from cell._jobtypes import JobOrder, JobResult, JobState, JobStatus, JobSubstate
 from cell._launcher import Launcher
 from cell.audit import ledger_paths, search
 from jobs import store_path
+from tests.identity_support import logged_in
 from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(120)
 
-OP1 = Actor(service="web", person="op1", terminal="test-console")
 SUP1 = Signature(username="sup1", password="sup1-sim", meaning="approve", terminal="test")
 
 
@@ -69,8 +68,9 @@ async def test_a_job_is_approved_runs_on_the_plc_and_ends_successful(launcher: L
     results = JobResultsClient(await _cap(launcher, "gateways.mes", "jobResults"))
     desk = ApprovalDeskClient(await _cap(launcher, "web", "approvalDesk"))
     job = JobOrder(job_order_id="IT-1", program=1, runs_planned=2, name="integration")
+    op1 = await logged_in(launcher)
 
-    assert (await orders.submit(OP1, job, start=True)).ok
+    assert (await orders.submit(op1, job, start=True)).ok
     waiting: JobStatus = await _until(
         lambda: orders.get("IT-1"), lambda j: bool(j.approval_id), "an approval request"
     )
@@ -106,7 +106,8 @@ async def test_a_safety_trip_suspends_a_running_job(launcher: Launcher, mock_plc
     orders = JobOrdersClient(await _cap(launcher, "web", "jobOrders"))
     desk = ApprovalDeskClient(await _cap(launcher, "web", "approvalDesk"))
     job = JobOrder(job_order_id="IT-2", program=5, runs_planned=50)
-    assert (await orders.submit(OP1, job, start=True)).ok
+    op1 = await logged_in(launcher)
+    assert (await orders.submit(op1, job, start=True)).ok
     waiting = await _until(lambda: orders.get("IT-2"), lambda j: bool(j.approval_id), "approval")
     await _approve(desk, waiting.approval_id)
     await _until(lambda: orders.get("IT-2"), lambda j: j.state is JobState.RUNNING, "Running")
@@ -118,7 +119,7 @@ async def test_a_safety_trip_suspends_a_running_job(launcher: Launcher, mock_plc
     assert suspended.state is JobState.INTERRUPTED
     assert "Emergency stop" in suspended.history[-1].reason
     mock_plc.clear(everything=True)
-    assert (await orders.control(OP1, "IT-2", Transition.STOP, "test over")).ok
+    assert (await orders.control(op1, "IT-2", Transition.STOP, "test over")).ok
     stopped = await orders.get("IT-2")
     assert stopped is not None and stopped.result is JobResult.UNSUCCESSFUL
 
@@ -126,7 +127,8 @@ async def test_a_safety_trip_suspends_a_running_job(launcher: Launcher, mock_plc
 async def test_job_orders_survive_a_kill_of_the_jobs_process(launcher: Launcher) -> None:
     orders = JobOrdersClient(await _cap(launcher, "web", "jobOrders"))
     job = JobOrder(job_order_id="IT-3", program=2, runs_planned=5, priority=3)
-    assert (await orders.submit(OP1, job, start=False)).ok
+    op1 = await logged_in(launcher)
+    assert (await orders.submit(op1, job, start=False)).ok
     before = await orders.get("IT-3")
     first_pid = launcher.statistics()["services"]["jobs"]["pid"]  # type: ignore[index]
 

@@ -72,3 +72,27 @@ async def test_only_sessions_whose_account_changed_are_ended() -> None:
     for kept in (unchanged, also_unchanged, certificate, unreachable):
         assert kept.state is SessionState.Activated
     assert sorted(accounts.asked) == ["line2", "line3", "mes", "viewer"]
+
+
+class _Identity(_Accounts):
+    def __init__(self, live_tokens: set[str]) -> None:
+        super().__init__({"mes": frozenset({Role.MES})})
+        self.live = live_tokens
+
+    async def check(self, token: str, touch: bool = True) -> object:
+        return object() if token in self.live else None
+
+
+async def test_a_session_whose_identity_session_ended_is_ended_too() -> None:
+    kept = _Session(MesUser("mes", frozenset({Role.MES}), "password", identity_token="live"))
+    expired = _Session(MesUser("mes", frozenset({Role.MES}), "password", identity_token="gone"))
+    certificate = _Session(
+        MesUser("cell-mes", frozenset({Role.MES}), "certificate", identity_token="forgotten")
+    )
+    identity = _Identity({"live"})
+
+    ended = await end_revoked_sessions(_server(kept, expired, certificate), identity, FakeClock())
+
+    assert ended == 2
+    assert kept.state is SessionState.Activated
+    assert expired.closed_with is True and certificate.closed_with is True

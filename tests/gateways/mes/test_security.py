@@ -25,7 +25,7 @@ from asyncua.crypto import security_policies
 from asyncua.ua.uaerrors import UaStatusCodeError
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from cell import FakeClock, LoginResult, Role, Settings, SystemClock, load_settings
+from cell import FakeClock, LoginResult, Role, Session, Settings, SystemClock, load_settings
 from cell._certs import CertificateStore, create_application_certificate, thumbprint_of
 from cell._types import AuditEntryDraft
 from cell.approval import IdentityService, IdentityStore
@@ -94,6 +94,14 @@ class Identity:
 
     async def logout(self, token: str) -> None:
         await self.service.logout(token)
+
+    async def check(self, token: str, touch: bool = True) -> Session | None:
+        return await self.service.check(token, touch)
+
+    async def open_certificate_session(
+        self, name: str, role: Role, thumbprint: str, terminal: str
+    ) -> LoginResult:
+        return await self.service.open_certificate_session(name, role, thumbprint, terminal)
 
 
 @dataclass
@@ -544,6 +552,13 @@ async def test_a_certificate_user_logs_in_with_its_configured_role(world: World)
     client = await connect(plant.url, world.trusted_client, user_cert=user_cert)
     try:
         assert await call_start(client) is True
+        # The identity service opened a session for it on the gateway's word, from which the
+        # jobs service resolves the person: the configured name, with the configured role.
+        caller = plant.callers[-1]
+        assert caller is not None and caller.identity_token
+        session = await world.identity.check(caller.identity_token)
+        assert session is not None
+        assert (session.username, session.roles) == ("line1-mes", frozenset({Role.MES}))
     finally:
         await client.disconnect()
     assert plant.callers[-1] == MesUser(
@@ -552,6 +567,14 @@ async def test_a_certificate_user_logs_in_with_its_configured_role(world: World)
     activated = [e for e in world.ledger if e.action == "opcua.session_activated"][-1]
     assert activated.person == "line1-mes"
     assert activated.parameters["via"] == "certificate"
+    opened = [e for e in world.ledger if e.action == "identity.certificate_session"][-1]
+    assert opened.person == "line1-mes" and opened.parameters["role"] == "mes"
+    # Closing the OPC UA session ends the identity session with it.
+    for _ in range(100):
+        if await world.identity.check(caller.identity_token) is None:
+            break
+        await asyncio.sleep(0.02)
+    assert await world.identity.check(caller.identity_token) is None
 
 
 async def test_a_certificate_not_in_the_table_is_no_user(world: World) -> None:
@@ -592,13 +615,23 @@ async def test_an_admins_identity_session_lives_as_long_as_the_opcua_session(
     while await world.identity.service.check(admin.identity_token, touch=False) is not None:
         assert time.monotonic() < deadline, "the identity session outlived the OPC UA session"
         await asyncio.sleep(0.05)
-    # Nobody else's is kept.
+    # An MES account's is kept too: the jobs service resolves the person from it.
     client = await connect(
         world.plant.url, world.trusted_client, user="mes", password="mes-password"
     )
     try:
         assert await call_start(client) is True
         mes = world.plant.callers[-1]
-        assert mes is not None and mes.identity_token == ""
+        assert mes is not None and mes.identity_token
+        session = await world.identity.service.check(mes.identity_token, touch=False)
+        assert session is not None and session.username == "mes"
     finally:
         await client.disconnect()
+    # A viewer's is not: it may neither change jobs nor act on alarms.
+    seen = len(world.ledger)
+    client = await connect(
+        world.plant.url, world.trusted_client, user="viewer", password="viewer-password"
+    )
+    await client.disconnect()
+    ends = [(e.action, e.person) for e in world.ledger[seen:] if e.action.startswith("identity.")]
+    assert ends == [("identity.login", "viewer"), ("identity.logout", "viewer")]

@@ -56,8 +56,10 @@ async def end_revoked_sessions(
         user = _mes_user_of(getattr(session, "user", None))
         if user is None or session.state == SessionState.Closed:
             continue
-        why = await _why_identity_ended(identity, clock, user)
-        if not why and user.via == "password":
+        why = ""
+        if user.via == "password":
+            # The account first: disabling it also ends its identity session, and the ledger
+            # should say the account was disabled, not only that the session is gone.
             if user.name not in roles_now:
                 try:
                     roles = await within(clock, LOGIN_TIMEOUT_S, identity.account_roles(user.name))
@@ -71,6 +73,7 @@ async def end_revoked_sessions(
                     if not roles_now[user.name]
                     else "roles changed"
                 )
+        why = why or await _why_identity_ended(identity, clock, user)
         if not why:
             continue
         log.warning(

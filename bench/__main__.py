@@ -121,8 +121,10 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
                     job_order_id=f"bench-{n}",
                     program=1,
                     runs=1,
-                    requester=Actor("jobs", "op1", "bench"),
-                    via="cli",
+                    # As jobs relays an operator's start: the grant is jobs', `via` one it
+                    # relays for (a `cli` via through jobs' grant is refused as forged).
+                    requester=Actor("web", "op1", "bench"),
+                    via="web",
                 )
             )
             if not asked.accepted or asked.ticket is None:

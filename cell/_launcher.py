@@ -41,7 +41,14 @@ from cell._launcher_ledger import LedgerQueue
 from cell._launcher_mockplc import mock_plc_argv, mock_plc_ports, port_open
 from cell._launcher_sockets import close_slot, open_listener, serve_slot
 from cell._sandbox import ensure_state_folders, settings_for
-from cell._serviceusers import missing_users, prepare_launch, service_users
+from cell._serviceusers import (
+    ServiceUsersError,
+    missing_users,
+    prepare_launch,
+    service_users,
+    spawn_as_user,
+    walkable_runtime,
+)
 
 log = logging.getLogger("cell.launcher")
 
@@ -111,7 +118,7 @@ class Launcher:
         self._users = self._service_users()
         # As root with service users, each walks to its own folder here: /run, not root's
         # XDG_RUNTIME_DIR, and the folder itself lets them pass but not list (0711).
-        runtime = ("/run" if os.access("/run", os.W_OK) else "/tmp") if self._users else None
+        runtime = walkable_runtime() if self._users else None
         self._run_dir = Path(
             tempfile.mkdtemp(prefix="cell-run-", dir=runtime or os.environ.get("XDG_RUNTIME_DIR"))
         )
@@ -329,17 +336,9 @@ class Launcher:
             gid,
         )
         try:
-            process = await asyncio.create_subprocess_exec(
-                *launch.argv,
-                env=launch.env,
-                cwd="/",
-                pass_fds=launch.fds,
-                stdin=asyncio.subprocess.DEVNULL,
-                stdout=asyncio.subprocess.DEVNULL,
-                stderr=asyncio.subprocess.PIPE,
-                # Its mount namespace and its user, in the child before it executes Python.
-                preexec_fn=launch.enter,
-            )
+            process = await spawn_as_user(launch, spec.name, _die_with_parent)
+        except ServiceUsersError as err:
+            raise LaunchError(str(err)) from err
         finally:
             launch.close()
         self._spawn(self._pump_log(spec.name, process))

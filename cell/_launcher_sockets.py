@@ -41,13 +41,19 @@ def open_listener(path: Path, *, owner: tuple[int, int] | None = None) -> socket
     """A listening Unix socket at `path` (0600; chowned to `owner` when given)."""
     with contextlib.suppress(FileNotFoundError):
         path.unlink()
+    # Bound under a name the service does not wait for, made its own, then renamed: its
+    # process (spawned ahead, polling for the path) never meets a socket it may not open.
+    staging = path.with_name(path.name + ".new")
+    with contextlib.suppress(FileNotFoundError):
+        staging.unlink()
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-    listener.bind(str(path))
-    os.chmod(path, 0o600)
+    listener.bind(str(staging))
+    os.chmod(staging, 0o600)
     if owner is not None:
-        os.chown(path, *owner)
+        os.chown(staging, *owner)
     listener.listen(8)
     listener.setblocking(False)
+    os.rename(staging, path)
     return listener
 
 

@@ -204,9 +204,17 @@ def ensure_state_folders(settings: Settings) -> list[Path]:
     """Create every service's own state folders (0700) that are missing; the launcher does
     this before it starts anyone, since a confined service cannot make its parent folders."""
     made: list[Path] = []
+    state = Path(os.path.abspath(settings.state_dir))
+    state.mkdir(parents=True, exist_ok=True)
     for name in _table_names():
         for folder in service_grants(name, settings).write:
-            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+            # A folder between the state folder and a service's own (opcua/ holding the MES's
+            # pki/ and the PLC link's plc-pki/) lets each pass to its own, and no more: 0711.
+            for between in reversed(folder.relative_to(state).parents[:-1]):
+                middle = state / between
+                middle.mkdir(mode=0o711, exist_ok=True)
+                middle.chmod(0o711)
+            folder.mkdir(mode=0o700, exist_ok=True)
             made.append(folder)
     return made
 

@@ -113,14 +113,14 @@ def _run_confined(
             real = settings
             if launch is not None:
                 # The ruleset opens the real folders as root; the command sees the bound view.
-                real = dataclasses.replace(settings, state_dir=str(_real_state(launch)))
+                real = dataclasses.replace(settings, state_dir=str(launch.real_state))
                 for fd in launch.fds:
                     os.set_inheritable(fd, True)
             confine(name, real, module=module, become=launch.enter if launch else None)
             os.environ.update(env)
             os.environ["CELL_STATE_DIR"] = settings.state_dir
             if launch is not None:
-                tmp = str(launch.binds[0][1] / "tmp")
+                tmp = launch.env["HOME"] + "/tmp"
                 os.environ["TMPDIR"] = os.environ["SQLITE_TMPDIR"] = tmp
             os.execvpe(argv[0], argv, os.environ)
         except UnconfinedRefused as err:
@@ -131,10 +131,3 @@ def _run_confined(
             os._exit(126)
     _, status = os.waitpid(pid, 0)
     return os.waitstatus_to_exitcode(status)
-
-
-def _real_state(launch: ServiceLaunch) -> Path:
-    """The state folder the launch's binds come from (the parent of each real folder)."""
-    real, seen = launch.binds[0]
-    depth = len(seen.relative_to(Path(launch.settings.state_dir)).parts)
-    return real.parents[depth - 1]

@@ -25,15 +25,17 @@ its own Landlock ruleset narrows it further.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import ctypes
 import dataclasses
 import os
 import pwd
 import shutil
-import signal
 import subprocess
 import sys
 import sysconfig
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -122,12 +124,29 @@ def own_state_folders(name: str, settings: Settings) -> list[Path]:
 
 
 def chown_tree(folder: Path, uid: int, gid: int) -> None:
-    """Give a service's state folder and all in it to its user; the folder itself 0700."""
-    os.chown(folder, uid, gid)
-    os.chmod(folder, 0o700)
+    """Give a service's state folder and all in it to its user (what a command run as root
+    left there, `cell certs init` say); the folder itself 0700. Walking a folder its service
+    owns takes CAP_DAC_READ_SEARCH (deploy/cell-supervisor.service grants it)."""
+    info = os.stat(folder)
+    if info.st_uid != uid or info.st_gid != gid or info.st_mode & 0o777 != 0o700:
+        os.chmod(folder, 0o700)  # while it is still ours: no CAP_FOWNER needed
+        os.chown(folder, uid, gid)
     for root, dirs, files in os.walk(folder):
         for entry in dirs + files:
-            os.lchown(os.path.join(root, entry), uid, gid)
+            path = os.path.join(root, entry)
+            if os.lstat(path).st_uid != uid:
+                os.lchown(path, uid, gid)
+
+
+def walkable(path: Path) -> bool:
+    """Whether any user may walk down to `path` (every folder up to it has o+x)."""
+    for folder in (path, *path.parents):
+        try:
+            if not os.stat(folder).st_mode & 0o001:
+                return False
+        except OSError:
+            return False
+    return True
 
 
 @dataclass
@@ -143,6 +162,8 @@ class ServiceLaunch:
     fds: list[int] = field(default_factory=list)
     # (real state folder, where the service sees it), bind-mounted in its own mount namespace.
     binds: list[tuple[Path, Path]] = field(default_factory=list)
+    # The state folder as it is on disk (the settings name where the service sees it).
+    real_state: Path = Path()
 
     def close(self) -> None:
         """Close the launcher's copies of the descriptors handed over."""
@@ -153,8 +174,9 @@ class ServiceLaunch:
     def enter(self) -> None:
         """In the child, before exec: its own mount namespace with its state folders bound
         under its run folder, then its user, then death with the launcher."""
-        _check(_libc.unshare(_CLONE_NEWNS), "unshare(CLONE_NEWNS)")
-        _check(_libc.mount(None, b"/", None, _MS_REC | _MS_PRIVATE, None), "mount(private /)")
+        if self.binds:
+            _check(_libc.unshare(_CLONE_NEWNS), "unshare(CLONE_NEWNS)")
+            _check(_libc.mount(None, b"/", None, _MS_REC | _MS_PRIVATE, None), "private /")
         for real, seen in self.binds:
             _check(
                 _libc.mount(bytes(real), bytes(seen), None, _MS_BIND | _MS_REC, None),
@@ -163,7 +185,6 @@ class ServiceLaunch:
         os.setgroups([])
         os.setresgid(self.gid, self.gid, self.gid)
         os.setresuid(self.uid, self.uid, self.uid)
-        _libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 _libc = ctypes.CDLL(None, use_errno=True)
@@ -219,27 +240,40 @@ def prepare_launch(
         packages = [p for p in (*PROJECT_PACKAGES, module.split(".")[0], "share") if p]
         code = [(p, opened(project / p)) for p in dict.fromkeys(packages) if (project / p).exists()]
         _relink(folder / "code", code)
-        # The service sees its state folders at <its run folder>/state/<sub>, bound there in
-        # its own mount namespace: real folders on a path it can walk (SQLite resolves paths).
+        # Its state folders: where they are when the service can walk there (a state folder of
+        # mode 0711, as /var/lib/cell-supervisor under systemd); else at <its run folder>/
+        # state/<sub>, bound there in a mount namespace of its own (a checkout under /root, a
+        # test's folder under /tmp/pytest-of-root): real folders on a path it can walk, which
+        # SQLite needs (it resolves every path through its links; /proc/self/fd/N would not do).
+        pairs = _state_pairs(name, settings)
+        state_root = Path(os.path.abspath(settings.state_dir))
+        for _sub, real in pairs:
+            # Its private temporary folder; once the folder is the service's, root without
+            # CAP_DAC_READ_SEARCH cannot look in (the service makes it itself then).
+            with contextlib.suppress(PermissionError):
+                (real / "tmp").mkdir(mode=0o700, parents=True, exist_ok=True)
+            chown_tree(real, uid, gid)
         view = folder / "state"
         if view.exists():
             shutil.rmtree(view)
-        view.mkdir(mode=0o700)
         binds = []
-        for sub, real in _state_pairs(name, settings):
-            (real / "tmp").mkdir(mode=0o700, parents=True, exist_ok=True)
-            chown_tree(real, uid, gid)
-            (view / sub).mkdir(mode=0o700, parents=True)
-            binds.append((real, view / sub))
-        handed = dataclasses.replace(settings, state_dir=str(view))
+        if walkable(state_root):
+            handed = dataclasses.replace(settings, state_dir=str(state_root))
+        else:
+            view.mkdir(mode=0o755)
+            for sub, real in pairs:
+                (view / sub).mkdir(mode=0o755, parents=True)
+                binds.append((real, view / sub))
+            handed = dataclasses.replace(settings, state_dir=str(view))
         settings_path = folder / "settings.json"
         descriptor = os.open(settings_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(descriptor, "w") as out:
             out.write(handed.to_json())
-        for entry in folder.rglob("*"):
-            os.lchown(entry, uid, gid)
-        os.chown(folder, uid, gid)
-        os.chmod(folder, 0o700)
+        os.chown(settings_path, uid, gid)
+        # root:<its group>, 0710: the service passes through to its socket and settings; no
+        # other service may enter; the launcher needs no CAP_DAC_OVERRIDE to bind in it.
+        os.chown(folder, -1, gid)
+        os.chmod(folder, 0o710)
     except BaseException:
         for fd in fds:
             os.close(fd)
@@ -251,7 +285,7 @@ def prepare_launch(
         "PYTHONNOUSERSITE": "1",
         "PYTHONDONTWRITEBYTECODE": "1",
         "LD_LIBRARY_PATH": f"/proc/self/fd/{home}/lib",
-        "HOME": str(view),
+        "HOME": str(Path(handed.state_dir) / os_row(name).state[0]),
     }
     argv = [
         f"/proc/self/fd/{interpreter}",
@@ -262,8 +296,49 @@ def prepare_launch(
         "--settings",
         str(settings_path),
     ]
-    return ServiceLaunch(argv, env, uid, gid, handed, folder, fds, binds)
+    return ServiceLaunch(argv, env, uid, gid, handed, folder, fds, binds, state_root)
 
 
 def _state_pairs(name: str, settings: Settings) -> list[tuple[str, Path]]:
     return list(zip(os_row(name).state, own_state_folders(name, settings), strict=True))
+
+
+def walkable_runtime() -> str:
+    """Where a root launcher with service users makes its run folder: somewhere each service
+    user can walk to its own folder (systemd's RuntimeDirectory, mode 0711), else /run."""
+    for candidate in (os.environ.get("XDG_RUNTIME_DIR"), "/run", "/tmp"):
+        if candidate and os.access(candidate, os.W_OK) and walkable(Path(candidate)):
+            return candidate
+    return "/tmp"
+
+
+async def spawn_as_user(
+    launch: ServiceLaunch, name: str, after: Callable[[], None]
+) -> asyncio.subprocess.Process:
+    """Start the launch's process (stderr piped for the launcher's log pump); `after` runs in
+    the child once it is its user (the launcher's death signal: a change of user clears it)."""
+
+    def child() -> None:
+        launch.enter()
+        after()
+
+    try:
+        return await asyncio.create_subprocess_exec(
+            *launch.argv,
+            env=launch.env,
+            cwd="/",
+            pass_fds=launch.fds,
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.PIPE,
+            # Its mount namespace and its user, in the child before it executes Python.
+            preexec_fn=child,
+        )
+    except subprocess.SubprocessError as err:
+        where = ", ".join(str(real) for real, _seen in launch.binds)
+        raise ServiceUsersError(
+            f"cannot start {name} as its user: {err}; its state folder ({where}) is not "
+            "reachable by that user and binding it in a private mount namespace failed: put "
+            "the state folder where every folder up to it has mode 0711 or more (e.g. "
+            "/var/lib/cell-supervisor)"
+        ) from err

@@ -36,7 +36,9 @@ def _settings() -> dict[str, list[str]]:
 
 def test_the_launcher_may_only_start_services_as_their_users() -> None:
     unit = _settings()
-    assert unit["CapabilityBoundingSet"] == ["CAP_SETUID CAP_SETGID CAP_CHOWN CAP_KILL"]
+    assert unit["CapabilityBoundingSet"] == [
+        "CAP_SETUID CAP_SETGID CAP_CHOWN CAP_DAC_READ_SEARCH CAP_KILL"
+    ]
     assert unit["AmbientCapabilities"] == [""]
     assert unit["NoNewPrivileges"] == ["yes"]
     # A User= would make systemd re-own the state folder and undo the per-service owners.

@@ -357,3 +357,25 @@ def test_the_console_shows_the_cell_confined(cell: RunningCell) -> None:
     assert confinement["landlock_abi"] >= 6
     assert confinement["not_enforced"] == []
     assert confinement["own_user"] is (os.geteuid() == 0)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="service users exist only for a launcher run as root")
+def test_as_root_a_walkable_state_folder_is_handed_over_as_it_is(tmp_path: Path) -> None:
+    """A state folder every user may walk to (as /var/lib/cell-supervisor, mode 0711) is where
+    each service sees it: no private mount namespace, so no CAP_SYS_ADMIN for the launcher."""
+    import tempfile
+
+    state = Path(tempfile.mkdtemp(prefix="cell-walkable-", dir="/tmp")) / "state"
+    state.parent.chmod(0o711)
+    try:
+        with start_cell(make_sim_settings(state), tmp_path / "cell-run.log") as running:
+            run_dir = Path(str(running.run_info()["run_dir"]))
+            handed = Settings.from_json((run_dir / "jobs" / "settings.json").read_text())
+            assert handed.state_dir == str(state)
+            pid = service_pid(running, "jobs")
+            assert os.readlink(f"/proc/{pid}/ns/mnt") == os.readlink("/proc/self/ns/mnt")
+            jobs_db = state / "jobs" / "jobs.sqlite3"
+            assert jobs_db.stat().st_uid == int(_status(pid)["Uid"].split()[0])
+            running.client("op1", "op1-sim").close()
+    finally:
+        subprocess.run(["rm", "-rf", str(state.parent)], check=False)

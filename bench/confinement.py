@@ -33,8 +33,10 @@ async def _one_cell(confine: bool, rounds: int) -> tuple[float, list[float]]:
 async def _bench(cells: int, rounds: int) -> list[tuple[str, str, str]]:
     ready: dict[bool, list[float]] = {True: [], False: []}
     select: dict[bool, list[float]] = {True: [], False: []}
+    await _one_cell(True, 20)  # a first cell pays for cold caches: not counted
     for index in range(cells * 2):
-        confine = index % 2 == 0
+        # ABBA order, so a drift of the machine over the run falls on both kinds alike.
+        confine = index % 4 in (0, 3)
         ready_s, durations = await _one_cell(confine, rounds)
         ready[confine].append(ready_s)
         select[confine].extend(durations)

@@ -27,11 +27,14 @@ from cell._serviceusers import ServiceLaunch, prepare_launch, service_users
 
 
 def _user_line(user: str) -> str:
-    if os.geteuid() != 0:
-        import pwd
+    import pwd
 
+    if os.geteuid() != 0:
         return f"shared: {pwd.getpwuid(os.geteuid()).pw_name} (not root: one uid for all)"
-    return f"root, every capability dropped (the per-service user {user} is not used yet)"
+    try:
+        return f"{user} (uid {pwd.getpwnam(user).pw_uid})"
+    except KeyError:
+        return f"root, every capability dropped ({user} does not exist: run `cell setup users`)"
 
 
 def show(settings: Settings) -> str:

@@ -379,3 +379,12 @@ def test_as_root_a_walkable_state_folder_is_handed_over_as_it_is(tmp_path: Path)
             running.client("op1", "op1-sim").close()
     finally:
         subprocess.run(["rm", "-rf", str(state.parent)], check=False)
+
+
+def test_architecture_doc_shows_the_os_grants_as_built() -> None:
+    from cell import _osgrants
+
+    document = (Path(__file__).parents[2] / "docs" / "architecture.md").read_text()
+    assert _osgrants.splice_into(document) == document, "run `make docs`"
+    for row in _osgrants.OS_GRANTS.values():
+        assert f"`{row.user}`" in document

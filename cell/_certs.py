@@ -155,10 +155,22 @@ def _write_private(path: Path, data: bytes) -> None:
             out.write(data)
             out.flush()
             os.fsync(out.fileno())
+        give_to_folder_owner(tmp)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)
+
+
+def give_to_folder_owner(path: Path) -> None:
+    """As root, give what a command just wrote into a service's folder to that service's user
+    (the folder's owner), so the running service can read it: `cell certs trust` while the MES
+    server runs as cell-mes, say. Not root, or a folder of root's: nothing to do."""
+    if os.geteuid() != 0:
+        return
+    folder = path.parent.stat()
+    if folder.st_uid != 0:
+        os.lchown(path, folder.st_uid, folder.st_gid)
 
 
 def create_application_certificate(
@@ -274,7 +286,9 @@ class CertificateStore:
         """Create the folders (0700) that are missing."""
         self.root.mkdir(mode=0o700, parents=True, exist_ok=True)
         for folder in (self.own_dir, self.trusted_dir, self.rejected_dir, self.changes_dir):
-            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+            if not folder.exists():
+                folder.mkdir(mode=0o700, parents=True)
+                give_to_folder_owner(folder)
 
     # -- the server's own certificate ----------------------------------------------------
 

@@ -9,6 +9,7 @@ import capnp
 import pytest
 
 from cell import (
+    Actor,
     ApprovalDeskClient,
     ApprovalDeskServer,
     ApprovalRequestsClient,
@@ -153,3 +154,29 @@ async def test_a_failing_service_reaches_the_client_as_a_capability_error(
         await clients.desk.history(3)
     await settle()
     assert await clients.desk.pending() == []  # the service lives on
+
+
+async def test_the_service_and_via_come_from_the_grant_and_a_forged_one_is_refused(
+    clients: Clients, cell: Cell, ledger: FakeLedger
+) -> None:
+    # Through jobs' grant: a service it does not relay for, or a via it may not give, is forged.
+    as_alarms = await clients.requests.ask(
+        run_request(requester=Actor("alarms", "op1", "console-1"))
+    )
+    assert not as_alarms.accepted and "granted to jobs" in as_alarms.reason
+    as_cli = await clients.requests.ask(run_request(via="cli"))
+    assert not as_cli.accepted and "'via cli'" in as_cli.reason
+    # An MES request relayed by jobs is labelled as the MES's, whatever `via` was left out.
+    mes = await clients.requests.ask(
+        run_request(requester=Actor("gateways.mes", "mes", "opcua:x"), via="")
+    )
+    assert mes.accepted and mes.ticket is not None
+    assert (await mes.ticket.status()).request.via == "mes"
+    forged = [e for e in ledger.entries if e.action == "actor.forged"]
+    assert [e.parameters["claimed_service"] for e in forged] == ["alarms", "via cli"]
+    assert {e.parameters["real_service"] for e in forged} == {"jobs"}
+
+    # A signature is recorded as given through the desk's holder.
+    await clients.desk.sign(mes.approval_id, approve("op2"))
+    signed = [e for e in ledger.entries if e.action.startswith("approval.approve")]
+    assert signed and signed[-1].parameters["signed_via"] == "web"

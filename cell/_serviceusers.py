@@ -265,6 +265,7 @@ def prepare_launch(
                 (view / sub).mkdir(mode=0o755, parents=True)
                 binds.append((real, view / sub))
             handed = dataclasses.replace(settings, state_dir=str(view))
+            handed = _seen_through_binds(name, handed, pairs, view)
         settings_path = folder / "settings.json"
         descriptor = os.open(settings_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(descriptor, "w") as out:
@@ -297,6 +298,23 @@ def prepare_launch(
         str(settings_path),
     ]
     return ServiceLaunch(argv, env, uid, gid, handed, folder, fds, binds, state_root)
+
+
+def _seen_through_binds(
+    name: str, settings: Settings, pairs: list[tuple[str, Path]], view: Path
+) -> Settings:
+    """A config-given file inside one of the service's own state folders (the console's TLS
+    pair of `cell certs init --web`, say), named where the service sees that folder."""
+    changes: dict[str, str] = {}
+    for key in os_row(name).read_files:
+        value = str(getattr(settings, key, "") or "")
+        if not value:
+            continue
+        path = Path(os.path.abspath(value))
+        for sub, real in pairs:
+            if path.is_relative_to(real):
+                changes[key] = str(view / sub / path.relative_to(real))
+    return dataclasses.replace(settings, **changes) if changes else settings
 
 
 def _state_pairs(name: str, settings: Settings) -> list[tuple[str, Path]]:

@@ -38,6 +38,7 @@ import sysconfig
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from cell._config import Settings
 from cell._osgrants import OS_GRANTS, os_row
@@ -305,7 +306,7 @@ def _seen_through_binds(
 ) -> Settings:
     """A config-given file inside one of the service's own state folders (the console's TLS
     pair of `cell certs init --web`, say), named where the service sees that folder."""
-    changes: dict[str, str] = {}
+    changes: dict[str, Any] = {}
     for key in os_row(name).read_files:
         value = str(getattr(settings, key, "") or "")
         if not value:

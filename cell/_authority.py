@@ -256,10 +256,15 @@ DOC_END = "<!-- end of generated authority table -->"
 
 def splice_into(document: str) -> str:
     """Replace the generated section of a Markdown document with the table as built."""
-    head, sep, rest = document.partition(DOC_BEGIN)
+    return splice_section(document, DOC_BEGIN, DOC_END, render_markdown(), "authority")
+
+
+def splice_section(document: str, begin: str, end: str, body: str, what: str) -> str:
+    """Replace what stands between the markers `begin` and `end` of a document with `body`."""
+    head, sep, rest = document.partition(begin)
     if not sep:
-        raise ValueError("the document has no generated authority section")
-    _, sep, tail = rest.partition(DOC_END)
+        raise ValueError(f"the document has no generated {what} section")
+    _, sep, tail = rest.partition(end)
     if not sep:
-        raise ValueError("the generated authority section is not closed")
-    return f"{head}{DOC_BEGIN}\n{render_markdown()}{DOC_END}{tail}"
+        raise ValueError(f"the generated {what} section is not closed")
+    return f"{head}{begin}\n{body}{end}{tail}"

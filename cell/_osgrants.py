@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cell._authority import ALARMS, APPROVAL, AUDIT, JOBS, MES, PLC, WEB
+from cell._authority import ALARMS, APPROVAL, AUDIT, JOBS, MES, PLC, WEB, splice_section
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,10 +76,4 @@ DOC_END = "<!-- end of generated OS grants table -->"
 
 def splice_into(document: str) -> str:
     """Replace the generated OS-grants section of a Markdown document with the table as built."""
-    head, sep, rest = document.partition(DOC_BEGIN)
-    if not sep:
-        raise ValueError("the document has no generated OS grants section")
-    _, sep, tail = rest.partition(DOC_END)
-    if not sep:
-        raise ValueError("the generated OS grants section is not closed")
-    return f"{head}{DOC_BEGIN}\n{render_markdown()}{DOC_END}{tail}"
+    return splice_section(document, DOC_BEGIN, DOC_END, render_markdown(), "OS grants")

@@ -1,27 +1,21 @@
-"""One Unix user per service when the launcher runs as root, reached through descriptors.
+"""One Unix user per service when the launcher runs as root, and how each reaches its files.
 
 `cell setup users` creates the users of the OS grants table (`cell-audit`, `cell-plc`, ...),
 system accounts with no home and no login shell; it is idempotent, and `make setup` runs it as
 root. A launcher started as root with those users present runs each service as its own user
-(`ServiceLaunch`): the state folders of a service are chowned to it (0700), and the service is
-handed, as open descriptors, everything it must reach, so no folder on the way has to be opened
-up to it. That matters because the interpreter, the virtual environment, the checkout and the
-state folder may all sit under a home folder of mode 0700 (`/root` here and in CI), which a
-service user cannot traverse. The launcher, as root, opens:
+(`ServiceLaunch`): the state folders of a service are chowned to it (0700), and its folder in
+the run directory (root:<its group>, 0710) holds its settings and its launcher socket.
 
-- the interpreter binary (executed as `/proc/self/fd/N`) and the Python home (PYTHONHOME, and
-  its `lib/` for libpython);
-- the virtual environment's site-packages and each of the project's package folders (a folder
-  of symbolic links `code/cell -> /proc/self/fd/N`, on PYTHONPATH);
-- the service's own state folders (a folder of links `state/audit -> /proc/self/fd/N`, handed
-  over as the service's state folder);
-- the service's own folder of the run directory (owned by it, 0700), with its settings and
-  its launcher socket.
-
-`/proc/self/fd/N` is resolved by the kernel from the descriptor, not by walking the path, so the
-folders above it need not be reachable; what the service can reach is the folder itself, then
-its own Landlock ruleset narrows it further.
+A service user must reach the interpreter, the code and its own state folder without any
+folder on the way being opened up to it. Installed as deploy/ says (/opt, /var/lib, mode 0711
+on the way), it reaches them where they are. When it cannot (the interpreter, the virtual
+environment, the checkout and the state folder under a home folder of mode 0700, `/root` here
+and in CI, or a test's state under /tmp/pytest-of-root), the child the launcher forks makes a
+mount namespace of its own before it becomes the service's user and binds each of them under
+its run folder (`python/`, `site/`, `code/<package>/`, `state/<sub>/`): real folders on a path
+it can walk. Its own Landlock ruleset then narrows what it may touch there.
 """
+
 
 from __future__ import annotations
 
@@ -202,18 +196,6 @@ def _check(result: int, what: str) -> None:
         raise OSError(code, f"{what}: {os.strerror(code)}")
 
 
-def _open_dir(path: Path) -> int:
-    return os.open(path, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
-
-
-def _relink(view: Path, entries: list[tuple[str, int]]) -> None:
-    if view.exists():
-        shutil.rmtree(view)
-    view.mkdir(mode=0o755)
-    for relative, fd in entries:
-        (view / relative).symlink_to(f"/proc/self/fd/{fd}")
-
-
 def prepare_launch(
     name: str,
     module: str,
@@ -222,83 +204,77 @@ def prepare_launch(
     uid: int,
     gid: int,
 ) -> ServiceLaunch:
-    """Open what service `name` needs, lay out its folder in the run directory, and return
-    the command line, environment, descriptors and binds to spawn it with as `uid`:`gid`."""
+    """Lay out service `name`'s folder in the run directory and return the command line,
+    environment and binds to spawn it with as `uid`:`gid`.
+
+    When the service's user can walk to the interpreter, the code and the state folder (an
+    install under /opt with its state in /var/lib/cell-supervisor), it gets them where they
+    are. Otherwise (a checkout, a venv and a Python under /root; a test's state under
+    /tmp/pytest-of-root) each is bound under its run folder in a mount namespace of its own:
+    real folders on a path it can walk, which is what SQLite (it resolves every path through
+    its links) and Starlette's static files (realpath) need."""
     import cell
 
-    fds: list[int] = []
-
-    def opened(path: Path) -> int:
-        fd = _open_dir(path) if path.is_dir() else os.open(path, os.O_PATH | os.O_CLOEXEC)
-        fds.append(fd)
-        return fd
-
-    try:
-        home = opened(Path(sys.base_prefix))
-        interpreter = opened(Path(os.path.realpath(sys.executable)))
-        site = opened(Path(sysconfig.get_paths()["purelib"]))
-        project = Path(os.path.abspath(cell.__file__)).parent.parent
-        packages = [p for p in (*PROJECT_PACKAGES, module.split(".")[0], "share") if p]
-        code = [(p, opened(project / p)) for p in dict.fromkeys(packages) if (project / p).exists()]
-        _relink(folder / "code", code)
-        # Its state folders: where they are when the service can walk there (a state folder of
-        # mode 0711, as /var/lib/cell-supervisor under systemd); else at <its run folder>/
-        # state/<sub>, bound there in a mount namespace of its own (a checkout under /root, a
-        # test's folder under /tmp/pytest-of-root): real folders on a path it can walk, which
-        # SQLite needs (it resolves every path through its links; /proc/self/fd/N would not do).
-        pairs = _state_pairs(name, settings)
-        state_root = Path(os.path.abspath(settings.state_dir))
-        for _sub, real in pairs:
-            # Its private temporary folder; once the folder is the service's, root without
-            # CAP_DAC_READ_SEARCH cannot look in (the service makes it itself then).
-            with contextlib.suppress(PermissionError):
-                (real / "tmp").mkdir(mode=0o700, parents=True, exist_ok=True)
-            chown_tree(real, uid, gid)
-        view = folder / "state"
-        if view.exists():
-            shutil.rmtree(view)
-        binds = []
-        if walkable(state_root):
-            handed = dataclasses.replace(settings, state_dir=str(state_root))
-        else:
-            view.mkdir(mode=0o755)
-            for sub, real in pairs:
-                (view / sub).mkdir(mode=0o755, parents=True)
-                binds.append((real, view / sub))
-            handed = dataclasses.replace(settings, state_dir=str(view))
-            handed = _seen_through_binds(name, handed, pairs, view)
-        settings_path = folder / "settings.json"
-        descriptor = os.open(settings_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(descriptor, "w") as out:
-            out.write(handed.to_json())
-        os.chown(settings_path, uid, gid)
-        # root:<its group>, 0710: the service passes through to its socket and settings; no
-        # other service may enter; the launcher needs no CAP_DAC_OVERRIDE to bind in it.
-        os.chown(folder, -1, gid)
-        os.chmod(folder, 0o710)
-    except BaseException:
-        for fd in fds:
-            os.close(fd)
-        raise
-    env = {
-        **{k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "LD_"))},
-        "PYTHONHOME": f"/proc/self/fd/{home}",
-        "PYTHONPATH": f"{folder}/code:/proc/self/fd/{site}",
-        "PYTHONNOUSERSITE": "1",
-        "PYTHONDONTWRITEBYTECODE": "1",
-        "LD_LIBRARY_PATH": f"/proc/self/fd/{home}/lib",
-        "HOME": str(Path(handed.state_dir) / os_row(name).state[0]),
-    }
-    argv = [
-        f"/proc/self/fd/{interpreter}",
-        "-m",
-        module,
-        "--host-socket",
-        str(folder / "host.sock"),
-        "--settings",
-        str(settings_path),
+    project = Path(os.path.abspath(cell.__file__)).parent.parent
+    home = Path(os.path.abspath(sys.base_prefix))
+    site = Path(sysconfig.get_paths()["purelib"])
+    binary = Path(os.path.realpath(sys.executable))
+    packages = [
+        p
+        for p in dict.fromkeys((*PROJECT_PACKAGES, module.split(".")[0], "share"))
+        if p and (project / p).exists()
     ]
-    return ServiceLaunch(argv, env, uid, gid, handed, folder, fds, binds, state_root)
+    pairs = _state_pairs(name, settings)
+    state_root = Path(os.path.abspath(settings.state_dir))
+    for _sub, real in pairs:
+        # Its private temporary folder; once the folder is the service's, root without
+        # CAP_DAC_READ_SEARCH cannot look in (the service makes it itself then).
+        with contextlib.suppress(PermissionError):
+            (real / "tmp").mkdir(mode=0o700, parents=True, exist_ok=True)
+        chown_tree(real, uid, gid)
+    for view in ("code", "python", "site", "bin", "state"):
+        if (folder / view).exists():
+            shutil.rmtree(folder / view)
+    settings_path = folder / "settings.json"
+    tail = ["-m", module, "--host-socket", str(folder / "host.sock"), "--settings"]
+    binds: list[tuple[Path, Path]] = []
+    if all(walkable(p) for p in (project, home, site, binary.parent, state_root)):
+        handed = dataclasses.replace(settings, state_dir=str(state_root))
+        argv = [sys.executable, *tail, str(settings_path)]
+        env = dict(os.environ)
+    else:
+        for view, real in (("python", home), ("site", site)):
+            binds.append((real, folder / view))
+        binds += [(project / p, folder / "code" / p) for p in packages]
+        if binary.is_relative_to(home):
+            executable = folder / "python" / binary.relative_to(home)
+        else:
+            binds.append((binary.parent, folder / "bin"))
+            executable = folder / "bin" / binary.name
+        binds += [(real, folder / "state" / sub) for sub, real in pairs]
+        for _real, seen in binds:
+            seen.mkdir(mode=0o755, parents=True, exist_ok=True)
+        handed = dataclasses.replace(settings, state_dir=str(folder / "state"))
+        handed = _seen_through_binds(name, handed, pairs, folder / "state")
+        argv = [str(executable), *tail, str(settings_path)]
+        env = {
+            **{k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "LD_"))},
+            "PYTHONHOME": str(folder / "python"),
+            "PYTHONPATH": f"{folder / 'code'}:{folder / 'site'}",
+            "PYTHONNOUSERSITE": "1",
+            "PYTHONDONTWRITEBYTECODE": "1",
+            "LD_LIBRARY_PATH": str(folder / "python" / "lib"),
+        }
+    env["HOME"] = str(Path(handed.state_dir) / os_row(name).state[0])
+    descriptor = os.open(settings_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(descriptor, "w") as out:
+        out.write(handed.to_json())
+    os.chown(settings_path, uid, gid)
+    # root:<its group>, 0710: the service passes through to its socket and settings; no other
+    # service may enter; the launcher needs no CAP_DAC_OVERRIDE to bind in it.
+    os.chown(folder, -1, gid)
+    os.chmod(folder, 0o710)
+    return ServiceLaunch(argv, env, uid, gid, handed, folder, [], binds, state_root)
 
 
 def _seen_through_binds(

@@ -371,9 +371,16 @@ def test_as_root_a_walkable_state_folder_is_handed_over_as_it_is(tmp_path: Path)
         with start_cell(make_sim_settings(state), tmp_path / "cell-run.log") as running:
             run_dir = Path(str(running.run_info()["run_dir"]))
             handed = Settings.from_json((run_dir / "jobs" / "settings.json").read_text())
-            assert handed.state_dir == str(state)
             pid = service_pid(running, "jobs")
-            assert os.readlink(f"/proc/{pid}/ns/mnt") == os.readlink("/proc/self/ns/mnt")
+            same_namespace = os.readlink(f"/proc/{pid}/ns/mnt") == os.readlink("/proc/self/ns/mnt")
+            if _code_walkable():
+                # An install as deploy/ has it: everything where it is, no mount namespace.
+                assert handed.state_dir == str(state)
+                assert same_namespace
+            else:
+                # A checkout under a closed folder (CI's): code and state bound in its own.
+                assert handed.state_dir == str(run_dir / "jobs" / "state")
+                assert not same_namespace
             jobs_db = state / "jobs" / "jobs.sqlite3"
             assert jobs_db.stat().st_uid == int(_status(pid)["Uid"].split()[0])
             running.client("op1", "op1-sim").close()
@@ -388,3 +395,18 @@ def test_architecture_doc_shows_the_os_grants_as_built() -> None:
     assert _osgrants.splice_into(document) == document, "run `make docs`"
     for row in _osgrants.OS_GRANTS.values():
         assert f"`{row.user}`" in document
+
+
+def _code_walkable() -> bool:
+    import sysconfig
+
+    import cell
+    from cell._serviceusers import walkable
+
+    folders = [
+        Path(cell.__file__).parent,
+        Path(sys.base_prefix),
+        Path(sysconfig.get_paths()["purelib"]),
+        Path(os.path.realpath(sys.executable)).parent,
+    ]
+    return all(walkable(folder) for folder in folders)

@@ -16,7 +16,6 @@ its run folder (`python/`, `site/`, `code/<package>/`, `state/<sub>/`): real fol
 it can walk. Its own Landlock ruleset then narrows what it may touch there.
 """
 
-
 from __future__ import annotations
 
 import asyncio

@@ -1,21 +1,27 @@
 """The MES server's address space: `Objects/Machines/<CellName>` on Machinery Job Management.
 
-Built once at start, after the NodeSets are imported (DESIGN §9, notes/opcua-asyncua.md §2):
+Built once at start, after the NodeSets are imported (DESIGN §9, notes/opcua-asyncua.md §2), in
+the pattern of OPC 40001-1 §6.3 and the Machinery examples NodeSet: the building blocks are AddIns
+of a `MachineryBuildingBlocks` folder, and Identification is also an AddIn of the machine itself:
 
     Machines/<CellName>                              (vendor namespace, BaseObjectType)
-     ├─ Identification                               MachineIdentificationType (DI browse name)
-     ├─ MachineryBuildingBlocks                      FolderType (Machinery browse name)
-     │   ├─ JobManagement                            JobManagementType, HasAddIn
+     ├─ HasAddIn Identification                      MachineIdentificationType (DI browse name)
+     ├─ HasComponent MachineryBuildingBlocks         FolderType (Machinery browse name)
+     │   ├─ HasAddIn Identification                  (the same node as above)
+     │   ├─ HasAddIn JobManagement                   JobManagementType (its only reference)
      │   │   ├─ JobOrderControl                      ISA95JobOrderReceiverObjectType, 11 methods
      │   │   └─ JobOrderResults                      ISA95JobResponseProviderObjectType
-     │   ├─ MachineryItemState                       MachineryItemState_StateMachineType
-     │   └─ MachineryOperationMode                   MachineryOperationModeStateMachineType
-     └─ Supervisor                                   vendor: cell state, safety, PLC link, Stop
+     │   ├─ HasAddIn MachineryItemState              MachineryItemState_StateMachineType
+     │   └─ HasAddIn MachineryOperationMode          MachineryOperationModeStateMachineType
+     └─ HasComponent Supervisor                      vendor: cell state, safety, PLC link, Stop
 
-asyncua's `instantiate` copies only the declarations under JobManagementType, so the optional
-receiver methods (with the declarations' arguments) and the optional JobOrderResponseList are
-added here, each onto its instance. Placeholder declarations (`<GroupIdentifier>`) are not instances
-and are removed.
+asyncua's `instantiate` links what it makes with HasComponent (Organizes under a folder), so each
+AddIn's link is replaced by HasAddIn. It copies only the declarations under JobManagementType, so
+the optional receiver methods (with the declarations' arguments) and the optional
+JobOrderResponseList are added here, each onto its instance. Placeholder declarations
+(`<GroupIdentifier>`) are not instances and are removed. The three state machines are bound to
+their types (gateways/mes/_statemachines.py) and show a state from the start: the cell's
+NotAvailable and None until the first reading, JobOrderControl not active until the job list.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from asyncua.common.instantiate_util import instantiate
 from cell import JOB_ORDER_LIMITS, Settings
 from gateways.mes._isa95 import structure
 from gateways.mes._nodesets import DI_URI, ISA95_URI, JOBS_URI, MACHINERY_URI
+from gateways.mes._statemachines import FiniteStateMachine
 
 VENDOR_URI = "urn:cell-supervisor:opcua:cell"
 
@@ -96,10 +103,9 @@ class MesNodes:
     job_order_response_list: Node
     receiver_methods: dict[str, Node]
     result_methods: dict[str, Node]
-    item_state: Node
-    item_state_type: Node
-    operation_mode: Node
-    operation_mode_type: Node
+    item_state: FiniteStateMachine  # MachineryItemState
+    operation_mode: FiniteStateMachine  # MachineryOperationMode
+    job_order_state: FiniteStateMachine  # JobOrderControl: the job order in focus
     supervisor: Node
     supervisor_nodes: SupervisorNodes
 
@@ -124,6 +130,13 @@ async def _instantiate(parent: Node, type_node: Node, name: ua.QualifiedName, id
     node: Node = nodes[0]
     await _drop_placeholders(node)
     return node
+
+
+async def _add_in(parent: Node, node: Node, made_by: int) -> None:
+    """Link `node` from `parent` with HasAddIn instead of the `made_by` reference
+    `instantiate` made, so that it is referenced from there once."""
+    await parent.delete_reference(node.nodeid, made_by, forward=True, bidirectional=True)
+    await parent.add_reference(node.nodeid, ua.ObjectIds.HasAddIn, forward=True, bidirectional=True)
 
 
 async def _drop_placeholders(node: Node) -> None:
@@ -305,18 +318,22 @@ async def build_address_space(server: Server, settings: Settings) -> MesNodes:
         ua.QualifiedName("Identification", ns.di),
         idx,
     )
+    await _add_in(cell, identification, ua.ObjectIds.HasComponent)
     await _write_identification(identification, settings, ns)
     blocks = await cell.add_folder(
         ua.NodeId(f"{name}.MachineryBuildingBlocks", idx),
         ua.QualifiedName("MachineryBuildingBlocks", ns.machinery),
     )
+    # OPC 40001-1 §6.3: Identification is referenced from the machine and, in addition, from
+    # MachineryBuildingBlocks; every other building block from MachineryBuildingBlocks only.
+    await blocks.add_reference(identification.nodeid, ua.ObjectIds.HasAddIn)
     management = await _instantiate(
         blocks,
         server.get_node(ua.NodeId(_JOB_MANAGEMENT_TYPE, ns.jobs)),
         ua.QualifiedName("JobManagement", ns.jobs),
         idx,
     )
-    await blocks.add_reference(management.nodeid, ua.ObjectIds.HasAddIn)
+    await _add_in(blocks, management, ua.ObjectIds.Organizes)
     control = await management.get_child(f"{ns.jobs}:JobOrderControl")
     results = await management.get_child(f"{ns.jobs}:JobOrderResults")
     receiver_type = server.get_node(ua.NodeId(_RECEIVER_TYPE, ns.isa95))
@@ -352,13 +369,21 @@ async def build_address_space(server: Server, settings: Settings) -> MesNodes:
     await response_list.write_value(ua.Variant([], ua.VariantType.ExtensionObject))
     await _write_work_master(control, settings, ns)
     item_state_type = server.get_node(ua.NodeId(_ITEM_STATE_TYPE, ns.machinery))
-    item_state = await _instantiate(
+    item_state_node = await _instantiate(
         blocks, item_state_type, ua.QualifiedName("MachineryItemState", ns.machinery), idx
     )
+    await _add_in(blocks, item_state_node, ua.ObjectIds.Organizes)
     mode_type = server.get_node(ua.NodeId(_OPERATION_MODE_TYPE, ns.machinery))
-    operation_mode = await _instantiate(
+    mode_node = await _instantiate(
         blocks, mode_type, ua.QualifiedName("MachineryOperationMode", ns.machinery), idx
     )
+    await _add_in(blocks, mode_node, ua.ObjectIds.Organizes)
+    item_state = await FiniteStateMachine.bind(item_state_node, item_state_type)
+    await item_state.show("NotAvailable")  # no reading of the cell yet
+    operation_mode = await FiniteStateMachine.bind(mode_node, mode_type)
+    await operation_mode.show("None")
+    job_order_state = await FiniteStateMachine.bind(control, receiver_type, metadata=True)
+    await job_order_state.show_not_active()  # until the job feed's first listing
     supervisor, supervisor_nodes = await _supervisor(cell, ns, name)
     return MesNodes(
         ns=ns,
@@ -370,18 +395,8 @@ async def build_address_space(server: Server, settings: Settings) -> MesNodes:
         receiver_methods=receiver_methods,
         result_methods=result_methods,
         item_state=item_state,
-        item_state_type=item_state_type,
         operation_mode=operation_mode,
-        operation_mode_type=mode_type,
+        job_order_state=job_order_state,
         supervisor=supervisor,
         supervisor_nodes=supervisor_nodes,
     )
-
-
-async def set_state(machine: Node, machine_type: Node, state_name: str, type_ns: int) -> None:
-    """Set a Machinery state machine's CurrentState (text and Id) to one of its type's states."""
-    current = await machine.get_child("0:CurrentState")
-    state_node = await machine_type.get_child(f"{type_ns}:{state_name}")
-    await current.write_value(ua.LocalizedText(state_name))
-    identifier = await current.get_child("0:Id")
-    await identifier.write_value(ua.Variant(state_node.nodeid, ua.VariantType.NodeId))

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 from asyncua import Node, ua
 
 from cell import CellMode, CellStatus, Clock, Feed, RobotMode, SafetySnapshot
-from gateways.mes._addressspace import MesNodes, set_state
+from gateways.mes._addressspace import MesNodes
 
 # The vendor object's data age is written at least this often when nothing else changes.
 CELL_REFRESH_S = 1.0
@@ -63,11 +63,9 @@ class _CellStateWriter:
     async def show_cell(self, status: CellStatus, safety: SafetySnapshot) -> None:
         """Write one reading of the cell's status and safety."""
         nodes = self.nodes
-        machinery = nodes.ns.machinery
         item_state = item_state_of(status, safety)
-        await set_state(nodes.item_state, nodes.item_state_type, item_state, machinery)
-        mode = operation_mode_of(safety.mode)
-        await set_state(nodes.operation_mode, nodes.operation_mode_type, mode, machinery)
+        await nodes.item_state.show(item_state)
+        await nodes.operation_mode.show(operation_mode_of(safety.mode))
         vendor = nodes.supervisor_nodes
         # The live age of the PLC data: what the snapshot said, plus the time since it was said.
         age_ms = safety.age_ms_at(self._clock.monotonic_ns())

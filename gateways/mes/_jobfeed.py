@@ -4,7 +4,9 @@ The jobs service pushes every change of any job, in order, removed jobs included
 set), as the whole JobStatus after the change (jobs/_book.py `follow`). Each new entry of a
 job's history becomes one ISA95JobOrderStatusEventType; the entry that removes a job (Cancel,
 Clear) is its removal event. JobOrderList and JobOrderResponseList are written from the same
-stream, before the events of the changes that moved them.
+stream, before the events of the changes that moved them, and after them JobOrderControl's
+CurrentState for the job in focus. What an event says (the state it reports, its Severity) and
+which job is in focus are gateways/mes/_jobevents.py's.
 
 The stream is not the only source, because it can end: the jobs service restarts (its grant is
 revoked and granted afresh), or it cuts off a follower more than 1000 changes behind without
@@ -40,8 +42,10 @@ from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
-from cell import CapabilityError, Clock, JobState, JobStatus, JobSubstate
+from cell import CapabilityError, Clock, JobStatus
 from cell._waits import first_of, within
+from gateways.mes._jobevents import JobEvent as JobEvent
+from gateways.mes._jobevents import entry_event, job_in_focus, removal_event
 
 log = logging.getLogger(__name__)
 
@@ -82,17 +86,6 @@ class JobFeedPort(Protocol):
         ...
 
 
-@dataclass(frozen=True, slots=True)
-class JobEvent:
-    """One ISA95JobOrderStatusEventType: a job's history entry, or its removal."""
-
-    job: JobStatus  # the job as it was when the feed learnt of the entry
-    state: JobState
-    substate: JobSubstate
-    at_ns: int  # when the change happened in the jobs service (wall clock)
-    message: str
-
-
 class JobShow(Protocol):
     """Where the feed shows the job book: the OPC UA lists and events."""
 
@@ -102,6 +95,10 @@ class JobShow(Protocol):
 
     async def emit_job_event(self, event: JobEvent) -> None:
         """Emit one status event."""
+        ...
+
+    async def show_job_in_focus(self, job: JobStatus | None) -> None:
+        """Show `job`'s state as JobOrderControl's CurrentState; None: no job order at all."""
         ...
 
 
@@ -173,7 +170,7 @@ class JobMirror:
                 if self._started:
                     job_id = life[0]
                     removed_by_ns = stored_again.get(job_id, now_ns + 1) - 1
-                    events.append(_removal(held, min(now_ns, removed_by_ns)))
+                    events.append(removal_event(held, min(now_ns, removed_by_ns)))
         for job in listed:
             events.extend(self._take(job))
         # Keep store order: the listed lives as listed, then those only the stream has shown.
@@ -221,7 +218,7 @@ class JobMirror:
         if self._started:
             last = len(job.history) - 1
             for index in range(seen, last + 1):
-                events.append(_entry_event(job, index, removing=job.removed and index == last))
+                events.append(entry_event(job, index, removing=job.removed and index == last))
         if job.removed:
             self._forget(life)
         else:
@@ -236,22 +233,6 @@ class JobMirror:
         while len(self._removed) > self._removed_kept:
             self._removed.popitem(last=False)
         self.revision += 1
-
-
-def _entry_event(job: JobStatus, index: int, removing: bool) -> JobEvent:
-    change = job.history[index]
-    job_id = job.order.job_order_id
-    reason = f" ({change.reason})" if change.reason else ""
-    if removing:
-        message = f"{job_id} removed from the job order list{reason}"
-    else:
-        message = f"{job_id} -> {change.state.value}{reason}"
-    return JobEvent(job, change.state, change.substate, change.at_ns, message)
-
-
-def _removal(job: JobStatus, now_ns: int) -> JobEvent:
-    message = f"{job.order.job_order_id} removed from the job order list"
-    return JobEvent(job, job.state, job.substate, now_ns, message)
 
 
 # -- the feed -------------------------------------------------------------------------------
@@ -446,10 +427,15 @@ class JobFeed:
             # again; an event that could not be emitted is not emitted twice.
             if self._mirror.revision != shown:
                 shown = self._mirror.revision
+                live = self._mirror.live()
                 try:
-                    await self._show.show_jobs(self._mirror.live())
+                    await self._show.show_jobs(live)
                 except Exception:
                     log.exception("writing the job order lists failed")
+                try:
+                    await self._show.show_job_in_focus(job_in_focus(live))
+                except Exception:
+                    log.exception("writing JobOrderControl's CurrentState failed")
             for event in events:
                 try:
                     await self._show.emit_job_event(event)

@@ -49,8 +49,10 @@ from gateways.mes._addressspace import (
 from gateways.mes._arguments import _expected_inputs, check_arguments
 from gateways.mes._cellstate import _CellStateWriter
 from gateways.mes._conditions import AlarmsPort, ConditionManager
+from gateways.mes._jobevents import END_STATE, END_STATE_NUMBER
 from gateways.mes._jobfeed import JobEvent, JobFeed
 from gateways.mes._jobmethods import _TRANSITIONS, JobsPort, _JobOrderMethods
+from gateways.mes._jobstate import _JobStateWriter
 from gateways.mes._nodesets import import_nodesets
 from gateways.mes._security import configure_security
 from gateways.mes._securityledger import Recorder
@@ -103,7 +105,7 @@ def endpoint_of(settings: Settings) -> str:
     return f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}/"
 
 
-class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
+class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter, _JobStateWriter):
     """The OPC UA server: the address space, its methods and the loops that keep it current.
 
     Given a `model` (from `load_model`) it serves that; otherwise `start` builds one from the
@@ -340,13 +342,28 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
 
     async def emit_job_event(self, event: JobEvent) -> None:
         """Emit one ISA95JobOrderStatusEventType from the Server object (the job feed calls
-        this); its Time is when the change happened in the jobs service."""
+        this); its Time is when the change happened in the jobs service, its Severity the
+        event's, its JobState what the entry led to (EndState for a removal), and the
+        JobResponse's JobState the same (OPC 10031-4 §6.2.6: they shall be identical)."""
         isa95_ns = self.nodes.ns.isa95
         job = event.job
         fields = self._event.event
+        if event.removed:
+            state_type = isa95.structure("ISA95StateDataType")
+            job_state = [
+                state_type(
+                    BrowsePath=ua.RelativePath(),
+                    StateText=ua.LocalizedText(END_STATE),
+                    StateNumber=END_STATE_NUMBER,
+                )
+            ]
+        else:
+            job_state = isa95.state_to_isa95(event.state, event.substate, isa95_ns)
+        response = isa95.response_to_isa95(job, isa95_ns) if isa95.has_response(job) else None
+        if response is not None:
+            response.JobState = job_state
         fields.JobOrder = isa95.order_to_isa95(job.order)
-        fields.JobState = isa95.state_to_isa95(event.state, event.substate, isa95_ns)
-        fields.JobResponse = (
-            isa95.response_to_isa95(job, isa95_ns) if isa95.has_response(job) else None
-        )
+        fields.JobState = job_state
+        fields.JobResponse = response
+        fields.Severity = event.severity
         await self._event.trigger(time_attr=isa95.event_time(event.at_ns), message=event.message)

@@ -120,6 +120,7 @@ async def test_a_job_stored_over_opc_ua_runs_after_an_operator_approves(
             "AllowedToStart",
             "Running",
             "Ended",
+            "EndState",  # the removal: gone from the system, not Ended a second time
         ]
         ended = [e for e in mes.events if e.JobState[0].StateText.Text == "Ended"]
         assert ended and ended[-1].JobResponse is not None
@@ -230,7 +231,7 @@ async def test_a_job_stored_and_cancelled_at_once_shows_both_events_once_in_orde
                 f"{job_id} -> NotAllowedToStart (stored)",
                 f"{job_id} removed from the job order list (at once)",
             ]
-            assert all(e.JobState[0].StateText.Text == "NotAllowedToStart" for e in seen)
+            assert [e.JobState[0].StateText.Text for e in seen] == ["NotAllowedToStart", "EndState"]
             assert await mes.state_of(job_id) is None
             gap_ms = (seen[1].Time - seen[0].Time).total_seconds() * 1000
             assert 0 <= gap_ms < OLD_POLL_PERIOD_MS, f"{job_id}: {gap_ms} ms apart"

@@ -8,10 +8,14 @@ import contextlib
 import dataclasses
 from collections.abc import AsyncIterator, Awaitable, Callable
 
-from cell import Actor, FakeClock, JobOrder, JobState, JobStatus, JobSubstate
+import pytest
+
+from cell import Actor, FakeClock, JobOrder, JobResult, JobState, JobStatus, JobSubstate
 from cell._jobtypes import StateChange
+from gateways.mes import _jobevents as jobevents
 from gateways.mes import _jobfeed as jobfeed
-from gateways.mes._jobfeed import JobEvent, JobFeed, JobMirror, life_of
+from gateways.mes._jobevents import JobEvent, job_in_focus, severity_of
+from gateways.mes._jobfeed import JobFeed, JobMirror, life_of
 
 NAS, AS, RUNNING = JobState.NOT_ALLOWED_TO_START, JobState.ALLOWED_TO_START, JobState.RUNNING
 MES = Actor(service="gateways.mes", person="mes", terminal="opcua")
@@ -62,8 +66,16 @@ class _Book:
         order = JobOrder(job_order_id=job_id, program=2, runs_planned=3)
         return await self._save(JobStatus(order, NAS, JobSubstate.NONE), NAS, "stored")
 
-    async def move(self, job_id: str, state: JobState, reason: str) -> JobStatus:
-        return await self._save(self._live[job_id], state, reason)
+    async def move(
+        self,
+        job_id: str,
+        state: JobState,
+        reason: str,
+        substate: JobSubstate = JobSubstate.NONE,
+        result: JobResult = JobResult.UNKNOWN,
+    ) -> JobStatus:
+        job = dataclasses.replace(self._live[job_id], result=result)
+        return await self._save(job, state, reason, substate=substate)
 
     async def cancel(self, job_id: str) -> JobStatus:
         job = self._live[job_id]
@@ -76,12 +88,17 @@ class _Book:
         return job
 
     async def _save(
-        self, job: JobStatus, state: JobState, reason: str, removed: bool = False
+        self,
+        job: JobStatus,
+        state: JobState,
+        reason: str,
+        removed: bool = False,
+        substate: JobSubstate = JobSubstate.NONE,
     ) -> JobStatus:
         self._at_ns += 1_000  # each change a microsecond after the last
-        change = StateChange(self._at_ns, state, JobSubstate.NONE, reason, MES)
+        change = StateChange(self._at_ns, state, substate, reason, MES)
         after = dataclasses.replace(
-            job, state=state, history=(*job.history, change), removed=removed
+            job, state=state, substate=substate, history=(*job.history, change), removed=removed
         )
         if removed:
             del self._live[job.order.job_order_id]
@@ -111,12 +128,16 @@ class _Show:
     def __init__(self) -> None:
         self.lists: list[list[str]] = []
         self.events: list[JobEvent] = []
+        self.focus: list[str | None] = []  # JobOrderControl's CurrentState as written
 
     async def show_jobs(self, jobs: list[JobStatus]) -> None:
         self.lists.append([job.order.job_order_id for job in jobs])
 
     async def emit_job_event(self, event: JobEvent) -> None:
         self.events.append(event)
+
+    async def show_job_in_focus(self, job: JobStatus | None) -> None:
+        self.focus.append(None if job is None else f"{job.order.job_order_id} {job.state.value}")
 
     @property
     def messages(self) -> list[str]:
@@ -330,3 +351,123 @@ def test_the_mirror_forgets_removed_jobs_and_keeps_a_bounded_memory_of_them() ->
     assert len(mirror._removed) == 2
     # A late push of a life still remembered is not shown again.
     assert mirror.absorb(_job("J-4", 14)) == []
+
+
+# -- what the events say ----------------------------------------------------------------------
+
+
+async def test_a_removal_reports_the_state_it_leaves_not_the_last_one() -> None:
+    _, book, show, feed = _setup()
+    async with _running(feed):
+        await book.store("R")
+        await book.move("R", JobState.ENDED, "done", result=JobResult.SUCCESSFUL)
+        await book.cancel("R")  # the fake removes from any state, like Clear from Ended
+        await _settle()
+        ended, removal = show.events[-2], show.events[-1]
+        assert (ended.state, ended.removed, ended.severity) == (JobState.ENDED, False, 100)
+        assert removal.removed, "the removal event reports EndState, not Ended again"
+        assert removal.state is JobState.ENDED, "the state it was removed from, for the log"
+        assert removal.severity == jobevents.SEVERITY_ROUTINE
+        assert [e.removed for e in show.events] == [False, False, True]
+
+
+async def test_a_removal_found_by_a_listing_is_a_removal_too() -> None:
+    clock, book, show, feed = _setup()
+    await book.store("GONE")
+    async with _running(feed):
+        book.restart()
+        await _settle()
+        await book.cancel("GONE")
+        await clock.advance(jobfeed.RETRY_S)
+        await _settle()
+        assert [(e.message, e.removed, e.severity) for e in show.events] == [
+            ("GONE removed from the job order list", True, 100)
+        ]
+
+
+async def test_each_event_carries_the_severity_of_what_it_reports() -> None:
+    _, book, show, feed = _setup()
+    held, suspended = JobSubstate.HELD, JobSubstate.SUSPENDED
+    async with _running(feed):
+        await book.store("S")
+        await book.move("S", AS, "started", JobSubstate.WAITING)
+        await book.move("S", RUNNING, "running")
+        await book.move("S", JobState.INTERRUPTED, "paused", held)
+        await book.move("S", RUNNING, "resumed")
+        await book.move("S", JobState.INTERRUPTED, "safety stop", suspended)
+        await book.move("S", JobState.ABORTED, "aborted", result=JobResult.UNSUCCESSFUL)
+        await book.cancel("S")
+        await _settle()
+    assert [(e.message, e.severity) for e in show.events] == [
+        ("S -> NotAllowedToStart (stored)", 100),
+        ("S -> AllowedToStart (started)", 100),
+        ("S -> Running (running)", 100),
+        ("S -> Interrupted (paused)", 300),
+        ("S -> Running (resumed)", 100),
+        ("S -> Interrupted (safety stop)", 500),
+        ("S -> Aborted (aborted)", 700),
+        ("S removed from the job order list (cancelled)", 100),
+    ]
+
+
+@pytest.mark.parametrize(
+    ("state", "substate", "result", "severity"),
+    [
+        (NAS, JobSubstate.NONE, JobResult.UNKNOWN, 100),
+        (AS, JobSubstate.WAITING, JobResult.UNKNOWN, 100),
+        (AS, JobSubstate.READY, JobResult.UNKNOWN, 100),
+        (RUNNING, JobSubstate.NONE, JobResult.UNKNOWN, 100),
+        (JobState.INTERRUPTED, JobSubstate.HELD, JobResult.UNKNOWN, 300),
+        (JobState.INTERRUPTED, JobSubstate.SUSPENDED, JobResult.UNKNOWN, 500),
+        (JobState.ENDED, JobSubstate.NONE, JobResult.SUCCESSFUL, 100),
+        (JobState.ENDED, JobSubstate.NONE, JobResult.UNSUCCESSFUL, 500),
+        (JobState.ABORTED, JobSubstate.NONE, JobResult.UNSUCCESSFUL, 700),
+    ],
+)
+def test_the_severity_table(
+    state: JobState, substate: JobSubstate, result: JobResult, severity: int
+) -> None:
+    assert severity_of(state, substate, result, removed=False) == severity
+    assert severity_of(state, substate, result, removed=True) == 100, "a removal is routine"
+
+
+def _at(job_id: str, state: JobState, at_ns: int) -> JobStatus:
+    order = JobOrder(job_order_id=job_id, program=1, runs_planned=1)
+    change = StateChange(at_ns, state, JobSubstate.NONE, "", MES)
+    return JobStatus(order, state, JobSubstate.NONE, history=(change,))
+
+
+def test_the_job_in_focus_is_the_executing_one_else_the_last_changed() -> None:
+    running = _at("RUN", RUNNING, 10)
+    assert job_in_focus([]) is None
+    assert job_in_focus([running, _at("NEXT", NAS, 20)]) == running, "a job stored meanwhile"
+    aborted = _at("B", JobState.ABORTED, 30)
+    assert job_in_focus([_at("A", NAS, 10), aborted]) == aborted, "the last changed"
+    interrupted = _at("INT", JobState.INTERRUPTED, 5)
+    assert job_in_focus([_at("E", JobState.ENDED, 40), interrupted]) == interrupted
+    tie = [_at("FIRST", NAS, 10), _at("SECOND", NAS, 10)]
+    assert job_in_focus(tie) == tie[1], "between equal times the one stored later"
+
+
+async def test_the_job_in_focus_is_shown_after_every_change_of_the_list() -> None:
+    _, book, show, feed = _setup()
+    async with _running(feed):
+        assert show.focus == [None], "the first listing: an empty list, no state"
+        await book.store("F")
+        await _settle()
+        await book.move("F", RUNNING, "running")
+        await _settle()
+        await book.store("NEXT")
+        await _settle()
+        await book.cancel("NEXT")
+        await _settle()
+        await book.cancel("F")
+        await _settle()
+    assert show.focus == [
+        None,
+        "F NotAllowedToStart",
+        "F Running",
+        "F Running",  # NEXT stored while F runs: F stays in focus
+        "F Running",
+        None,
+    ]

@@ -327,6 +327,17 @@ async def test_job_order_control_shows_the_job_state_and_events_say_state_and_se
         assert removal.JobResponse is not None, "an aborted job's results go with it"
         assert removal.JobState[0].BrowsePath.Elements == []
 
+        # Leave the shared cell as found: the aborted program has stopped.
+        machinery = mes.ns[MACHINERY_URI]
+        item_state = await mes.cell.get_child(
+            [f"{machinery}:MachineryBuildingBlocks", f"{machinery}:MachineryItemState"]
+        )
+
+        async def idle() -> bool:
+            return bool((await _value(item_state, "0:CurrentState")).Text == "NotExecuting")
+
+        await eventually(idle, 15, "the cell idle again", 0.1)
+
 
 async def _steer(mes: Mes, method: str, job_id: str) -> None:
     """Call a JobOrderControl method; an answer late from the jobs service (it still goes

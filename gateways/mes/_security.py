@@ -23,6 +23,11 @@ The contract the server module codes against:
     - session timeout at most `[opcua] session_timeout_s`, 60 s by default
       (`iserver.max_session_timeout_ms`), and lowered message, chunk, connection, subscription
       and monitored-item limits (notes/opcua-asyncua.md §6);
+    - slots per client (gateways/mes/_slots.py): a connection that sends no Hello within 2 s
+      is closed, connections still opening are capped apart from sessions, and sessions and
+      subscriptions are capped per client certificate, per user and server-wide with room
+      reserved for role `mes` (BadTooManySessions, BadTooManySubscriptions); anonymous
+      sessions of `--sim` hold 2 subscriptions together;
     - a permission ruleset: Read, Browse, subscriptions and monitored items for every logged-in
       user; Call only as `may_call` allows; Write, HistoryUpdate, AddNodes, DeleteNodes,
       AddReferences, DeleteReferences and TransferSubscriptions refused for everyone. A refusal
@@ -80,7 +85,8 @@ on every asyncua upgrade): `iserver.asyncio_transports` (to wrap each new connec
 processor), `iserver.create_session` (sessions of our class: Call with `current_user()`, Write
 refused, the channel certificate remembered so a session moves to another channel only with the
 same certificate), `iserver.add_endpoint` (the NoSecurity endpoint offers no password token),
-`iserver.user_manager` and `iserver.certificate_validator`. asyncua opens a NoSecurity channel
+`iserver.user_manager` (wrapped by the session cap) and `iserver.certificate_validator`; the
+slots' own hooks are listed in gateways/mes/_slots.py. asyncua opens a NoSecurity channel
 for anyone (discovery needs one); outside `--sim` a session on it is refused (BadSecurityMode
 Rejected) by the server, not only by a well-behaved client.
 
@@ -109,6 +115,7 @@ import datetime
 import functools
 import logging
 from pathlib import Path
+from typing import Any
 
 from asyncua import Server, ua
 from asyncua.common.connection import TransportLimits
@@ -118,6 +125,7 @@ from cell._certs import CertificateError, CertificateStore, application_uri_of
 from gateways.mes._activation import _Activation, _Connections, _MesUserManager
 from gateways.mes._securityledger import Recorder, _Ledger
 from gateways.mes._sessions import _create_session, _EndIdentity, _endpoint_filter, _MesRuleset
+from gateways.mes._slots import SlotCaps, Slots, _SlotUserManager
 from gateways.mes._truststore import _ClientCertificates, ledger_trust_changes
 from gateways.mes._users import IdentityPort, certificate_users
 
@@ -164,15 +172,24 @@ def _server_certificate(store: CertificateStore, settings: Settings, clock: Cloc
     return store.server_cert_path
 
 
-def _lower_limits(server: Server, session_timeout_s: int) -> None:
+def _new_connection(slots: Slots, activation: _Activation, transport: Any) -> None:
+    """Each new connection: the slots admit it (or close it), then the read-ahead wraps it."""
+    slots.admit(transport)
+    if not transport.is_closing():
+        activation.install(transport)
+
+
+def _lower_limits(server: Server, session_timeout_s: int, caps: SlotCaps) -> None:
     iserver = server.iserver
     iserver.max_session_timeout_ms = session_timeout_s * 1000
     iserver.min_session_timeout_ms = 5_000
-    iserver.max_connections = 32
+    # asyncua's own cap counts every connection; the slots keep the opening ones and the
+    # sessions apart (gateways/mes/_slots.py), so this one only bounds their sum.
+    iserver.max_connections = caps.connections_max
     iserver.max_pending_activation_seconds = 10.0
     # asyncua's own client sends up to 100 requests at once (load_data_type_definitions).
     iserver.max_pending_messages_per_connection = 128
-    iserver.max_subscriptions = 64
+    iserver.max_subscriptions = caps.subscriptions_max
     iserver.max_lifetime_count = 600
     iserver.max_keep_alive_count = 200
     iserver.max_monitored_item_queue_size = 1_000
@@ -212,18 +229,21 @@ async def configure_security(
     certificates = _ClientCertificates(store, settings.sim, clock, ledger)
 
     iserver = server.iserver
-    iserver.user_manager = _MesUserManager()
+    slots = Slots(iserver, SlotCaps(), clock)
+    iserver.user_manager = _SlotUserManager(_MesUserManager(), slots)
     server.allow_remote_admin(False)
     iserver.certificate_validator = certificates.recheck
     ruleset = _MesRuleset(iserver.aspace)
     iserver.create_session = functools.partial(
-        _create_session, iserver, ruleset, _EndIdentity(identity, clock)
+        _create_session, iserver, ruleset, _EndIdentity(identity, clock), slots
     )
     iserver.add_endpoint = _endpoint_filter(iserver.add_endpoint)
     activation = _Activation(
         iserver, identity, certificates, cert_users, store, settings.sim, clock, ledger
     )
-    iserver.asyncio_transports = _Connections(iserver.asyncio_transports, activation.install)
+    iserver.asyncio_transports = _Connections(
+        iserver.asyncio_transports, functools.partial(_new_connection, slots, activation)
+    )
 
     policies = list(_SECURE_POLICIES)
     tokens: list[type] = [ua.UserNameIdentityToken]
@@ -234,7 +254,7 @@ async def configure_security(
         tokens.append(ua.AnonymousIdentityToken)
     server.set_security_policy(policies, permission_ruleset=ruleset)
     server.set_identity_tokens(tokens)
-    _lower_limits(server, settings.opcua_session_timeout_s)
+    _lower_limits(server, settings.opcua_session_timeout_s, slots.caps)
 
     if record is not None:
         try:
@@ -250,3 +270,4 @@ async def configure_security(
         ", anonymous read-only (sim)" if settings.sim else "",
         sum(1 for i in store.listing() if i.state == "trusted"),
     )
+    log.info("OPC UA caps: %s", slots.caps.describe())

@@ -1,7 +1,8 @@
 """The asyncua hooks that apply this gateway's decisions to every session and request.
 
 `_MesSession` (made by `_create_session`) runs each Call with its caller in `current_user()`,
-refuses Write, and logs out the identity session it kept when it closes; `_MesRuleset` lets
+refuses Write, logs out the identity session it kept when it closes, and asks the slots
+(gateways/mes/_slots.py) before it is activated or creates a subscription; `_MesRuleset` lets
 through the read requests and only the calls `may_call` or `may_acknowledge` allow; the
 NoSecurity endpoint offers the anonymous token only (`_endpoint_filter`). `_UaUser` is asyncua's
 user record with the `MesUser` the activation (gateways/mes/_activation.py) decided on.
@@ -16,11 +17,12 @@ from typing import Any
 
 from asyncua import ua
 from asyncua.crypto.permission_rules import PermissionRuleset, User, UserRole
-from asyncua.server.internal_session import InternalSession
+from asyncua.server.internal_session import InternalSession, SessionState
 from asyncua.ua.ua_binary import struct_from_binary
 
 from cell import Clock
 from cell._waits import within
+from gateways.mes._slots import Slots, activating, done_activating
 from gateways.mes._users import (
     _CALLER,
     LOGIN_TIMEOUT_S,
@@ -90,6 +92,24 @@ class _MesSession(InternalSession):  # type: ignore[misc]
     rules: _MesRuleset | None = None
     # Logs out the user's kept identity session when this session closes.
     end_identity: _EndIdentity | None = None
+    # The caps on sessions and subscriptions; None: no caps (never so in the gateway).
+    slots: Slots | None = None
+
+    def activate_session(self, params: Any, peer_certificate: bytes | None) -> Any:
+        # The user manager checks the session cap for the user it vouches for, and needs to
+        # know which session that is (asyncua passes it only the token).
+        token = activating(self)
+        try:
+            return super().activate_session(params, peer_certificate)
+        finally:
+            done_activating(token)
+
+    async def create_subscription(
+        self, params: Any, callback: Any, request_callback: Any = None
+    ) -> Any:
+        if self.slots is not None:
+            self.slots.check_subscription(self)  # raises BadTooManySubscriptions
+        return await super().create_subscription(params, callback, request_callback)
 
     async def close_session(self, delete_subs: bool = True) -> None:
         await super().close_session(delete_subs)
@@ -184,11 +204,19 @@ def _create_session(
     iserver: Any,
     rules: _MesRuleset,
     end_identity: _EndIdentity,
-    name: str,
+    slots: Slots | None,
+    name: Any,
     user: Any = None,
     external: bool = False,
 ) -> InternalSession:
-    """`InternalServer.create_session`, making sessions of our own class."""
+    """`InternalServer.create_session`, making sessions of our own class.
+
+    `name` is the connection's peer address and port. A session this connection created before
+    and never activated is dropped: asyncua's processor keeps only its newest one, so the older
+    one would stay registered for ever (it is never activated, so no timeout ends it), and
+    CreateSession in a loop would fill the server."""
+    if external:
+        _drop_superseded(iserver, name)
     session = _MesSession(
         iserver,
         iserver.aspace,
@@ -199,4 +227,15 @@ def _create_session(
     )
     session.rules = rules
     session.end_identity = end_identity
+    session.slots = slots
     return session
+
+
+def _drop_superseded(iserver: Any, name: Any) -> None:
+    """Close the never-activated sessions created on the connection `name` (asyncua 2.1.0:
+    closing one has nothing to await: no subscription, no timeout task, no identity session)."""
+    sessions = getattr(iserver, "_external_sessions", {})
+    for session in list(sessions.values()):
+        if session.name == name and session.state == SessionState.Created:
+            session.state = SessionState.Closed
+            iserver.unregister_external_session(session)

@@ -1,16 +1,15 @@
 """Slots per client: what one client may hold of the MES server's connections, sessions and
 subscriptions, so that nobody else's use of them keeps the plant MES out.
 
-Three pools, each capped on its own:
+Four pools, each capped on its own:
 
-- **Connections still opening** (no activated session yet): `pending_max` server-wide and
-  `pending_per_address` per peer address. A connection that has not sent Hello within
-  `hello_timeout_s` (2 s) is closed; one that said Hello but has not activated a session within
-  asyncua's `max_pending_activation_seconds` (10 s) is closed by asyncua. When a pool is full, a
-  new connection takes the place of the oldest one of that pool that has not sent Hello yet
-  (a client that means to talk sends Hello at once, so a silent one is the one to let go); when
-  none is silent, the new connection is refused. These connections never count against the
-  room for sessions.
+- **Connections before Hello**: at most `silent_max` (128); one that has not sent Hello within
+  `hello_timeout_s` (2 s) is closed, and when the pool is full a new connection takes the place
+  of the oldest silent one (a client that means to talk sends Hello at once).
+- **Connections opening a session** (Hello said, no activated session yet): `opening_max`
+  server-wide and `opening_per_address` per peer address; a Hello past them is refused (the
+  connection closed). asyncua closes one that has not activated a session within its
+  `max_pending_activation_seconds` (10 s). Neither pool counts against the room for sessions.
 - **Sessions** (counted at ActivateSession, when the user is known): `sessions_max` server-wide,
   of which `sessions_reserved_for_mes` only users with the `mes` role may take, and at most
   `sessions_per_client` per client certificate (SHA-256 thumbprint of the channel's
@@ -69,8 +68,9 @@ class SlotCaps:
     """The caps; the defaults are the MES server's (docs/mes.md, "Limits")."""
 
     hello_timeout_s: float = 2.0
-    pending_max: int = 64
-    pending_per_address: int = 16
+    silent_max: int = 128
+    opening_max: int = 64
+    opening_per_address: int = 16
     sessions_max: int = 32
     sessions_reserved_for_mes: int = 8
     sessions_per_client: int = 16
@@ -81,14 +81,15 @@ class SlotCaps:
 
     @property
     def connections_max(self) -> int:
-        """Every TCP connection together: the opening ones and one per session."""
-        return self.pending_max + self.sessions_max
+        """Every TCP connection together: silent, opening, and one per session."""
+        return self.silent_max + self.opening_max + self.sessions_max
 
     def describe(self) -> str:
         """The caps in one line, for the start-up log."""
         return (
-            f"connections opening {self.pending_max} ({self.pending_per_address} per address, "
-            f"Hello within {self.hello_timeout_s:g} s); sessions {self.sessions_max} "
+            f"connections before Hello {self.silent_max} (Hello within "
+            f"{self.hello_timeout_s:g} s), opening a session {self.opening_max} "
+            f"({self.opening_per_address} per address); sessions {self.sessions_max} "
             f"({self.sessions_reserved_for_mes} reserved for role mes, "
             f"{self.sessions_per_client} per client certificate and per user); subscriptions "
             f"{self.subscriptions_max} ({self.subscriptions_reserved_for_mes} reserved for role "
@@ -226,14 +227,14 @@ class Slots:
         self._timers: set[asyncio.Task[None]] = set()
 
     def statistics(self) -> dict[str, int]:
-        """Refusals so far by kind (connection, hello, session, subscription)."""
+        """Refusals so far by kind (connection, session, subscription)."""
         return dict(self._refusals.counts)
 
     # -- connections ------------------------------------------------------------------------
 
     def admit(self, transport: Any) -> None:
-        """A new connection: make room for it in the opening pools or refuse it; watch that
-        it says Hello in time."""
+        """A new connection: make room for it among the silent ones; watch that it says Hello
+        in time."""
         protocol = transport.get_protocol()
         processor = getattr(protocol, "processor", None)
         clients = getattr(protocol, "clients", None)
@@ -241,35 +242,18 @@ class Slots:
             log.error("cannot cap a new OPC UA connection (asyncua changed?); closing it")
             transport.close()
             return
-        address = _address_of(transport)
-        opening = _Opening(transport, address, self._clock.monotonic_ns())
+        opening = _Opening(transport, _address_of(transport), self._clock.monotonic_ns())
         self._openings[protocol] = opening
-        processor.process = functools.partial(self._process, opening, processor.process)
-        pending = [o for o in self._pending(clients) if o is not opening]
-        same_address = [o for o in pending if o.address == address]
-        for pool, cap, what in (
-            (same_address, self.caps.pending_per_address, f"from {address}"),
-            (pending, self.caps.pending_max, "in all"),
-        ):
-            if len(pool) < cap:
-                continue
-            silent = [o for o in pool if not o.hello]
-            if not silent:
-                self._refusals.note(
-                    "connection",
-                    address,
-                    f"{cap} connections {what} are opening already, none of them silent",
-                )
-                transport.close()
-                return
+        processor.process = functools.partial(self._process, opening, clients, processor.process)
+        silent = [o for o in self._pending(clients) if not o.hello and o is not opening]
+        if len(silent) >= self.caps.silent_max:
             oldest = min(silent, key=lambda o: o.opened_ns)
             self._refusals.note(
-                "hello", oldest.address, "closed a silent connection to make room for a new one"
+                "connection",
+                oldest.address,
+                f"{self.caps.silent_max} connections are silent: closed the oldest for a new one",
             )
             oldest.transport.close()
-            pending.remove(oldest)
-            if oldest in same_address:
-                same_address.remove(oldest)
         timer = asyncio.ensure_future(self._hello_deadline(opening))
         self._timers.add(timer)
         timer.add_done_callback(self._timers.discard)
@@ -282,7 +266,7 @@ class Slots:
     def _pending(self, clients: Iterable[Any]) -> list[_Opening]:
         """The connections still opening: open, and without an activated session."""
         found = []
-        for protocol in clients:
+        for protocol in list(clients):
             opening = self._openings.get(protocol)
             if opening is None or opening.transport.is_closing():
                 continue
@@ -292,16 +276,31 @@ class Slots:
             found.append(opening)
         return found
 
-    async def _process(self, opening: _Opening, original: Any, header: Any, body: Any) -> Any:
-        if header.MessageType == ua.MessageType.Hello:
+    async def _process(
+        self, opening: _Opening, clients: Any, original: Any, header: Any, body: Any
+    ) -> Any:
+        if header.MessageType == ua.MessageType.Hello and not opening.hello:
+            why = self._opening_refusal(opening, clients)
+            if why is not None:
+                self._refusals.note("connection", opening.address, why)
+                return False  # asyncua closes the connection
             opening.hello = True
         return await original(header, body)
+
+    def _opening_refusal(self, opening: _Opening, clients: Any) -> str | None:
+        talking = [o for o in self._pending(clients) if o.hello and o is not opening]
+        if len(talking) >= self.caps.opening_max:
+            return f"{self.caps.opening_max} connections are opening sessions already"
+        same = sum(1 for o in talking if o.address == opening.address)
+        if same >= self.caps.opening_per_address:
+            return f"{same} connections from {opening.address} are opening sessions already"
+        return None
 
     async def _hello_deadline(self, opening: _Opening) -> None:
         await self._clock.sleep(self.caps.hello_timeout_s)
         if not opening.hello and not opening.transport.is_closing():
             self._refusals.note(
-                "hello", opening.address, f"no Hello within {self.caps.hello_timeout_s:g} s"
+                "connection", opening.address, f"no Hello within {self.caps.hello_timeout_s:g} s"
             )
             opening.transport.close()
 

@@ -258,11 +258,6 @@ class Slots:
         self._timers.add(timer)
         timer.add_done_callback(self._timers.discard)
 
-    def close(self) -> None:
-        """Stop watching the connections (the server stops)."""
-        for timer in list(self._timers):
-            timer.cancel()
-
     def _pending(self, clients: Iterable[Any]) -> list[_Opening]:
         """The connections still opening: open, and without an activated session."""
         found = []

@@ -276,6 +276,22 @@ async def test_silent_sockets_a_greedy_viewer_and_anonymous_clients_leave_room_f
     assert len(viewer_lines) == 1, viewer_lines
 
 
+async def test_more_silent_sockets_than_their_pool_holds_still_leave_the_mes_in(
+    shared_cell: RunningCell,
+) -> None:
+    # Past the pool of connections before Hello, each new one takes the oldest silent one's
+    # place; the MES says Hello at once, so it is never the one let go.
+    count = CAPS.silent_max + 40
+    async with _SilentSockets(shared_cell.settings.opcua_port, count) as silent:
+        started = time.monotonic()
+        async with connect(shared_cell) as mes:
+            result = await mes.store(job_order(f"SLOTS-{uuid.uuid4().hex[:8]}"))
+            assert return_status(result) == 1, result
+        took_s = time.monotonic() - started
+        assert silent.closed_by_server >= count - CAPS.silent_max
+    print(f"MES connected and stored in {took_s:.2f} s beside {count} silent sockets")
+
+
 async def _stored(events: list[object], job_id: str) -> bool:
     return any(getattr(getattr(e, "JobOrder", None), "JobOrderID", None) == job_id for e in events)
 

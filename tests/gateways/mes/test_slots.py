@@ -330,6 +330,33 @@ async def test_a_silent_socket_is_closed_within_about_two_seconds_and_a_talking_
     assert silent_s >= 1.0, "closed before the Hello limit"
 
 
+async def test_connections_that_said_hello_and_stall_are_capped_per_address(
+    shared_cell: RunningCell,
+) -> None:
+    port = shared_cell.settings.opcua_port
+    hello = ua.Hello()
+    hello.EndpointUrl = f"opc.tcp://127.0.0.1:{port}/"
+    stalled: list[asyncio.StreamWriter] = []
+    try:
+        for _ in range(CAPS.opening_per_address):
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            writer.write(uatcp_to_binary(ua.MessageType.Hello, hello))
+            stalled.append(writer)
+            assert (await asyncio.wait_for(reader.readexactly(3), 5)) == b"ACK"
+        # One more from the same address is closed at its Hello, unanswered.
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        stalled.append(writer)
+        writer.write(uatcp_to_binary(ua.MessageType.Hello, hello))
+        assert await asyncio.wait_for(reader.read(3), 5) == b""
+    finally:
+        for writer in stalled:
+            writer.close()
+    await asyncio.sleep(1.0)  # the server has seen the FINs
+    # Once they are gone, a client from that address gets in again.
+    async with connect(shared_cell) as mes:
+        assert await mes.job_list() is not None
+
+
 async def test_the_none_endpoint_offers_two_subscriptions_in_all(shared_cell: RunningCell) -> None:
     async with _clients() as held:
         for _ in range(2):

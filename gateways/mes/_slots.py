@@ -202,9 +202,9 @@ class _RefusalLog:
 
 @dataclass(eq=False)
 class _Opening:
-    """A connection that has not activated a session yet, as this gateway sees it."""
+    """A connection that has not activated a session yet, as this gateway sees it (by its
+    protocol object, weakly: this holds nothing of the connection, so nothing keeps it alive)."""
 
-    transport: Any
     address: str
     opened_ns: int
     hello: bool = False
@@ -242,33 +242,35 @@ class Slots:
             log.error("cannot cap a new OPC UA connection (asyncua changed?); closing it")
             transport.close()
             return
-        opening = _Opening(transport, _address_of(transport), self._clock.monotonic_ns())
+        opening = _Opening(_address_of(transport), self._clock.monotonic_ns())
         self._openings[protocol] = opening
         processor.process = functools.partial(self._process, opening, clients, processor.process)
-        silent = [o for o in self._pending(clients) if not o.hello and o is not opening]
+        silent = [(t, o) for t, o in self._pending(clients) if not o.hello and o is not opening]
         if len(silent) >= self.caps.silent_max:
-            oldest = min(silent, key=lambda o: o.opened_ns)
+            oldest, at = min(silent, key=lambda pair: pair[1].opened_ns)
             self._refusals.note(
                 "connection",
-                oldest.address,
+                at.address,
                 f"{self.caps.silent_max} connections are silent: closed the oldest for a new one",
             )
-            oldest.transport.close()
-        timer = asyncio.ensure_future(self._hello_deadline(opening))
+            oldest.close()
+        timer = asyncio.ensure_future(self._hello_deadline(transport, opening))
         self._timers.add(timer)
         timer.add_done_callback(self._timers.discard)
 
-    def _pending(self, clients: Iterable[Any]) -> list[_Opening]:
-        """The connections still opening: open, and without an activated session."""
+    def _pending(self, clients: Iterable[Any]) -> list[tuple[Any, _Opening]]:
+        """The connections still opening (transport, what we know): open, and without an
+        activated session."""
         found = []
         for protocol in list(clients):
             opening = self._openings.get(protocol)
-            if opening is None or opening.transport.is_closing():
+            transport = getattr(protocol, "transport", None)
+            if opening is None or transport is None or transport.is_closing():
                 continue
             session = getattr(protocol.processor, "session", None)
             if session is not None and session.is_activated():
                 continue
-            found.append(opening)
+            found.append((transport, opening))
         return found
 
     async def _process(
@@ -283,7 +285,7 @@ class Slots:
         return await original(header, body)
 
     def _opening_refusal(self, opening: _Opening, clients: Any) -> str | None:
-        talking = [o for o in self._pending(clients) if o.hello and o is not opening]
+        talking = [o for _, o in self._pending(clients) if o.hello and o is not opening]
         if len(talking) >= self.caps.opening_max:
             return f"{self.caps.opening_max} connections are opening sessions already"
         same = sum(1 for o in talking if o.address == opening.address)
@@ -291,13 +293,17 @@ class Slots:
             return f"{same} connections from {opening.address} are opening sessions already"
         return None
 
-    async def _hello_deadline(self, opening: _Opening) -> None:
-        await self._clock.sleep(self.caps.hello_timeout_s)
-        if not opening.hello and not opening.transport.is_closing():
+    async def _hello_deadline(self, transport: Any, opening: _Opening) -> None:
+        # From when it connected, not from when this task first ran.
+        deadline_ns = opening.opened_ns + int(self.caps.hello_timeout_s * 1e9)
+        remaining_s = (deadline_ns - self._clock.monotonic_ns()) / 1e9
+        if remaining_s > 0:
+            await self._clock.sleep(remaining_s)
+        if not opening.hello and not transport.is_closing():
             self._refusals.note(
                 "connection", opening.address, f"no Hello within {self.caps.hello_timeout_s:g} s"
             )
-            opening.transport.close()
+            transport.close()
 
     # -- sessions ---------------------------------------------------------------------------
 

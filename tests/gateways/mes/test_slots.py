@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import time
 import uuid
@@ -28,7 +29,7 @@ from asyncua.ua.uaerrors import UaStatusCodeError
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell import FakeClock
-from gateways.mes._slots import Holder, SlotCaps, _RefusalLog, refusal
+from gateways.mes._slots import Holder, SlotCaps, Slots, _RefusalLog, refusal
 from tests.conftest import RunningCell
 from tests.gateways.mes.mes_support import (
     connect,
@@ -123,6 +124,104 @@ async def test_refusals_are_logged_once_per_client_per_minute_with_counts(
         "(6 refused in the last minute, 7 in all)",
     ]
     assert refusals.counts["subscription"] == 8
+
+
+class _Transport:
+    """What the slots use of an asyncio transport."""
+
+    def __init__(self, protocol: _Protocol, address: str) -> None:
+        self._protocol = protocol
+        self._address = address
+        self.closed = False
+
+    def get_protocol(self) -> _Protocol:
+        return self._protocol
+
+    def get_extra_info(self, name: str) -> object:
+        return (self._address, 40000) if name == "peername" else None
+
+    def is_closing(self) -> bool:
+        return self.closed
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class _Processor:
+    session = None
+
+    async def process(self, header: object, body: object) -> bool:
+        return True
+
+
+class _Protocol:
+    """What the slots use of asyncua's OPCUAProtocol: its processor and the server's list."""
+
+    def __init__(self, clients: list[_Protocol], address: str) -> None:
+        self.processor = _Processor()
+        self.clients = clients
+        self.transport = _Transport(self, address)
+
+
+class _Header:
+    def __init__(self, kind: str) -> None:
+        self.MessageType = kind
+
+
+def _connect(slots: Slots, clients: list[_Protocol], address: str) -> _Protocol:
+    protocol = _Protocol(clients, address)
+    slots.admit(protocol.transport)  # as asyncua does: before the protocol joins `clients`
+    clients.append(protocol)
+    return protocol
+
+
+async def _hello(protocol: _Protocol) -> bool:
+    return bool(await protocol.processor.process(_Header(ua.MessageType.Hello), b""))
+
+
+async def test_the_hello_limit_and_the_pools_on_the_injected_clock() -> None:
+    clock = FakeClock()
+    caps = SlotCaps(silent_max=3, opening_max=3, opening_per_address=2)
+    slots = Slots(None, caps, clock)
+    clients: list[_Protocol] = []
+    talking = _connect(slots, clients, "10.0.0.1")
+    assert await _hello(talking)
+    silent = [_connect(slots, clients, "10.0.0.2") for _ in range(3)]
+    # A fourth silent one takes the place of the oldest.
+    newest = _connect(slots, clients, "10.0.0.2")
+    assert [p.transport.closed for p in silent] == [True, False, False]
+    await asyncio.sleep(0)  # the Hello watches start
+    # Two seconds on, the silent ones are closed; the one that said Hello is not.
+    await clock.advance(1.9)
+    assert not newest.transport.closed
+    await clock.advance(0.2)
+    assert all(p.transport.closed for p in [*silent, newest])
+    assert not talking.transport.closed
+    # Per address, then in all, the connections that said Hello and opened no session.
+    second = _connect(slots, clients, "10.0.0.1")
+    assert await _hello(second)
+    third = _connect(slots, clients, "10.0.0.1")
+    assert not await _hello(third)  # the third from 10.0.0.1: asyncua closes it
+    elsewhere = _connect(slots, clients, "10.0.0.3")
+    assert await _hello(elsewhere)
+    full = _connect(slots, clients, "10.0.0.4")
+    assert not await _hello(full)
+    # One taken place, three past the Hello limit, two refused at their Hello.
+    assert slots.statistics() == {"connection": 6}
+
+
+async def test_the_slots_keep_no_closed_connection_alive() -> None:
+    clock = FakeClock()
+    slots = Slots(None, SlotCaps(), clock)
+    clients: list[_Protocol] = []
+    protocol = _connect(slots, clients, "10.0.0.1")
+    assert await _hello(protocol)
+    await asyncio.sleep(0)  # the Hello watch starts...
+    await clock.advance(SlotCaps().hello_timeout_s)  # ...and ends
+    clients.clear()
+    del protocol
+    gc.collect()
+    assert len(slots._openings) == 0
 
 
 # -- against a running cell -------------------------------------------------------------------

@@ -23,15 +23,15 @@ The contract the server module codes against:
     - session timeout at most `[opcua] session_timeout_s`, 60 s by default
       (`iserver.max_session_timeout_ms`), and lowered message, chunk, connection, subscription
       and monitored-item limits (notes/opcua-asyncua.md §6);
+    - a permission ruleset: Read, Browse, subscriptions and monitored items for every logged-in
+      user; Call only as `may_call` allows; Write, HistoryUpdate, AddNodes, DeleteNodes,
+      AddReferences, DeleteReferences and TransferSubscriptions refused for everyone. A refusal
+      is a ServiceFault BadUserAccessDenied for the whole request (asyncua's way);
     - slots per client (gateways/mes/_slots.py): a connection that sends no Hello within 2 s
       is closed, connections still opening are capped apart from sessions, and sessions and
       subscriptions are capped per client certificate, per user and server-wide with room
       reserved for role `mes` (BadTooManySessions, BadTooManySubscriptions); anonymous
-      sessions of `--sim` hold 2 subscriptions together;
-    - a permission ruleset: Read, Browse, subscriptions and monitored items for every logged-in
-      user; Call only as `may_call` allows; Write, HistoryUpdate, AddNodes, DeleteNodes,
-      AddReferences, DeleteReferences and TransferSubscriptions refused for everyone. A refusal
-      is a ServiceFault BadUserAccessDenied for the whole request (asyncua's way).
+      sessions of `--sim` hold 2 subscriptions together.
 
     `identity` is anything with `login(username, password, terminal) -> LoginResult`,
     `logout(token)` and `account_roles(username)`: `cell.IdentityClient` in the service.

@@ -40,6 +40,9 @@ from cell._launcher_host import Instance, _Host
 from cell._launcher_ledger import LedgerQueue
 from cell._launcher_mockplc import mock_plc_argv, mock_plc_ports, port_open
 from cell._launcher_sockets import close_slot, open_listener, serve_slot
+from cell._logging import cut
+from cell._logpump import LogPump
+from cell._logwriter import LineWriter
 from cell._sandbox import ensure_state_folders, settings_for
 from cell._serviceusers import (
     ServiceUsersError,
@@ -53,7 +56,18 @@ from cell._serviceusers import (
 log = logging.getLogger("cell.launcher")
 
 READY_TIMEOUT_S = 30.0
+# A stop: each process gets STOP_GRACE_S after its SIGTERM, the whole graceful stop at most
+# STOP_GRACEFUL_S; then every process left is SIGKILLed, so the cell is down within STOP_BOUND_S.
 STOP_GRACE_S = 3.0
+STOP_GRACEFUL_S = 7.0
+STOP_BOUND_S = 10.0
+# After the SIGKILLs: how long the launcher waits for the processes and their log pipes to end.
+REAP_S = 1.0
+# `cell run`'s exit status: a clean stop, a cell that could not start, and a stop that had to
+# SIGKILL (a child that did not stop within its grace, or a second signal). 2: usage (`cell`).
+EXIT_OK = 0
+EXIT_LAUNCH_FAILED = 1
+EXIT_KILLED = 3
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 30.0
 # A service that stayed up this long is considered healthy again; its backoff starts over.
@@ -99,7 +113,16 @@ class Launcher:
         self._stopping = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._ledger = LedgerQueue(self._up)
-        self._log_files: dict[str, Any] = {}
+        # Log outputs that never block: the launcher's stdout and one file per service.
+        self._stdout: LineWriter | None = None
+        self._log_files: dict[str, LineWriter] = {}
+        self._pumps: set[asyncio.Task[None]] = set()
+        # Every process spawned, by service name, so a stop can SIGKILL whatever is left.
+        self._children: list[tuple[str, asyncio.subprocess.Process]] = []
+        self._order: list[ServiceSpec] = list(table)
+        self._kill_now = asyncio.Event()
+        # What a stop had to SIGKILL: "name (pid N)", in the order killed.
+        self.killed: list[str] = []
         # Processes spawned ahead of their turn at start-up, waiting for their socket.
         self._prestarted: dict[str, asyncio.subprocess.Process] = {}
         # As root with the service users in place: each service's (uid, gid).
@@ -133,6 +156,11 @@ class Launcher:
             with os.fdopen(fd, "w") as out:
                 out.write(settings_for(spec.name, self._settings).to_json())
         order = list(start_order() if self._table is AUTHORITY else self._table)
+        self._order = order
+        self._stdout = LineWriter(
+            1, _dropped_report("the launcher's standard output"), name="stdout"
+        )
+        self._stdout.start()
         try:
             # Every service's process is spawned at once, so each loads its code while those
             # before it start; it connects only once its socket exists (see `_start`).
@@ -156,13 +184,39 @@ class Launcher:
         await self.aclose()
 
     async def aclose(self) -> None:
-        """Stop every service (holders first, the ledger last) and the mock PLC. Idempotent."""
+        """Stop every service (holders first, the ledger last) and the mock PLC, within
+        STOP_BOUND_S whatever they do: past STOP_GRACEFUL_S, or at `kill_now()`, every process
+        left is SIGKILLed (named in `killed`). Idempotent."""
         if self._stopping:
             return
         self._stopping = True
         for task in list(self._tasks):
             task.cancel()
-        for spec in reversed(start_order()):
+        graceful = asyncio.ensure_future(self._stop_gracefully())
+        kill_now = asyncio.ensure_future(self._kill_now.wait())
+        try:
+            await asyncio.wait(
+                {graceful, kill_now}, timeout=STOP_GRACEFUL_S, return_when="FIRST_COMPLETED"
+            )
+        finally:
+            kill_now.cancel()
+            if not graceful.done():
+                why = "a second signal" if self._kill_now.is_set() else f"{STOP_GRACEFUL_S:.0f} s"
+                log.error("the graceful stop did not end within %s; SIGKILL what is left", why)
+                graceful.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await graceful
+            for name, process in self._children:
+                self._kill(name, process)
+            await self._reap()
+            self._release()
+
+    def kill_now(self) -> None:
+        """End a stop at once: SIGKILL every process left (a second SIGTERM or SIGINT)."""
+        self._kill_now.set()
+
+    async def _stop_gracefully(self) -> None:
+        for spec in reversed(self._order):
             instance = self._instances.get(spec.name)
             if instance is None:
                 continue
@@ -173,13 +227,30 @@ class Launcher:
                 await self._ledger.record(
                     "service.stop", "ok", {"service": spec.name, "exit_code": code}
                 )
-        for process in self._prestarted.values():
-            await self._terminate_process(process)
+        for name, process in self._prestarted.items():
+            await self._terminate_process(process, name)
         self._prestarted.clear()
         if self._mock is not None:
-            await self._terminate_process(self._mock)
-        for handle in self._log_files.values():
-            handle.close()
+            await self._terminate_process(self._mock, "mockplc")
+
+    async def _reap(self) -> None:
+        """Wait a little for the processes to be reaped and their log pipes to end."""
+        deadline = time.monotonic() + REAP_S
+        for _name, process in self._children:
+            await _exited(process, max(0.0, deadline - time.monotonic()))
+        if self._pumps:
+            # A pipe still open after its process is gone is held by something it started.
+            await asyncio.wait(set(self._pumps), timeout=max(0.0, deadline - time.monotonic()))
+        for pump in list(self._pumps):
+            pump.cancel()
+
+    def _release(self) -> None:
+        for instance in self._instances.values():
+            close_slot(instance)
+        writers = [*self._log_files.values(), *([self._stdout] if self._stdout else [])]
+        deadline = time.monotonic() + REAP_S
+        for writer in writers:
+            writer.close(max(0.0, deadline - time.monotonic()))
         shutil.rmtree(self._run_dir, ignore_errors=True)
         with contextlib.suppress(FileNotFoundError):
             (self._settings.state_path / "run.json").unlink()
@@ -320,7 +391,7 @@ class Launcher:
             stderr=asyncio.subprocess.PIPE,
             preexec_fn=_die_with_parent,
         )
-        self._spawn(self._pump_log(spec.name, process))
+        self._follow(spec.name, process)
         return process
 
     async def _spawn_as_user(
@@ -341,7 +412,7 @@ class Launcher:
             raise LaunchError(str(err)) from err
         finally:
             launch.close()
-        self._spawn(self._pump_log(spec.name, process))
+        self._follow(spec.name, process)
         return process
 
     async def _prestart(self, spec: ServiceSpec) -> None:
@@ -382,36 +453,46 @@ class Launcher:
         await self._grants.revoke_for(instance.spec.name, f"{instance.spec.name} stopped")
         code = None
         if instance.process is not None:
-            code = await self._terminate_process(instance.process)
+            code = await self._terminate_process(instance.process, instance.spec.name)
         close_slot(instance)
         return code
 
-    async def _terminate_process(self, process: asyncio.subprocess.Process) -> int:
+    async def _terminate_process(self, process: asyncio.subprocess.Process, name: str) -> int:
+        """SIGTERM, STOP_GRACE_S, SIGKILL. Waits on the exit itself, not `process.wait()`,
+        which also waits for the end of the log pipe (held open by anything the child left)."""
         if process.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 process.terminate()
-            try:
-                await asyncio.wait_for(process.wait(), STOP_GRACE_S)
-            except TimeoutError:
-                with contextlib.suppress(ProcessLookupError):
-                    process.kill()
-                await process.wait()
+            if not await _exited(process, STOP_GRACE_S):
+                self._kill(name, process)
+                await _exited(process, REAP_S)
         return process.returncode if process.returncode is not None else -1
 
-    async def _pump_log(self, name: str, process: asyncio.subprocess.Process) -> None:
+    def _kill(self, name: str, process: asyncio.subprocess.Process) -> None:
+        if process.returncode is not None:
+            return
+        with contextlib.suppress(ProcessLookupError):
+            process.kill()
+            self.killed.append(f"{name} (pid {process.pid})")
+            log.error("SIGKILLed %s (pid %d): it did not stop in time", name, process.pid)
+
+    def _follow(self, name: str, process: asyncio.subprocess.Process) -> None:
+        """Keep the process for the stop, and pump its stderr to its log file and our stdout."""
+        self._children.append((name, process))
         assert process.stderr is not None
-        path = self._settings.log_dir / f"{name}.jsonl"
-        handle = self._log_files.get(name)
-        if handle is None:
-            handle = self._log_files[name] = path.open("a", buffering=1)
-        while line := await process.stderr.readline():
-            text = line.decode(errors="replace").rstrip("\n")
-            if not text.startswith("{"):
-                # A crash traceback or a library print: keep it, as a JSON line.
-                text = json.dumps({"service": name, "level": "error", "msg": text})
-            handle.write(text + "\n")
-            sys.stdout.write(text + "\n")
-        sys.stdout.flush()
+        output = self._log_files.get(name)
+        if output is None:
+            path = self._settings.log_dir / f"{name}.jsonl"
+            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o600)
+            output = LineWriter(
+                fd, _dropped_report(f"the log file {path}"), name=name, close_fd=True
+            )
+            output.start()
+            self._log_files[name] = output
+        outputs = [output, *([self._stdout] if self._stdout else [])]
+        pump = asyncio.ensure_future(LogPump(name, outputs).run(process.stderr))
+        self._pumps.add(pump)
+        pump.add_done_callback(self._pumps.discard)
 
     async def _start_mock_plc(self) -> None:
         if port_open(self._settings.plc_host, self._settings.plc_port):
@@ -427,7 +508,7 @@ class Launcher:
             stderr=asyncio.subprocess.PIPE,
             preexec_fn=_die_with_parent,
         )
-        self._spawn(self._pump_log("mockplc", self._mock))
+        self._follow("mockplc", self._mock)
         deadline = time.monotonic() + 15.0
         while time.monotonic() < deadline:
             if self._mock.returncode is not None:
@@ -457,27 +538,111 @@ class Launcher:
         tmp.replace(path)
 
 
+async def _exited(process: asyncio.subprocess.Process, timeout_s: float) -> bool:
+    """Whether the process exited within `timeout_s` (its returncode is set once reaped)."""
+    deadline = time.monotonic() + timeout_s
+    while process.returncode is None:
+        if time.monotonic() >= deadline:
+            return False
+        await asyncio.sleep(0.02)
+    return True
+
+
+def _dropped_report(where: str) -> Any:
+    """The JSON line a launcher output writes where it had to drop lines."""
+
+    def report(count: int) -> str:
+        return json.dumps(
+            {
+                "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + "Z",
+                "service": "launcher",
+                "level": "warning",
+                "logger": "cell.launcher",
+                "msg": f"{count} log lines dropped: {where} did not take them in time",
+                "dropped_lines": count,
+            }
+        )
+
+    return report
+
+
+class _ConsoleHandler(logging.Handler):
+    """The launcher's own warnings as plain lines on its stderr, through a LineWriter."""
+
+    def __init__(self, console: LineWriter) -> None:
+        super().__init__(logging.WARNING)
+        self._console = console
+
+    def emit(self, record: logging.LogRecord) -> None:
+        """Queue the message; never waits for stderr."""
+        try:
+            self._console.put(cut(record.getMessage(), 4_000))
+        except Exception:
+            self._console.put(f"cell run: a log record of {record.name} could not be formatted")
+
+
 async def run_until_signalled(settings: Settings) -> int:
-    """`cell run`: bring the cell up, print where it is, and run until SIGINT/SIGTERM."""
+    """`cell run`: bring the cell up, print where it is, and run until SIGINT/SIGTERM.
+
+    The first signal stops the cell gracefully within STOP_BOUND_S (SIGKILL for what is left),
+    a second one SIGKILLs at once. Returns EXIT_OK, EXIT_LAUNCH_FAILED or EXIT_KILLED."""
+    # Even our own stderr may stall (a terminal on hold, a pipe nobody reads): we must still
+    # pump the children's logs and stop on time, so what we say goes through a LineWriter too.
+    console = LineWriter(2, lambda n: f"cell run: {n} lines of ours dropped", name="stderr")
+    console.start()
+    handler = _ConsoleHandler(console)
+    logging.getLogger().addHandler(handler)
+    launcher = Launcher(settings)
     stop = asyncio.Event()
+    signals = 0
+
+    def on_signal() -> None:
+        nonlocal signals
+        signals += 1
+        if signals > 1:
+            console.put("cell run: a second signal: SIGKILL every process left")
+            launcher.kill_now()
+        stop.set()
+
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(signum, stop.set)
+        loop.add_signal_handler(signum, on_signal)
+    starting = asyncio.ensure_future(launcher.__aenter__())
+    stopped = asyncio.ensure_future(stop.wait())
+    code = EXIT_OK
     try:
-        async with Launcher(settings) as launcher:
-            print(
+        await asyncio.wait({starting, stopped}, return_when="FIRST_COMPLETED")
+        if not starting.done():
+            console.put("stopping the cell before it was ready ...")
+            starting.cancel()  # its clean-up stops what was started, within the same bound
+            with contextlib.suppress(asyncio.CancelledError, LaunchError):
+                await starting
+        else:
+            starting.result()
+            console.put(
                 f"cell ready in {launcher.ready_after_s:.1f} s: console "
                 f"{'https' if settings.web_tls_cert else 'http'}://{settings.web_host}:"
-                f"{settings.web_port}/  (not a safety function; Ctrl-C stops everything)",
-                file=sys.stderr,
-                flush=True,
+                f"{settings.web_port}/  (not a safety function; Ctrl-C stops everything)"
             )
-            await stop.wait()
-            print("stopping the cell ...", file=sys.stderr, flush=True)
+            await stopped
+            console.put("stopping the cell ...")
+            await launcher.aclose()
     except LaunchError as err:
-        print(f"cell run: {err}", file=sys.stderr)
-        return 1
-    return 0
+        console.put(f"cell run: {err}")
+        code = EXIT_LAUNCH_FAILED
+    finally:
+        stopped.cancel()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(signum)
+        if launcher.killed:
+            console.put(
+                f"cell run: stopped, but SIGKILLed {', '.join(launcher.killed)}: they did not "
+                f"stop in time (exit status {EXIT_KILLED})"
+            )
+            code = code or EXIT_KILLED
+        logging.getLogger().removeHandler(handler)
+        console.close(REAP_S)
+    return code
 
 
 def run_cell(settings: Settings) -> int:

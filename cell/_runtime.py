@@ -200,7 +200,8 @@ def run_service(
     if (build is None) == (prepare is None):
         raise TypeError("run_service takes either build or prepare")
     args = _parse_args(sys.argv[1:] if argv is None else argv)
-    configure_logging(name)
+    # Log lines wait in memory until the writer thread starts, once the process is confined.
+    logs = configure_logging(name, start=False)
     settings = Settings.from_json(Path(args.settings).read_text())
     # Confined before anything else runs: no capability, no thread, no connection yet.
     try:
@@ -208,6 +209,7 @@ def run_service(
     except UnconfinedRefused as unconfined:
         log.error("service %s cannot start: %s", name, unconfined)
         sys.exit(2)
+    logs.writer.start()
     refusals: list[ServiceStartError] = []
     try:
         try:

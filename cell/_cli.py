@@ -204,7 +204,7 @@ def _run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from cell._launcher import run_cell
+    from cell._launcher_run import run_cell
 
     return run_cell(settings)
 

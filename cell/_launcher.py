@@ -9,8 +9,9 @@ and it is restarted with backoff and fresh grants.
 This module runs the processes (spawn, watch, restart with backoff, terminate, log pump). The
 connection each service talks to is `cell._launcher_host`, the wrapping and cutting of grants
 `cell._launcher_grants`, the launcher's own ledger entries `cell._launcher_ledger`, the events
-it raises for the alarm service `cell._launcher_events` and the mock PLC's command line
-`cell._launcher_mockplc`.
+it raises for the alarm service `cell._launcher_events`, the mock PLC's command line
+`cell._launcher_mockplc`, the log pumps `cell._logpump` and `cell run` in the foreground (its
+signals and exit status) `cell._launcher_run`.
 """
 
 from __future__ import annotations
@@ -29,8 +30,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import capnp
-
 from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
 from cell._config import Settings
@@ -40,9 +39,7 @@ from cell._launcher_host import Instance, _Host
 from cell._launcher_ledger import LedgerQueue
 from cell._launcher_mockplc import mock_plc_argv, mock_plc_ports, port_open
 from cell._launcher_sockets import close_slot, open_listener, serve_slot
-from cell._logging import cut
-from cell._logpump import LogPump
-from cell._logwriter import LineWriter
+from cell._logpump import ChildLogs
 from cell._sandbox import ensure_state_folders, settings_for
 from cell._serviceusers import (
     ServiceUsersError,
@@ -63,11 +60,6 @@ STOP_GRACEFUL_S = 7.0
 STOP_BOUND_S = 10.0
 # After the SIGKILLs: how long the launcher waits for the processes and their log pipes to end.
 REAP_S = 1.0
-# `cell run`'s exit status: a clean stop, a cell that could not start, and a stop that had to
-# SIGKILL (a child that did not stop within its grace, or a second signal). 2: usage (`cell`).
-EXIT_OK = 0
-EXIT_LAUNCH_FAILED = 1
-EXIT_KILLED = 3
 BACKOFF_FIRST_S = 0.5
 BACKOFF_MAX_S = 30.0
 # A service that stayed up this long is considered healthy again; its backoff starts over.
@@ -113,10 +105,8 @@ class Launcher:
         self._stopping = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._ledger = LedgerQueue(self._up)
-        # Log outputs that never block: the launcher's stdout and one file per service.
-        self._stdout: LineWriter | None = None
-        self._log_files: dict[str, LineWriter] = {}
-        self._pumps: set[asyncio.Task[None]] = set()
+        # Each child's stderr, pumped to its log file and our stdout, never blocking.
+        self._logs = ChildLogs(settings.log_dir)
         # Every process spawned, by service name, so a stop can SIGKILL whatever is left.
         self._children: list[tuple[str, asyncio.subprocess.Process]] = []
         self._order: list[ServiceSpec] = list(table)
@@ -157,10 +147,7 @@ class Launcher:
                 out.write(settings_for(spec.name, self._settings).to_json())
         order = list(start_order() if self._table is AUTHORITY else self._table)
         self._order = order
-        self._stdout = LineWriter(
-            1, _dropped_report("the launcher's standard output"), name="stdout"
-        )
-        self._stdout.start()
+        self._logs.start()
         try:
             # Every service's process is spawned at once, so each loads its code while those
             # before it start; it connects only once its socket exists (see `_start`).
@@ -238,19 +225,12 @@ class Launcher:
         deadline = time.monotonic() + REAP_S
         for _name, process in self._children:
             await _exited(process, max(0.0, deadline - time.monotonic()))
-        if self._pumps:
-            # A pipe still open after its process is gone is held by something it started.
-            await asyncio.wait(set(self._pumps), timeout=max(0.0, deadline - time.monotonic()))
-        for pump in list(self._pumps):
-            pump.cancel()
+        await self._logs.drain(max(0.0, deadline - time.monotonic()))
 
     def _release(self) -> None:
         for instance in self._instances.values():
             close_slot(instance)
-        writers = [*self._log_files.values(), *([self._stdout] if self._stdout else [])]
-        deadline = time.monotonic() + REAP_S
-        for writer in writers:
-            writer.close(max(0.0, deadline - time.monotonic()))
+        self._logs.close(REAP_S)
         shutil.rmtree(self._run_dir, ignore_errors=True)
         with contextlib.suppress(FileNotFoundError):
             (self._settings.state_path / "run.json").unlink()
@@ -480,19 +460,7 @@ class Launcher:
         """Keep the process for the stop, and pump its stderr to its log file and our stdout."""
         self._children.append((name, process))
         assert process.stderr is not None
-        output = self._log_files.get(name)
-        if output is None:
-            path = self._settings.log_dir / f"{name}.jsonl"
-            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o600)
-            output = LineWriter(
-                fd, _dropped_report(f"the log file {path}"), name=name, close_fd=True
-            )
-            output.start()
-            self._log_files[name] = output
-        outputs = [output, *([self._stdout] if self._stdout else [])]
-        pump = asyncio.ensure_future(LogPump(name, outputs).run(process.stderr))
-        self._pumps.add(pump)
-        pump.add_done_callback(self._pumps.discard)
+        self._logs.follow(name, process.stderr)
 
     async def _start_mock_plc(self) -> None:
         if port_open(self._settings.plc_host, self._settings.plc_port):
@@ -546,105 +514,3 @@ async def _exited(process: asyncio.subprocess.Process, timeout_s: float) -> bool
             return False
         await asyncio.sleep(0.02)
     return True
-
-
-def _dropped_report(where: str) -> Any:
-    """The JSON line a launcher output writes where it had to drop lines."""
-
-    def report(count: int) -> str:
-        return json.dumps(
-            {
-                "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + "Z",
-                "service": "launcher",
-                "level": "warning",
-                "logger": "cell.launcher",
-                "msg": f"{count} log lines dropped: {where} did not take them in time",
-                "dropped_lines": count,
-            }
-        )
-
-    return report
-
-
-class _ConsoleHandler(logging.Handler):
-    """The launcher's own warnings as plain lines on its stderr, through a LineWriter."""
-
-    def __init__(self, console: LineWriter) -> None:
-        super().__init__(logging.WARNING)
-        self._console = console
-
-    def emit(self, record: logging.LogRecord) -> None:
-        """Queue the message; never waits for stderr."""
-        try:
-            self._console.put(cut(record.getMessage(), 4_000))
-        except Exception:
-            self._console.put(f"cell run: a log record of {record.name} could not be formatted")
-
-
-async def run_until_signalled(settings: Settings) -> int:
-    """`cell run`: bring the cell up, print where it is, and run until SIGINT/SIGTERM.
-
-    The first signal stops the cell gracefully within STOP_BOUND_S (SIGKILL for what is left),
-    a second one SIGKILLs at once. Returns EXIT_OK, EXIT_LAUNCH_FAILED or EXIT_KILLED."""
-    # Even our own stderr may stall (a terminal on hold, a pipe nobody reads): we must still
-    # pump the children's logs and stop on time, so what we say goes through a LineWriter too.
-    console = LineWriter(2, lambda n: f"cell run: {n} lines of ours dropped", name="stderr")
-    console.start()
-    handler = _ConsoleHandler(console)
-    logging.getLogger().addHandler(handler)
-    launcher = Launcher(settings)
-    stop = asyncio.Event()
-    signals = 0
-
-    def on_signal() -> None:
-        nonlocal signals
-        signals += 1
-        if signals > 1:
-            console.put("cell run: a second signal: SIGKILL every process left")
-            launcher.kill_now()
-        stop.set()
-
-    loop = asyncio.get_running_loop()
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(signum, on_signal)
-    starting = asyncio.ensure_future(launcher.__aenter__())
-    stopped = asyncio.ensure_future(stop.wait())
-    code = EXIT_OK
-    try:
-        await asyncio.wait({starting, stopped}, return_when="FIRST_COMPLETED")
-        if not starting.done():
-            console.put("stopping the cell before it was ready ...")
-            starting.cancel()  # its clean-up stops what was started, within the same bound
-            with contextlib.suppress(asyncio.CancelledError, LaunchError):
-                await starting
-        else:
-            starting.result()
-            console.put(
-                f"cell ready in {launcher.ready_after_s:.1f} s: console "
-                f"{'https' if settings.web_tls_cert else 'http'}://{settings.web_host}:"
-                f"{settings.web_port}/  (not a safety function; Ctrl-C stops everything)"
-            )
-            await stopped
-            console.put("stopping the cell ...")
-            await launcher.aclose()
-    except LaunchError as err:
-        console.put(f"cell run: {err}")
-        code = EXIT_LAUNCH_FAILED
-    finally:
-        stopped.cancel()
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            loop.remove_signal_handler(signum)
-        if launcher.killed:
-            console.put(
-                f"cell run: stopped, but SIGKILLed {', '.join(launcher.killed)}: they did not "
-                f"stop in time (exit status {EXIT_KILLED})"
-            )
-            code = code or EXIT_KILLED
-        logging.getLogger().removeHandler(handler)
-        console.close(REAP_S)
-    return code
-
-
-def run_cell(settings: Settings) -> int:
-    """Run the cell in this process until signalled; returns the exit status."""
-    return int(asyncio.run(capnp.run(run_until_signalled(settings))))

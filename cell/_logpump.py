@@ -13,9 +13,11 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from cell._logwriter import LineWriter
 
@@ -86,7 +88,10 @@ class LogPump:
                     self._line += piece
             if end < 0:
                 return
-            self._emit(bytes(self._line), self._cut_bytes)
+            try:
+                self._emit(bytes(self._line), self._cut_bytes)
+            except Exception as err:
+                self._failed("a line was lost; it reads on", err)
             self._line.clear()
             self._cut_bytes = 0
             start = end + 1
@@ -160,3 +165,69 @@ def _is_json_object(text: str) -> bool:
         return isinstance(json.loads(text), dict)
     except ValueError:
         return False
+
+
+class ChildLogs:
+    """The launcher's log plumbing: one pump per child, into the child's log file
+    (`<log_dir>/<name>.jsonl`) and the launcher's standard output, each a LineWriter."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self._log_dir = log_dir
+        self._stdout: LineWriter | None = None
+        self._files: dict[str, LineWriter] = {}
+        self._pumps: set[asyncio.Task[None]] = set()
+
+    def start(self) -> None:
+        """Open the launcher's standard output."""
+        self._stdout = LineWriter(
+            1, dropped_report("the launcher's standard output"), name="stdout"
+        )
+        self._stdout.start()
+
+    def follow(self, name: str, stderr: asyncio.StreamReader) -> None:
+        """Pump one child's stderr (a restarted service appends to the same file)."""
+        output = self._files.get(name)
+        if output is None:
+            path = self._log_dir / f"{name}.jsonl"
+            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o600)
+            output = LineWriter(
+                fd, dropped_report(f"the log file {path}"), name=name, close_fd=True
+            )
+            output.start()
+            self._files[name] = output
+        outputs = [output, *([self._stdout] if self._stdout else [])]
+        pump = asyncio.ensure_future(LogPump(name, outputs).run(stderr))
+        self._pumps.add(pump)
+        pump.add_done_callback(self._pumps.discard)
+
+    async def drain(self, timeout_s: float) -> None:
+        """Let the pumps read their pipes to the end, for up to `timeout_s`, then stop them."""
+        if self._pumps:
+            # A pipe still open after its process is gone is held by something it started.
+            await asyncio.wait(set(self._pumps), timeout=timeout_s)
+        for pump in list(self._pumps):
+            pump.cancel()
+
+    def close(self, timeout_s: float) -> None:
+        """Write what the outputs hold, for up to `timeout_s` in all."""
+        deadline = time.monotonic() + timeout_s
+        for writer in [*self._files.values(), *([self._stdout] if self._stdout else [])]:
+            writer.close(max(0.0, deadline - time.monotonic()))
+
+
+def dropped_report(where: str) -> Callable[[int], str]:
+    """The JSON line a launcher output writes where it had to drop lines."""
+
+    def report(count: int) -> str:
+        return json.dumps(
+            {
+                "ts": _now(),
+                "service": "launcher",
+                "level": "warning",
+                "logger": "cell.launcher",
+                "msg": f"{count} log lines dropped: {where} did not take them in time",
+                "dropped_lines": count,
+            }
+        )
+
+    return report

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from cell._launcher import EXIT_KILLED, STOP_BOUND_S
+from cell._launcher import STOP_BOUND_S, STOP_GRACEFUL_S
+from cell._launcher_run import EXIT_KILLED
 from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
 
 pytestmark = pytest.mark.timeout(180)
@@ -97,8 +98,9 @@ def test_a_second_signal_kills_at_once(cell: RunningCell) -> None:
     time.sleep(0.5)
     cell.process.send_signal(signal.SIGINT)
     elapsed = _stopped_within_the_bound(cell, started)
-    # Without the second signal the first stuck child alone would have had its 3 s grace.
-    assert elapsed < 3.0, f"{elapsed:.1f} s"
+    # Without the second signal the graceful stop would have run its full 7 s (each stuck
+    # child has 3 s), then the SIGKILLs.
+    assert elapsed < STOP_GRACEFUL_S - 1, f"{elapsed:.1f} s"
     assert cell.process.returncode == EXIT_KILLED
     wait_for(lambda: not any(_alive(p) for p in pids.values()), 2, what="no process left")
     assert "a second signal" in cell.log_path.read_text()

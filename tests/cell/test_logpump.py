@@ -89,6 +89,40 @@ async def test_lines_that_are_not_json_become_json_entries(tmp_path: Path) -> No
     assert all(len(line) <= LINE_BYTES for line in path.read_text().splitlines())
 
 
+class _BrokenOnce(LineWriter):
+    """An output whose first line fails, as a bug in the pump's output would."""
+
+    def put(self, line: str | bytes) -> bool:
+        if not getattr(self, "failed", False):
+            self.failed = True
+            raise RuntimeError("the output broke")
+        return super().put(line)
+
+
+async def test_an_error_in_the_output_is_logged_once_and_the_pump_reads_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "mes.jsonl"
+    output = _BrokenOnce(os.open(path, os.O_WRONLY | os.O_CREAT), _report, close_fd=True)
+    output.start()
+    code, pump = await _pump(
+        """
+        import sys
+        for i in range(3):
+            sys.stderr.write('{"msg": "line %d"}\\n' % i)
+        sys.stderr.write("x" * 2_000_000 + "\\n")
+        """,
+        output,
+    )
+    output.close()
+    assert code == 0
+    assert [e["msg"] for e in _entries(path)[:2]] == ["line 1", "line 2"]
+    assert _entries(path)[2]["cut_bytes"] == 2_000_000 - HEAD_BYTES
+    failures = [r for r in caplog.records if "log pump of gateways.mes failed" in r.getMessage()]
+    assert len(failures) == 1
+    assert pump.statistics()["errors"] == 1
+
+
 async def test_a_child_writing_faster_than_the_output_takes_never_blocks(tmp_path: Path) -> None:
     # The output is a pipe nobody reads until the child is done: the pump drops and counts.
     read_end, write_end = os.pipe()

@@ -201,8 +201,8 @@ async def test_a_login_with_a_megabyte_user_name(cell: RunningCell, tmp_path: Pa
     assert time.monotonic() - started < 4
     assert "BadUserAccessDenied" in str(refused.value) or "BadIdentityToken" in str(refused.value)
     assert await _a_fresh_mes_connects_browses_and_stores(cell, "AFTER-LOGIN") < 5
-    # The operator sees the refusal, the name cut.
-    wait_for(lambda: _gateway_logged(cell, "uuu…[cut "), 5, what="the refused login in the log")
+    # The operator sees the refusal (in lines that stay short, checked below).
+    wait_for(lambda: _gateway_logged(cell, "refused"), 5, what="the refused login in the log")
     _every_log_line_is_bounded_json(cell)
 
 

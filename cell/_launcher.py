@@ -55,8 +55,11 @@ log = logging.getLogger("cell.launcher")
 READY_TIMEOUT_S = 30.0
 # A stop: each process gets STOP_GRACE_S after its SIGTERM, the whole graceful stop at most
 # STOP_GRACEFUL_S; then every process left is SIGKILLed, so the cell is down within STOP_BOUND_S.
-STOP_GRACE_S = 3.0
+# Of the graceful stop, LEDGER_RESERVE_S is kept for the ledger and the mock PLC, which stop
+# last: a service that hangs before them costs them nothing.
+STOP_GRACE_S = 4.0
 STOP_GRACEFUL_S = 7.0
+LEDGER_RESERVE_S = 1.5
 STOP_BOUND_S = 10.0
 # After the SIGKILLs: how long the launcher waits for the processes and their log pipes to end.
 REAP_S = 1.0
@@ -111,6 +114,7 @@ class Launcher:
         self._children: list[tuple[str, asyncio.subprocess.Process]] = []
         self._order: list[ServiceSpec] = list(table)
         self._kill_now = asyncio.Event()
+        self._graceful_until = 0.0
         # What a stop had to SIGKILL: "name (pid N)", in the order killed.
         self.killed: list[str] = []
         # Processes spawned ahead of their turn at start-up, waiting for their socket.
@@ -179,6 +183,7 @@ class Launcher:
         self._stopping = True
         for task in list(self._tasks):
             task.cancel()
+        self._graceful_until = time.monotonic() + STOP_GRACEFUL_S
         graceful = asyncio.ensure_future(self._stop_gracefully())
         kill_now = asyncio.ensure_future(self._kill_now.wait())
         try:
@@ -209,7 +214,7 @@ class Launcher:
                 continue
             if spec.name == AUDIT:
                 await self._ledger.record("launcher.stop", "ok", {"services": len(self._instances)})
-            code = await self._terminate(instance)
+            code = await self._terminate(instance, 0.0 if spec.name == AUDIT else LEDGER_RESERVE_S)
             if spec.name != AUDIT:
                 await self._ledger.record(
                     "service.stop", "ok", {"service": spec.name, "exit_code": code}
@@ -428,22 +433,28 @@ class Launcher:
                 log.error("restart failed: %s", err, extra={"service_name": name})
                 delay = min(delay * 2, self._backoff_max_s)
 
-    async def _terminate(self, instance: Instance) -> int | None:
+    async def _terminate(self, instance: Instance, reserve_s: float = 0.0) -> int | None:
         self._up[instance.spec.name].clear()
         await self._grants.revoke_for(instance.spec.name, f"{instance.spec.name} stopped")
         code = None
         if instance.process is not None:
-            code = await self._terminate_process(instance.process, instance.spec.name)
+            code = await self._terminate_process(instance.process, instance.spec.name, reserve_s)
         close_slot(instance)
         return code
 
-    async def _terminate_process(self, process: asyncio.subprocess.Process, name: str) -> int:
-        """SIGTERM, STOP_GRACE_S, SIGKILL. Waits on the exit itself, not `process.wait()`,
+    async def _terminate_process(
+        self, process: asyncio.subprocess.Process, name: str, reserve_s: float = 0.0
+    ) -> int:
+        """SIGTERM, STOP_GRACE_S (in a stop: no longer than leaves `reserve_s` of the graceful
+        stop to what comes after), SIGKILL. Waits on the exit itself, not `process.wait()`,
         which also waits for the end of the log pipe (held open by anything the child left)."""
+        grace_s = STOP_GRACE_S
+        if self._stopping:
+            grace_s = min(grace_s, self._graceful_until - reserve_s - time.monotonic())
         if process.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 process.terminate()
-            if not await _exited(process, STOP_GRACE_S):
+            if not await _exited(process, max(0.0, grace_s)):
                 self._kill(name, process)
                 await _exited(process, REAP_S)
         return process.returncode if process.returncode is not None else -1

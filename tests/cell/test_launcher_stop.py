@@ -99,7 +99,7 @@ def test_a_second_signal_kills_at_once(cell: RunningCell) -> None:
     cell.process.send_signal(signal.SIGINT)
     elapsed = _stopped_within_the_bound(cell, started)
     # Without the second signal the graceful stop would have run its full 7 s (each stuck
-    # child has 3 s), then the SIGKILLs.
+    # child has 4 s), then the SIGKILLs.
     assert elapsed < STOP_GRACEFUL_S - 1, f"{elapsed:.1f} s"
     assert cell.process.returncode == EXIT_KILLED
     wait_for(lambda: not any(_alive(p) for p in pids.values()), 2, what="no process left")

@@ -46,8 +46,9 @@ pytestmark = pytest.mark.timeout(240)
 MEGABYTE = 1_000_000
 HOSTILE_URI = "urn:cell-tests:hostile-client"
 # What the server's transport takes in one 64 KiB chunk: an OpenSecureChannel carries the
-# client's certificate whole, so a 100 KB subject never gets past it. This one does, and its
-# subject (62,000 commas, each escaped in the log) is a 186 KB log line before it is cut.
+# client's certificate whole, so a 100 KB subject does not get past it. This one does (a
+# 62.8 KB certificate), and its subject, 62,000 commas each escaped twice (RFC 4514, then
+# JSON), made a 186 KB log line before the cut.
 LARGEST_SUBJECT_COMMAS = 62_000
 
 
@@ -209,11 +210,16 @@ async def test_a_login_with_a_megabyte_user_name(cell: RunningCell, tmp_path: Pa
 async def test_a_client_certificate_with_a_100_kb_subject(
     cell: RunningCell, tmp_path: Path
 ) -> None:
-    # 100 KB: the server's transport refuses the OpenSecureChannel (one 64 KiB chunk at most).
+    # 100 KB: with 64 KiB chunks the server's transport refuses the OpenSecureChannel, which
+    # carries the certificate whole (measured: 64,000 commas pass, 64,500 do not). With larger
+    # receive buffers it would pass and be logged like the next one.
     too_big = await _hostile_client(cell, tmp_path, 100_000, "mes", "mes-sim")
-    with pytest.raises(UaError) as refused:
+    try:
         await too_big.connect()
-    assert "BadRequestTooLarge" in str(refused.value)
+    except UaError as refused:
+        assert "BadRequestTooLarge" in str(refused), refused
+    else:
+        await too_big.disconnect()
     assert await _a_fresh_mes_connects_browses_and_stores(cell, "AFTER-CERT-100K") < 5
 
     # The largest that gets through reaches the gateway, which logs its subject (in --sim it

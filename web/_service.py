@@ -3,6 +3,7 @@ services that decide them, and serves the console."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator, Generator
@@ -201,7 +202,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         ssl_keyfile=settings.web_tls_key if tls else None,
     )
     server = _EmbeddedServer(config)
-    serving = context.tasks.create_task(server.serve())
+    # Not one of the service's tasks, which a stop cancels before this context exits: uvicorn
+    # is ended by `should_exit` below and shuts its lifespan down cleanly, not by a cancel.
+    serving = asyncio.ensure_future(server.serve())
     while not server.started:
         if serving.done():
             raise RuntimeError(
@@ -215,5 +218,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         yield Exports()
     finally:
         server.should_exit = True
-        with contextlib.suppress(Exception):
-            await serving
+        # At a stop the runtime has cancelled `serving` already: awaiting it would raise that
+        # cancellation here (a traceback and exit status 1); wait for its end instead.
+        await asyncio.wait({serving})
+        if not serving.cancelled():
+            with contextlib.suppress(Exception):
+                serving.result()

@@ -26,8 +26,8 @@ class _Dropped:
 
     __slots__ = ("count",)
 
-    def __init__(self) -> None:
-        self.count = 1
+    def __init__(self, count: int) -> None:
+        self.count = count
 
 
 class LineWriter:
@@ -113,9 +113,7 @@ class LineWriter:
         if isinstance(last, _Dropped):
             last.count += count
         else:
-            marker = _Dropped()
-            marker.count = count
-            self._queue.append(marker)
+            self._queue.append(_Dropped(count))
 
     def _run(self) -> None:
         while True:

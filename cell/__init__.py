@@ -92,6 +92,7 @@ from cell._clock import Clock, FakeClock, SystemClock
 from cell._config import ConfigError, ProgramSpec, Settings, load_settings
 from cell._errors import CapabilityError, CapabilityRevoked, RemoteFailure, ServiceUnavailable
 from cell._feed import Feed
+from cell._identifiers import identifier_problem
 from cell._jobcaps import (
     JobOrdersClient,
     JobOrdersHandler,
@@ -252,6 +253,7 @@ __all__ = [
     "UserInfo",
     "UserListing",
     "alarm_actions_minter",
+    "identifier_problem",
     "job_orders_minter",
     "journal_csv",
     "load_settings",

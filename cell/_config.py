@@ -114,6 +114,9 @@ class Settings:
     # The `[mes.certificate_users]` table (SHA-256 thumbprint -> {name, role}), as JSON, for the
     # MES gateway: which X.509 user certificates log in to OPC UA as whom.
     mes_certificate_users_json: str = ""
+    # `[sim] jobs_submit_delay_s` (the simulator only, for tests of a slow jobs service): the
+    # jobs service waits this long before it stores a submitted job order. Refused outside --sim.
+    sim_jobs_submit_delay_s: float = 0.0
 
     @property
     def state_path(self) -> Path:
@@ -167,6 +170,7 @@ _TOML_SECTIONS = {
         "opcua_user_file": "plc_opcua_user_file",
     },
     "security": {"allow_unconfined": "security_allow_unconfined"},
+    "sim": {"jobs_submit_delay_s": "sim_jobs_submit_delay_s"},
     "mockplc": {
         "opcua_port": "mockplc_opcua_port",
         "control": "mockplc_control",
@@ -394,6 +398,12 @@ def _check(settings: Settings) -> None:
         )
     if not settings.security_confine and not settings.sim:
         raise ConfigError("--unconfined is for the simulator only (cell run --sim --unconfined)")
+    if settings.sim_jobs_submit_delay_s and not settings.sim:
+        raise ConfigError("[sim] jobs_submit_delay_s is for the simulator only (cell run --sim)")
+    if not 0 <= settings.sim_jobs_submit_delay_s <= 30:
+        raise ConfigError(
+            f"[sim] jobs_submit_delay_s: {settings.sim_jobs_submit_delay_s} outside 0..30"
+        )
     if not 5 <= settings.poll_period_ms <= 1000:
         raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
 

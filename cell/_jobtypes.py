@@ -150,15 +150,19 @@ class TransitionResult:
 
 @dataclass(frozen=True, slots=True)
 class JobOrderLimits:
-    """What the jobs service accepts in a job order; the web form and the MES bridge show them."""
+    """What the jobs service accepts in a job order; the web form and the MES bridge show them.
 
-    id_max_chars: int = 64
+    Text limits count UTF-8 bytes (an ASCII character is one byte; "é" two, "😀" four), so a job
+    order's encoding has a bound, and so has the MES's JobOrderList of `job_orders_max` of them:
+    the MES server sizes its transport from these (gateways/mes/_transport.py)."""
+
+    id_max_bytes: int = 64
     runs_planned_max: int = 100_000
     priority_min: int = -32_768  # ISA-95 Priority is an Int16
     priority_max: int = 32_767
-    name_max_chars: int = 200
+    name_max_bytes: int = 200
     parameters_max: int = 32
-    parameter_text_max_chars: int = 256
+    parameter_text_max_bytes: int = 256
     # MaxDownloadableJobOrders: the job orders the cell keeps in its list at once.
     job_orders_max: int = 1000
 

@@ -33,8 +33,11 @@ class JobOrderControl:
         programs: Iterable[ProgramSpec],
         clock: Clock,
         fault_resets: FaultResetAsker | None = None,
+        submit_delay_s: float = 0.0,
     ) -> None:
         self._book = book
+        # A test hook (`[sim] jobs_submit_delay_s`, the simulator only): a slow jobs service.
+        self._submit_delay_s = submit_delay_s
         self._sequencer = sequencer
         self._fault_resets = fault_resets
         # The cell's programs from its settings, number to name; a refusal names them.
@@ -44,6 +47,8 @@ class JobOrderControl:
     async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
         """Store (start=False) or StoreAndStart (start=True) a job order."""
         transition = Transition.STORE_AND_START if start else Transition.STORE
+        if self._submit_delay_s > 0:
+            await self._clock.sleep(self._submit_delay_s)
         problem = self._request_problem(actor, order)
         if not problem.ok:
             return self._book.record_refusal(actor, transition, _id_of(order), problem)

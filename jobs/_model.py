@@ -7,7 +7,7 @@ import unicodedata
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from cell import Actor
+from cell import Actor, identifier_problem
 from cell._jobtypes import (
     JOB_ORDER_LIMITS,
     JobOrder,
@@ -124,16 +124,22 @@ def _control_character(text: str) -> str:
 
 
 def _text_problem(
-    value: object, field_name: str, max_chars: int, *, required: bool = False
+    value: object,
+    field_name: str,
+    max_length: int,
+    *,
+    required: bool = False,
+    utf8_bytes: bool = False,
 ) -> TransitionResult | None:
     if not isinstance(value, str):
         return _invalid(f"{field_name} must be text, not {type(value).__name__}", field_name)
     if required and not value:
         return _invalid(f"{field_name} is required", field_name)
-    if len(value) > max_chars:
+    length = len(value.encode("utf-8", "surrogatepass")) if utf8_bytes else len(value)
+    if length > max_length:
+        unit = "bytes of UTF-8" if utf8_bytes else "characters"
         return _invalid(
-            f"{field_name} has {len(value)} characters; at most {max_chars} are allowed",
-            field_name,
+            f"{field_name} has {length} {unit}; at most {max_length} are allowed", field_name
         )
     control = _control_character(value)
     if control:
@@ -142,7 +148,9 @@ def _text_problem(
 
 
 def _id_problem(value: object, limits: JobOrderLimits) -> TransitionResult | None:
-    problem = _text_problem(value, "job_order_id", limits.id_max_chars, required=True)
+    problem = _text_problem(
+        value, "job_order_id", limits.id_max_bytes, required=True, utf8_bytes=True
+    )
     if problem is not None:
         return problem
     assert isinstance(value, str)
@@ -153,6 +161,9 @@ def _id_problem(value: object, limits: JobOrderLimits) -> TransitionResult | Non
         )
     if value != value.strip():
         return _invalid("job_order_id must not begin or end with a space", "job_order_id")
+    problem_text = identifier_problem(value)
+    if problem_text:
+        return _invalid(f"job_order_id {problem_text}", "job_order_id")
     return None
 
 
@@ -177,7 +188,7 @@ def _parameter_problems(parameters: object, limits: JobOrderLimits) -> list[Tran
         ]
     problems: list[TransitionResult] = []
     first_index: dict[str, int] = {}
-    text_max = limits.parameter_text_max_chars
+    text_max = limits.parameter_text_max_bytes
     for index, parameter in enumerate(parameters):
         where = f"parameters[{index}]"
         if not isinstance(parameter, JobParameter):
@@ -185,7 +196,11 @@ def _parameter_problems(parameters: object, limits: JobOrderLimits) -> list[Tran
             continue
         for name, required in (("key", True), ("value", False), ("unit", False)):
             problem = _text_problem(
-                getattr(parameter, name), f"{where}.{name}", text_max, required=required
+                getattr(parameter, name),
+                f"{where}.{name}",
+                text_max,
+                required=required,
+                utf8_bytes=True,
             )
             if problem is not None:
                 problems.append(problem)
@@ -245,7 +260,7 @@ def order_problems(
             add(_invalid("end_time_ns must be after start_time_ns", "end_time_ns"))
         elif order.end_time_ns <= now_wall_ns:
             add(_invalid("end_time_ns has already passed", "end_time_ns"))
-    add(_text_problem(order.name, "name", limits.name_max_chars))
+    add(_text_problem(order.name, "name", limits.name_max_bytes, utf8_bytes=True))
     problems.extend(_parameter_problems(order.parameters, limits))
     return problems
 

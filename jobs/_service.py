@@ -127,6 +127,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                 context.settings.programs,
                 context.clock,
                 fault_resets=FaultResetAsker(approvals),
+                submit_delay_s=context.settings.sim_jobs_submit_delay_s
+                if context.settings.sim
+                else 0.0,
             )
             stats = store.statistics()
             log.info(

@@ -38,7 +38,7 @@ def _check_job_id(value: str) -> str:
 JobId = Annotated[
     str,
     Field(
-        min_length=1, max_length=LIMITS.id_max_chars, description="The job order id (jobOrderId)."
+        min_length=1, max_length=LIMITS.id_max_bytes, description="The job order id (jobOrderId)."
     ),
     AfterValidator(_check_job_id),
 ]
@@ -56,9 +56,9 @@ class _Response(BaseModel):
 class ParameterIn(_Request):
     """A free job order parameter (ISA-95), the value as text."""
 
-    key: Annotated[str, Field(min_length=1, max_length=LIMITS.parameter_text_max_chars)]
-    value: Annotated[str, Field(max_length=LIMITS.parameter_text_max_chars)]
-    unit: Annotated[str, Field(max_length=LIMITS.parameter_text_max_chars)] = ""
+    key: Annotated[str, Field(min_length=1, max_length=LIMITS.parameter_text_max_bytes)]
+    value: Annotated[str, Field(max_length=LIMITS.parameter_text_max_bytes)]
+    unit: Annotated[str, Field(max_length=LIMITS.parameter_text_max_bytes)] = ""
 
 
 class JobIn(_Request):
@@ -74,7 +74,7 @@ class JobIn(_Request):
         Field(ge=LIMITS.priority_min, le=LIMITS.priority_max, description="Higher runs first."),
     ] = 0
     name: Annotated[
-        str, Field(max_length=LIMITS.name_max_chars, description="A name for people.")
+        str, Field(max_length=LIMITS.name_max_bytes, description="A name for people.")
     ] = ""
     parameters: Annotated[list[ParameterIn], Field(max_length=LIMITS.parameters_max)] = []
     start: bool = Field(

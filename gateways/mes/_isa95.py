@@ -8,13 +8,24 @@ JobOrderList, the JobOrderResponseList and the status events (DESIGN §9).
 
 from __future__ import annotations
 
+import re
+import unicodedata
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from asyncua import ua
 
-from cell import JobOrder, JobParameter, JobResult, JobState, JobStatus, JobSubstate, Refusal
+from cell import (
+    JobOrder,
+    JobParameter,
+    JobResult,
+    JobState,
+    JobStatus,
+    JobSubstate,
+    Refusal,
+    identifier_problem,
+)
 
 # ReturnStatus bits (OPC 10031-4 Annex B.2): bit 0 no error, 1 unknown job order id, 3 invalid
 # job order status, 4 unable to accept, 32 invalid request; 33..63 are ours.
@@ -23,9 +34,13 @@ RS_UNKNOWN_ID = 1 << 1
 RS_INVALID_STATE = 1 << 3
 RS_UNABLE_TO_ACCEPT = 1 << 4
 RS_INVALID_REQUEST = 1 << 32
-# Ours: the jobs service did not answer in time; the request may still take effect, so the MES
-# should follow JobOrderList and the status events rather than retry blindly.
+# Ours, never alone: with bit 4, the jobs service did not answer within the client's request
+# timeout and a transition other than Store may still take effect, so the MES should follow
+# JobOrderList and the status events rather than retry blindly. (A Store that was not answered
+# in time is answered bit 4 alone: the gateway withdraws the job if it is stored after all.)
 RS_NO_ANSWER_IN_TIME = 1 << 33
+# A program id as WorkMaster lists them: the number in ASCII digits, no leading zero.
+_PROGRAM_ID = re.compile(r"[1-9][0-9]{0,4}")
 
 RUNS_PLANNED = "RunsPlanned"
 RUNS_COMPLETED = "RunsCompleted"
@@ -130,28 +145,54 @@ def _parameter_text(value: object) -> str:
     return text if text is not None else str(inner)
 
 
+def canonical_id(text: str) -> str:
+    """An id as the MES sent it, in Unicode normal form NFC: the form the cell keeps ids in, so
+    an MES that sends the same id decomposed (NFD) names the same job."""
+    return unicodedata.normalize("NFC", text)
+
+
+def _program_of(program_id: object) -> int | OrderProblem:
+    """The program number a WorkMaster ID names: ASCII digits, no leading zero ("2", not "02"
+    nor an Arabic-Indic or a fullwidth two), as WorkMaster lists them; anything else names no
+    program of the cell."""
+    if isinstance(program_id, str) and _PROGRAM_ID.fullmatch(program_id):
+        return int(program_id)
+    detail = f"WorkMasterID[0].ID {program_id!r} is not one of WorkMaster's IDs"
+    if isinstance(program_id, str) and program_id.isdecimal():
+        if not program_id.isascii():
+            detail += ': a program is named by its number in ASCII digits, such as "1"'
+        elif program_id.startswith("0") and int(program_id) > 0:
+            detail += (
+                ": a program is named by its number without leading zeros, as WorkMaster "
+                f'lists them (such as "{int(program_id)}")'
+            )
+    return OrderProblem(detail, "WorkMasterID")
+
+
 def order_from_isa95(job_order: Any) -> JobOrder | OrderProblem:
     """The cell's JobOrder for an ISA95JobOrderDataType, or why it cannot be one.
 
-    The program is `WorkMasterID[0].ID` ("1", "2", ...), runs planned the parameter
-    `RunsPlanned` (UInt32; 1 when absent), the name the parameter `JobName` or else the first
-    Description. Other parameters are kept as text. Business limits (known program, id length,
-    ranges) are the jobs service's to check.
+    The id is taken in NFC (`canonical_id`) and must be of one script (cell.identifier_problem);
+    the program is `WorkMasterID[0].ID` ("1", "2", ...: `_program_of`), runs planned the
+    parameter `RunsPlanned` (UInt32; 1 when absent), the name the parameter `JobName` or else
+    the first Description. Other parameters are kept as text, their IDs in NFC. Business
+    limits (known program, id length, ranges) are the jobs service's to check.
     """
     job_order_id = job_order.JobOrderID
     if not isinstance(job_order_id, str) or not job_order_id:
         return OrderProblem("JobOrderID is required", "JobOrderID")
+    job_order_id = canonical_id(job_order_id)
+    mixed = identifier_problem(job_order_id)
+    if mixed:
+        return OrderProblem(f"JobOrderID {job_order_id!r} {mixed}", "JobOrderID")
     masters = job_order.WorkMasterID or []
     if len(masters) != 1:
         return OrderProblem(
             f"WorkMasterID must name exactly one program, not {len(masters)}", "WorkMasterID"
         )
-    program_id = masters[0].ID
-    if not isinstance(program_id, str) or not program_id.isdecimal() or len(program_id) > 5:
-        return OrderProblem(
-            f'WorkMasterID[0].ID {program_id!r} is not a program id such as "1"',
-            "WorkMasterID",
-        )
+    program = _program_of(masters[0].ID)
+    if isinstance(program, OrderProblem):
+        return program
     runs_planned = 1
     name = _text_of(job_order.Description) or ""
     parameters: list[JobParameter] = []
@@ -160,6 +201,7 @@ def order_from_isa95(job_order: Any) -> JobOrder | OrderProblem:
         key = parameter.ID
         if not isinstance(key, str) or not key:
             return OrderProblem("every JobOrderParameter needs an ID", "JobOrderParameters")
+        key = canonical_id(key)
         if key in seen:
             return OrderProblem(f"JobOrderParameter {key} is given twice", key)
         seen.add(key)
@@ -182,7 +224,7 @@ def order_from_isa95(job_order: Any) -> JobOrder | OrderProblem:
     priority = job_order.Priority if isinstance(job_order.Priority, int) else 0
     return JobOrder(
         job_order_id=job_order_id,
-        program=int(program_id),
+        program=program,
         runs_planned=runs_planned,
         priority=priority,
         start_time_ns=_ns(job_order.StartTime),

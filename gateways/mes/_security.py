@@ -21,8 +21,9 @@ The contract the server module codes against:
       `cell certs trust` moves it to `trusted/`; in `--sim` it is trusted on first use. A
       certificate an administrator rejected stays rejected, in `--sim` too;
     - session timeout at most `[opcua] session_timeout_s`, 60 s by default
-      (`iserver.max_session_timeout_ms`), and lowered message, chunk, connection, subscription
-      and monitored-item limits (notes/opcua-asyncua.md §6);
+      (`iserver.max_session_timeout_ms`), and lowered connection, subscription and
+      monitored-item limits (notes/opcua-asyncua.md §6; the message and chunk limits are sized
+      by gateways/mes/_transport.py);
     - a permission ruleset: Read, Browse, subscriptions and monitored items for every logged-in
       user; Call only as `may_call` allows; Write, HistoryUpdate, AddNodes, DeleteNodes,
       AddReferences, DeleteReferences and TransferSubscriptions refused for everyone. A refusal
@@ -111,7 +112,6 @@ import logging
 from pathlib import Path
 
 from asyncua import Server, ua
-from asyncua.common.connection import TransportLimits
 
 from cell import Clock, ServiceStartError, Settings, SystemClock
 from cell._certs import CertificateError, CertificateStore, application_uri_of
@@ -177,13 +177,7 @@ def _lower_limits(server: Server, session_timeout_s: int) -> None:
     iserver.max_keep_alive_count = 200
     iserver.max_monitored_item_queue_size = 1_000
     iserver.max_unacked_messages_per_subscription = 200
-    # 4 MiB a message in 64 KiB chunks: JobOrderList answers are far smaller (issue #1962).
-    server.limits = TransportLimits(
-        max_recv_buffer=65535,
-        max_send_buffer=65535,
-        max_chunk_count=64,
-        max_message_size=4 * 1024 * 1024,
-    )
+    # The transport limits (message size, chunks) are gateways/mes/_transport.py's.
 
 
 async def configure_security(

@@ -1,15 +1,19 @@
 """The OPC UA server for the plant MES: Machinery Job Management on ISA-95 Job Control V2.
 
 The methods of JobOrderControl and JobOrderResults check their own arguments (asyncua checks
-nothing: notes §4.2), map onto the JobOrders and JobResults capabilities and answer within
-milliseconds: asyncua serves one request at a time per connection (notes §4.6), so every call to
-the jobs service is bounded by `CALL_TIMEOUT_S`, and a call that outlives it is answered
-UNCERTAIN with ReturnStatus bits 4 and 33 while it goes on in the background (its outcome is
-logged and shows in JobOrderList and the status events). Who may call what is the security
-side's (gateways/mes/_users.py: `may_call`, the caller from `current_user`), and the caller
-is the actor the jobs service records. StoreAndStart and Start make the jobs service ask for an
-operator's approval; nothing here moves the cell, and this process never
-talks to the PLC: the vendor Stop goes through the `stop` capability.
+nothing: notes §4.2), map onto the JobOrders and JobResults capabilities and answer with what
+the jobs service answered: each Call runs in its connection's own lane (gateways/mes/_callgate.py)
+while the connection's other requests go on, so a call waits for the jobs service up to the
+client's own request timeout (`answer_wait_s`: the Call's TimeoutHint less a margin, capped; a
+default when the hint is 0), not a fixed few milliseconds. A call that outlives that is
+answered UNCERTAIN with bit 4 while it goes on in the background (its outcome logged and shown
+in JobOrderList and the status events): a Store or StoreAndStart stored after all is withdrawn
+(Cancel, as the same actor, with the reason recorded) so the MES never has a job it was told
+was refused; any other transition adds bit 33 (it may still take effect). Who may call what is
+the security side's (gateways/mes/_users.py: `may_call`, the caller from `current_user`), and
+the caller is the actor the jobs service records. StoreAndStart and Start make the jobs service
+ask for an operator's approval; nothing here moves the cell, and this process never talks to
+the PLC: the vendor Stop goes through the `stop` capability.
 
 JobOrderList, JobOrderResponseList and the ISA95JobOrderStatusEventType events (one per new
 entry of a job's history, its removal by Cancel or Clear included) come from the JobOrders
@@ -38,7 +42,7 @@ from typing import Any, TypeVar
 
 from asyncua import Node, Server, ua
 
-from cell import Actor, Clock, JobStatus, Settings
+from cell import JOB_ORDER_LIMITS, Actor, Clock, JobStatus, Settings
 from gateways.mes import _isa95 as isa95
 from gateways.mes._addressspace import (
     RECEIVER_METHODS,
@@ -47,6 +51,7 @@ from gateways.mes._addressspace import (
     build_address_space,
 )
 from gateways.mes._arguments import _expected_inputs, check_arguments
+from gateways.mes._callgate import CallGate, has_invalid_utf8, request_timeout_hint_s
 from gateways.mes._cellstate import _CellStateWriter
 from gateways.mes._conditions import AlarmsPort, ConditionManager
 from gateways.mes._jobfeed import JobEvent, JobFeed
@@ -54,6 +59,7 @@ from gateways.mes._jobmethods import _TRANSITIONS, JobsPort, _JobOrderMethods
 from gateways.mes._nodesets import import_nodesets
 from gateways.mes._security import configure_security
 from gateways.mes._securityledger import Recorder
+from gateways.mes._transport import transport_limits
 from gateways.mes._users import IdentityPort, current_user, may_call
 from gateways.mes._vendormethods import StopPort, _VendorMethods
 
@@ -61,16 +67,32 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 SERVICE = "gateways.mes"
-# A method answers within this long even when the jobs service is stuck; a read queued behind
-# it on the same connection waits no longer than this (the issue's must-hold is 100 ms).
-CALL_TIMEOUT_S = 0.05
-# A call that outlived CALL_TIMEOUT_S is given this long in the background, then cancelled.
+# How long a method waits for the jobs service: the client's TimeoutHint less a margin (a
+# quarter of it, at most ANSWER_MARGIN_MAX_S) so the answer is on the wire before the client
+# gives up; ANSWER_WAIT_DEFAULT_S when the client sent no hint, never beyond ANSWER_WAIT_MAX_S.
+ANSWER_WAIT_DEFAULT_S = 5.0
+ANSWER_WAIT_MAX_S = 30.0
+ANSWER_MARGIN_MAX_S = 1.0
+# A call that outlived its wait is given this long in the background, then cancelled.
 LATE_ANSWER_S = 10.0
 # Calls still waiting in the background beyond which new ones are refused at once.
 LATE_CALLS_MAX = 32
 
 
 # -- the server -----------------------------------------------------------------------------
+
+
+def _invalid_utf8(inputs: tuple[ua.Variant, ...]) -> ua.CallMethodResult | None:
+    """BadInvalidArgument, naming the arguments, when a string argument was not valid UTF-8."""
+    results = [
+        ua.StatusCode(ua.StatusCodes.BadInvalidArgument) if has_invalid_utf8(v) else ua.StatusCode()
+        for v in inputs
+    ]
+    if all(r.is_good() for r in results):
+        return None
+    return ua.CallMethodResult(
+        StatusCode=ua.StatusCode(ua.StatusCodes.BadInvalidArgument), InputArgumentResults=results
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +118,14 @@ async def _build_model(server: Server, settings: Settings, nodeset_folder: Path)
     server.set_endpoint(endpoint_of(settings))
     await import_nodesets(server, nodeset_folder)
     return MesModel(server, await build_address_space(server, settings))
+
+
+def answer_wait_s(timeout_hint_s: float) -> float:
+    """How long a method waits for the jobs service, for a Call with this TimeoutHint."""
+    if timeout_hint_s <= 0:
+        return ANSWER_WAIT_DEFAULT_S
+    margin = min(ANSWER_MARGIN_MAX_S, timeout_hint_s / 4)
+    return min(ANSWER_WAIT_MAX_S, timeout_hint_s - margin)
 
 
 def endpoint_of(settings: Settings) -> str:
@@ -133,6 +163,8 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
         self._server = model.server if model is not None else Server()
         self._nodes: MesNodes | None = None
         self._late: set[asyncio.Task[Any]] = set()
+        self._gate = CallGate()
+        self._shown: dict[tuple[str, int], tuple[JobStatus, Any, Any]] = {}
         self._feed = JobFeed(jobs, self, clock)
         self._event: Any = None
         self._alarms = alarms
@@ -182,12 +214,25 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
         await configure_security(
             server, self._settings, self._identity, record=self._record, clock=self._clock
         )
+        sizing = transport_limits(self._nodes.ns.isa95)
+        server.limits = sizing.limits
+        log.info(
+            "OPC UA transport: messages up to %d MiB in %d chunks of %d bytes "
+            "(JobOrderList of %d job orders at the field limits: %.1f MiB)",
+            sizing.limits.max_message_size // (1024 * 1024),
+            sizing.limits.max_chunk_count,
+            sizing.limits.max_send_buffer,
+            JOB_ORDER_LIMITS.job_orders_max,
+            sizing.job_order_list_bytes / (1024 * 1024),
+        )
+        self._gate.install_on(server.iserver)
         await server.start()
 
     async def stop(self) -> None:
         """Stop listening; cancel the calls still waiting in the background."""
         for task in list(self._late):
             task.cancel()
+        await self._gate.aclose()
         if self._conditions is not None:
             self._conditions.stop()
         with contextlib.suppress(Exception):
@@ -243,10 +288,24 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
         async def call(parent: ua.NodeId, *inputs: ua.Variant) -> Any:
             if parent != owner_id:
                 return ua.StatusCode(ua.StatusCodes.BadMethodInvalid)
-            if not may_call(current_user(), rule_name):
+            user = current_user()
+            if not may_call(user, rule_name):
+                log.warning(
+                    "%s refused for %s: the role may not call it (BadUserAccessDenied)",
+                    name,
+                    user.name if user is not None else "no user",
+                    extra={"method": name, "status": "BadUserAccessDenied"},
+                )
                 return ua.StatusCode(ua.StatusCodes.BadUserAccessDenied)
-            wrong = check_arguments(inputs, expected)
+            wrong = check_arguments(inputs, expected) or _invalid_utf8(inputs)
             if wrong is not None:
+                log.warning(
+                    "%s refused for %s: arguments do not fit (%s)",
+                    name,
+                    user.name if user is not None else "no user",
+                    wrong.StatusCode.name,
+                    extra={"method": name, "status": wrong.StatusCode.name},
+                )
                 return wrong
             return await handler(*(v.Value for v in inputs))
 
@@ -268,14 +327,21 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
 
     # -- bounded calls ----------------------------------------------------------------------
 
-    async def _bounded(self, what: str, call: Coroutine[Any, Any, T]) -> T:
-        """`call`'s answer if it comes within CALL_TIMEOUT_S; TimeoutError otherwise, the call
-        going on in the background (bounded by LATE_ANSWER_S, outcome logged)."""
+    async def _bounded(
+        self,
+        what: str,
+        call: Coroutine[Any, Any, T],
+        undo: Callable[[T], Awaitable[None]] | None = None,
+    ) -> T:
+        """`call`'s answer if it comes within `answer_wait_s` of the Call's TimeoutHint;
+        TimeoutError otherwise, the call going on in the background (bounded by LATE_ANSWER_S,
+        outcome logged, and given to `undo` when it comes: the caller was told it failed)."""
         if len(self._late) >= LATE_CALLS_MAX:
             call.close()
             raise TimeoutError(f"{len(self._late)} calls to the jobs service still unanswered")
+        wait_s = answer_wait_s(request_timeout_hint_s())
         task = asyncio.ensure_future(call)
-        timer = asyncio.ensure_future(self._clock.sleep(CALL_TIMEOUT_S))
+        timer = asyncio.ensure_future(self._clock.sleep(wait_s))
         try:
             await asyncio.wait([task, timer], return_when=asyncio.FIRST_COMPLETED)
         finally:
@@ -283,18 +349,25 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
         if task.done():
             return task.result()
         log.warning(
-            "%s: no answer within %.0f ms; answered UNCERTAIN, still waiting in the background",
+            "%s: no answer within %.2f s (the client's request timeout less a margin); "
+            "answered UNCERTAIN, still waiting in the background",
             what,
-            CALL_TIMEOUT_S * 1000,
+            wait_s,
             extra={"call": what},
         )
-        watcher = asyncio.ensure_future(self._late_answer(what, task))
+        watcher = asyncio.ensure_future(self._late_answer(what, task, undo))
         self._late.add(watcher)
         watcher.add_done_callback(self._late.discard)
         raise TimeoutError(what)
 
-    async def _late_answer(self, what: str, task: asyncio.Future[Any]) -> None:
-        """Wait up to LATE_ANSWER_S for a call already answered UNCERTAIN; log its outcome."""
+    async def _late_answer(
+        self,
+        what: str,
+        task: asyncio.Future[Any],
+        undo: Callable[[Any], Awaitable[None]] | None = None,
+    ) -> None:
+        """Wait up to LATE_ANSWER_S for a call already answered UNCERTAIN; log its outcome and
+        hand it to `undo`."""
         timer = asyncio.ensure_future(self._clock.sleep(LATE_ANSWER_S))
         try:
             await asyncio.wait([task, timer], return_when=asyncio.FIRST_COMPLETED)
@@ -312,6 +385,11 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
             log.warning("%s: failed late: %s", what, task.exception(), extra={"call": what})
         else:
             log.info("%s: answered late: %s", what, task.result(), extra={"call": what})
+            if undo is not None:
+                try:
+                    await undo(task.result())
+                except Exception:
+                    log.exception("%s: undoing the late answer failed", what)
 
     # -- the job feed's output ---------------------------------------------------------------
 
@@ -326,13 +404,27 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter):
         await self._feed.run()
 
     async def show_jobs(self, jobs: list[JobStatus]) -> None:
-        """Write JobOrderList and JobOrderResponseList (the job feed calls this)."""
+        """Write JobOrderList and JobOrderResponseList (the job feed calls this). A job's
+        entries are built once per change of it, not on every write of the lists: with a
+        thousand jobs the lists are rewritten on each change of any one of them."""
         nodes = self.nodes
         isa95_ns = nodes.ns.isa95
-        listed = [isa95.job_to_isa95(job, isa95_ns) for job in jobs]
-        responses = [
-            isa95.response_to_isa95(job, isa95_ns) for job in jobs if isa95.has_response(job)
-        ]
+        shown: dict[tuple[str, int], tuple[JobStatus, Any, Any]] = {}
+        listed: list[Any] = []
+        responses: list[Any] = []
+        for job in jobs:
+            key = (job.order.job_order_id, len(job.history))
+            cached = self._shown.get(key)
+            if cached is None or cached[0] != job:
+                response = (
+                    isa95.response_to_isa95(job, isa95_ns) if isa95.has_response(job) else None
+                )
+                cached = (job, isa95.job_to_isa95(job, isa95_ns), response)
+            shown[key] = cached
+            listed.append(cached[1])
+            if cached[2] is not None:
+                responses.append(cached[2])
+        self._shown = shown
         await nodes.job_order_list.write_value(ua.Variant(listed, ua.VariantType.ExtensionObject))
         await nodes.job_order_response_list.write_value(
             ua.Variant(responses, ua.VariantType.ExtensionObject)

@@ -29,6 +29,12 @@ def test_a_good_order_passes() -> None:
 BAD = [
     ({"job_order_id": ""}, "job_order_id", "required"),
     ({"job_order_id": "x" * 65}, "job_order_id", "at most 64"),
+    # Text limits count UTF-8 bytes: 33 "é" are 66 bytes, 51 "😀" are 204.
+    ({"job_order_id": "é" * 33}, "job_order_id", "66 bytes of UTF-8; at most 64"),
+    # One id, one spelling: NFC only, and no look-alikes of another script mixed in.
+    ({"job_order_id": "MES-e\u0301"}, "job_order_id", "NFC"),
+    ({"job_order_id": "\u041cES-1"}, "job_order_id", "mixes scripts (cyrillic, latin)"),
+    ({"name": "😀" * 51}, "name", "204 bytes of UTF-8; at most 200"),
     ({"job_order_id": "J\x07-1"}, "job_order_id", "U+0007"),
     ({"job_order_id": "J\t1"}, "job_order_id", "control character"),
     ({"job_order_id": "J\u200b1"}, "job_order_id", "printable"),
@@ -65,6 +71,7 @@ BAD = [
     ({"parameters": (JobParameter("", "v"),)}, "parameters[0].key", "required"),
     ({"parameters": (JobParameter("k" * 257, "v"),)}, "parameters[0].key", "at most 256"),
     ({"parameters": (JobParameter("k", "v" * 257),)}, "parameters[0].value", "at most 256"),
+    ({"parameters": (JobParameter("k", "ж" * 129),)}, "parameters[0].value", "at most 256"),
     ({"parameters": (JobParameter("k", "a\nb"),)}, "parameters[0].value", "U+000A"),
     ({"parameters": (JobParameter("k", "v", "u" * 300),)}, "parameters[0].unit", "at most"),
     (

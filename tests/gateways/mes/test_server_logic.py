@@ -1,5 +1,6 @@
-"""The MES server's call path on an injected clock: a jobs service that does not answer in time
-gets an UNCERTAIN answer at once, and the request goes on (bounded) in the background."""
+"""The MES server's call path on an injected clock: a jobs service that does not answer within
+the client's request timeout gets an UNCERTAIN answer, and the request goes on (bounded) in the
+background; a Store stored after all is withdrawn."""
 
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ class _Jobs:
         self.stuck = stuck
         self.release = asyncio.Event()
         self.calls: list[tuple[Actor, JobOrder, bool]] = []
+        self.controls: list[tuple[Actor, str, Transition, str]] = []
 
     async def submit(self, actor: Actor, order: JobOrder, start: bool) -> TransitionResult:
         self.calls.append((actor, order, start))
@@ -55,6 +57,7 @@ class _Jobs:
     async def control(
         self, actor: Actor, job_order_id: str, transition: Transition, reason: str
     ) -> TransitionResult:
+        self.controls.append((actor, job_order_id, transition, reason))
         return self.answer
 
     async def list(self) -> list[JobStatus]:
@@ -124,26 +127,56 @@ async def test_an_order_the_wire_cannot_map_is_an_invalid_request_without_a_call
     assert _bits(answer) == 1 << 32 and not jobs.calls
 
 
-async def test_a_stuck_jobs_service_gets_uncertain_after_the_call_timeout(
+def test_the_wait_is_the_clients_request_timeout_less_a_margin() -> None:
+    assert server_module.answer_wait_s(4.0) == 3.0  # asyncua's client: 4 s
+    assert server_module.answer_wait_s(60.0) == server_module.ANSWER_WAIT_MAX_S
+    assert server_module.answer_wait_s(0.2) == pytest.approx(0.15)
+    assert server_module.answer_wait_s(0) == server_module.ANSWER_WAIT_DEFAULT_S
+
+
+async def test_a_stuck_jobs_service_gets_unable_to_accept_and_a_late_store_is_withdrawn(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     clock = FakeClock()
     jobs = _Jobs(TransitionResult(Refusal.NONE), stuck=True)
     server = _server(jobs, clock)
     call = asyncio.ensure_future(server._submit(_order(), [], start=False))
-    await clock.advance(0)  # the call is under way, its timer set
-    await clock.advance(server_module.CALL_TIMEOUT_S / 2)
+    await clock.advance(0)  # the call is under way, its timer set (no hint: the default wait)
+    await clock.advance(server_module.ANSWER_WAIT_DEFAULT_S / 2)
     assert not call.done()
-    await clock.advance(server_module.CALL_TIMEOUT_S / 2)
+    await clock.advance(server_module.ANSWER_WAIT_DEFAULT_S / 2)
     answer = await asyncio.wait_for(call, 1)
     assert answer.StatusCode.name == "Uncertain"
-    assert _bits(answer) == RS_UNABLE | RS_LATE
-    # The request is not withdrawn: when the jobs service answers, the outcome is logged.
-    with caplog.at_level(logging.INFO, logger="gateways.mes._server"):
+    assert _bits(answer) == RS_UNABLE, "a Store not answered in time: the spec's bit alone"
+    # The jobs service stores it after all: the gateway cancels it as the same actor.
+    with caplog.at_level(logging.INFO, logger="gateways.mes._jobmethods"):
         jobs.release.set()
         for _ in range(10):
             await asyncio.sleep(0)
-    assert any("answered late" in r.getMessage() for r in caplog.records)
+    [(actor, job_id, transition, reason)] = jobs.controls
+    assert (job_id, transition) == ("J-1", Transition.CANCEL)
+    assert actor == jobs.calls[0][0]
+    assert "unable to accept" in reason
+    assert any("cancelled" in r.getMessage() for r in caplog.records)
+    await server.stop()
+
+
+async def test_a_transition_not_answered_in_time_may_still_take_effect() -> None:
+    clock = FakeClock()
+    jobs = _Jobs(TransitionResult(Refusal.NONE))
+    server = _server(jobs, clock)
+    never = asyncio.Event()
+
+    async def stuck(*_: Any) -> TransitionResult:
+        await never.wait()
+        return TransitionResult(Refusal.NONE)
+
+    jobs.control = stuck  # type: ignore[method-assign]
+    call = asyncio.ensure_future(server._control_handler(Transition.PAUSE)("J-1", []))
+    await clock.advance(0)
+    await clock.advance(server_module.ANSWER_WAIT_DEFAULT_S)
+    answer = await asyncio.wait_for(call, 1)
+    assert _bits(answer) == RS_UNABLE | RS_LATE
     await server.stop()
 
 
@@ -152,7 +185,7 @@ async def test_a_late_call_is_given_up_after_its_bound(caplog: pytest.LogCapture
     server = _server(_Jobs(TransitionResult(Refusal.NONE), stuck=True), clock)
     call = asyncio.ensure_future(server._submit(_order(), [], start=False))
     await clock.advance(0)
-    await clock.advance(server_module.CALL_TIMEOUT_S)
+    await clock.advance(server_module.ANSWER_WAIT_DEFAULT_S)
     await call
     await clock.advance(0)
     with caplog.at_level(logging.WARNING, logger="gateways.mes._server"):
@@ -167,13 +200,15 @@ async def test_too_many_unanswered_calls_are_refused_at_once() -> None:
     clock = FakeClock()
     jobs = _Jobs(TransitionResult(Refusal.NONE), stuck=True)
     server = _server(jobs, clock)
-    for i in range(server_module.LATE_CALLS_MAX):
-        call = asyncio.ensure_future(server._submit(_order(f"J-{i}"), [], start=False))
-        await clock.advance(0)
-        await clock.advance(server_module.CALL_TIMEOUT_S)
-        await call
+    calls = [
+        asyncio.ensure_future(server._submit(_order(f"J-{i}"), [], start=False))
+        for i in range(server_module.LATE_CALLS_MAX)
+    ]
+    await clock.advance(0)
+    await clock.advance(server_module.ANSWER_WAIT_DEFAULT_S)
+    await asyncio.gather(*calls)
     answer = await server._submit(_order("J-more"), [], start=False)
-    assert _bits(answer) == RS_UNABLE | RS_LATE
+    assert _bits(answer) == RS_UNABLE
     assert len(jobs.calls) == server_module.LATE_CALLS_MAX, "the extra call never left"
     await server.stop()
 

@@ -9,7 +9,7 @@ PACKAGES := cell gateways jobs alarms mockplc web
 
 .PHONY: setup run test lint typecheck contracts pytest bench docs clean system-packages
 
-setup: $(STAMP) system-packages nodesets users
+setup: $(STAMP) system-packages nodesets node-opcua users
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -59,6 +59,22 @@ $(NODESETS_STAMP):
 	mkdir -p $(NODESETS_DIR); rm -f $(NODESETS_DIR)/.stamp-*; \
 	cp $(addprefix "$$tmp"/package/nodesets/,$(NODESETS_FILES)) $(NODESETS_DIR)/; \
 	touch $@
+
+# An independent OPC UA client for the MES gateway's tests: node-opcua-client at the version and
+# integrity hashes of tests/gateways/mes/node/package-lock.json (`npm ci`), under share/node-opcua
+# (not in git); installed only when missing or when the lock file changes.
+NODE_OPCUA_DIR := share/node-opcua
+NODE_OPCUA_LOCK := tests/gateways/mes/node/package-lock.json
+
+.PHONY: node-opcua
+node-opcua: $(NODE_OPCUA_DIR)/.stamp
+
+$(NODE_OPCUA_DIR)/.stamp: $(NODE_OPCUA_LOCK) tests/gateways/mes/node/package.json
+	@echo "installing node-opcua-client (tests) into $(NODE_OPCUA_DIR)"
+	@mkdir -p $(NODE_OPCUA_DIR)
+	@cp tests/gateways/mes/node/package.json $(NODE_OPCUA_LOCK) $(NODE_OPCUA_DIR)/
+	@cd $(NODE_OPCUA_DIR) && npm ci --silent --no-audit --no-fund --ignore-scripts
+	@touch $@
 
 run: setup
 	$(BIN)/cell run --sim

@@ -138,11 +138,19 @@ async def _client_certificate() -> tuple[Path, Path]:
 
 
 async def make_client(
-    cell: RunningCell, user: str | None = "mes", password: str = "mes-sim"
+    cell: RunningCell,
+    user: str | None = "mes",
+    password: str = "mes-sim",
+    timeout_s: float = 4,
+    watchdog_s: float = 1.0,
 ) -> Client:
     """A client as a plant MES connects: Basic256Sha256 SignAndEncrypt with its certificate
     (trusted on first use in --sim) and a user name; `user=None` is anonymous over NoSecurity."""
-    client = Client(f"opc.tcp://127.0.0.1:{cell.settings.opcua_port}/", timeout=4)
+    client = Client(
+        f"opc.tcp://127.0.0.1:{cell.settings.opcua_port}/",
+        timeout=timeout_s,
+        watchdog_intervall=watchdog_s,
+    )
     if user is not None:
         client.application_uri = CLIENT_URI
         cert, key = await _client_certificate()
@@ -159,10 +167,16 @@ async def make_client(
 
 @contextlib.asynccontextmanager
 async def connect(
-    cell: RunningCell, events: bool = False, user: str | None = "mes", password: str = "mes-sim"
+    cell: RunningCell,
+    events: bool = False,
+    user: str | None = "mes",
+    password: str = "mes-sim",
+    timeout_s: float = 4,
+    watchdog_s: float = 1.0,
 ) -> AsyncIterator[Mes]:
-    """Connect, find the nodes by browse names, optionally subscribe to the status events."""
-    client = await make_client(cell, user, password)
+    """Connect, find the nodes by browse names, optionally subscribe to the status events
+    (`timeout_s` the request timeout, `watchdog_s` asyncua's connection probe: its defaults)."""
+    client = await make_client(cell, user, password, timeout_s, watchdog_s)
     await client.connect()
     try:
         await client.load_data_type_definitions()

@@ -9,6 +9,7 @@ Every refusal is one log line naming the user and the method.
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import pytest
@@ -31,6 +32,18 @@ pytestmark = pytest.mark.timeout(120)
 
 def _ids(entries: list[Any]) -> list[str]:
     return [entry.JobOrder.JobOrderID for entry in entries]
+
+
+def _log_messages(cell: RunningCell) -> list[str]:
+    """The messages of the cell's log lines (JSON lines, non-ASCII escaped)."""
+    messages: list[str] = []
+    for line in cell.log_path.read_text().splitlines():
+        if line.startswith("{"):
+            try:
+                messages.append(str(json.loads(line).get("msg", "")))
+            except ValueError:
+                continue
+    return messages
 
 
 async def test_an_id_sent_decomposed_names_the_same_job_as_its_composed_form(
@@ -64,9 +77,8 @@ async def test_an_id_mixing_look_alike_scripts_is_an_invalid_request(
         assert answer.StatusCode.name == "Uncertain"
         assert return_status(answer) == RS_INVALID_REQUEST
         assert job_id not in _ids(await mes.job_list())
-    assert f"Store refused for mes: JobOrderID {job_id!r} mixes scripts" in (
-        shared_cell.log_path.read_text()
-    )
+    wanted = f"Store refused for mes: JobOrderID {job_id!r} mixes scripts"
+    assert any(m.startswith(wanted) for m in _log_messages(shared_cell))
 
 
 async def test_an_id_in_one_other_script_is_a_job(shared_cell: RunningCell) -> None:
@@ -97,14 +109,18 @@ async def test_invalid_utf8_in_an_id_is_bad_invalid_argument(shared_cell: Runnin
         assert return_status(await mes.store(job_order("CAN-after-utf8"))) == RS_OK
         assert "CAN-after-utf8" in _ids(await mes.job_list())
         assert return_status(await mes.control_call("Cancel", "CAN-after-utf8")) == RS_OK
-    log = shared_cell.log_path.read_text()
-    assert "Store refused for mes: arguments do not fit (BadInvalidArgument)" in log
-    assert "Traceback" not in log
+    messages = _log_messages(shared_cell)
+    assert "Store refused for mes: arguments do not fit (BadInvalidArgument)" in messages
+    assert "Traceback" not in shared_cell.log_path.read_text()
 
 
 def _raw_job_order(mes: Mes, body: bytes) -> ua.Variant:
     """A JobOrder argument as bytes on the wire: the ExtensionObject body as given."""
-    type_id = ua.extension_object_typeids["ISA95JobOrderDataType"]
+    [type_id] = [
+        nid
+        for nid, cls in ua.extension_objects_by_typeid.items()
+        if cls is ua.ISA95JobOrderDataType
+    ]
     return ua.Variant(ua.ExtensionObject(TypeId=type_id, Body=body))
 
 
@@ -141,9 +157,10 @@ async def test_a_job_order_that_does_not_decode_is_bad_decoding_error(
         # The session goes on: an encoding bug of the client is not a permission problem.
         assert return_status(await _call_raw(mes, body)) == RS_OK
         assert return_status(await mes.control_call("Cancel", job_id)) == RS_OK
-    log = shared_cell.log_path.read_text()
-    assert "Call refused for mes (mes) at 127.0.0.1" in log
-    assert "(BadDecodingError)" in log
+    assert any(
+        m.startswith("Call refused for mes (mes) at 127.0.0.1") and "(BadDecodingError)" in m
+        for m in _log_messages(shared_cell)
+    )
 
 
 async def test_a_call_the_role_may_not_make_is_logged_with_user_and_method(
@@ -153,9 +170,5 @@ async def test_a_call_the_role_may_not_make_is_logged_with_user_and_method(
         with pytest.raises(ua.UaStatusCodeError) as refused:
             await viewer.store(job_order("CAN-VIEWER"))
         assert refused.value.code == ua.StatusCodes.BadUserAccessDenied
-    line = next(
-        line
-        for line in shared_cell.log_path.read_text().splitlines()
-        if "Call refused for viewer (viewer)" in line
-    )
+    line = next(m for m in _log_messages(shared_cell) if "Call refused for viewer (viewer)" in m)
     assert "may not call Store" in line and "BadUserAccessDenied" in line

@@ -21,7 +21,6 @@ from tests.conftest import RunningCell, wait_for
 from tests.gateways.mes.mes_support import (
     RS_INVALID_REQUEST,
     RS_INVALID_STATE,
-    RS_NO_ANSWER_IN_TIME,
     RS_OK,
     RS_UNKNOWN_ID,
     Mes,
@@ -361,17 +360,27 @@ async def test_reads_are_not_held_up_by_a_stuck_jobs_service(shared_cell: Runnin
             os.kill(int(jobs_pid), signal.SIGCONT)
         print(f"read behind a Store to a stopped jobs service: {read_ms:.1f} ms")
         assert read_ms < 100, f"a read waited {read_ms:.1f} ms behind a stuck Store"
+        # Answered once the client's request timeout (4 s, less a margin) ran out: "unable to
+        # accept", the spec's bit alone. Once the jobs service runs again it stores the job,
+        # and the gateway withdraws it: the MES was told it was not stored.
         assert answer.StatusCode.name == "Uncertain"
-        assert return_status(answer) & (1 << 4) and return_status(answer) & (1 << 33)
-        # The request was not withdrawn: once the jobs service runs again it is stored.
-        await eventually(lambda: _is(mes, "LATE-1", "NotAllowedToStart"), 10, "LATE-1 stored")
-        assert return_status(await mes.control_call("Cancel", "LATE-1")) == RS_OK
+        assert return_status(answer) == 1 << 4
+        await eventually(
+            lambda: _withdrawn(shared_cell, "LATE-1"), 15, "LATE-1 withdrawn", interval_s=0.2
+        )
+        assert await mes.state_of("LATE-1") is None
+
+
+async def _withdrawn(cell: RunningCell, job_id: str) -> bool:
+    return f"Store {job_id} for mes: stored after the MES was told it was not; cancelled" in (
+        cell.log_path.read_text()
+    )
 
 
 async def _stored(mes: Mes, job_id: str) -> None:
     """Store a job order; an answer late for a loaded machine is good once the job is listed."""
     bits = return_status(await mes.store(job_order(job_id)))
-    assert bits == RS_OK or bits & RS_NO_ANSWER_IN_TIME, f"{job_id}: {bits:#x}"
+    assert bits == RS_OK, f"{job_id}: {bits:#x}"
     await eventually(lambda: _is(mes, job_id, "NotAllowedToStart"), 10, f"{job_id} listed")
 
 

@@ -67,6 +67,16 @@ class _Jobs:
         return None
 
 
+class _StuckControls(_Jobs):
+    """A jobs service that never answers a transition."""
+
+    async def control(
+        self, actor: Actor, job_order_id: str, transition: Transition, reason: str
+    ) -> TransitionResult:
+        await asyncio.Event().wait()
+        raise AssertionError("never answered")
+
+
 class _Nobody:
     async def stop(self, actor: Actor, reason: str) -> Any:
         raise AssertionError("not called")
@@ -163,15 +173,7 @@ async def test_a_stuck_jobs_service_gets_unable_to_accept_and_a_late_store_is_wi
 
 async def test_a_transition_not_answered_in_time_may_still_take_effect() -> None:
     clock = FakeClock()
-    jobs = _Jobs(TransitionResult(Refusal.NONE))
-    server = _server(jobs, clock)
-    never = asyncio.Event()
-
-    async def stuck(*_: Any) -> TransitionResult:
-        await never.wait()
-        return TransitionResult(Refusal.NONE)
-
-    jobs.control = stuck  # type: ignore[method-assign]
+    server = _server(_StuckControls(TransitionResult(Refusal.NONE)), clock)
     call = asyncio.ensure_future(server._control_handler(Transition.PAUSE)("J-1", []))
     await clock.advance(0)
     await clock.advance(server_module.ANSWER_WAIT_DEFAULT_S)

@@ -154,3 +154,14 @@ def test_a_wrong_program_config_is_refused_naming_the_key(
     with pytest.raises(ConfigError) as refused:
         _load(tmp_path, text)
     assert complaint in str(refused.value)
+
+
+def test_the_slow_jobs_service_hook_is_for_the_simulator_only(tmp_path: Path) -> None:
+    config = tmp_path / "cell.toml"
+    config.write_text("[sim]\njobs_submit_delay_s = 1.5\n")
+    assert load_settings(config, {"sim": True}).sim_jobs_submit_delay_s == 1.5
+    with pytest.raises(ConfigError, match="simulator only"):
+        load_settings(config, {})
+    config.write_text("[sim]\njobs_submit_delay_s = 60\n")
+    with pytest.raises(ConfigError, match=r"outside 0\.\.30"):
+        load_settings(config, {"sim": True})

@@ -92,17 +92,18 @@ async def test_a_store_answered_after_the_clients_timeout_is_refused_and_withdra
     slow_cell: RunningCell,
 ) -> None:
     async with connect(slow_cell, events=True) as mes:
-        request = ua.CallMethodRequest(
-            ObjectId=mes.control.nodeid,
-            MethodId=(await mes.method(mes.control, "Store")).nodeid,
-            InputArguments=[ua.Variant(job_order("LATE-1")), comments()],
-        )
+        request = ua.CallRequest()
+        request.Parameters.MethodsToCall = [
+            ua.CallMethodRequest(
+                ObjectId=mes.control.nodeid,
+                MethodId=(await mes.method(mes.control, "Store")).nodeid,
+                InputArguments=[ua.Variant(job_order("LATE-1")), comments()],
+            )
+        ]
         # This Call's TimeoutHint is 1 s: the gateway waits 0.75 s, less than the jobs service.
-        mes.client.uaclient.protocol.timeout = 1.0
-        try:
-            [answer] = await mes.client.uaclient.call([request])
-        finally:
-            mes.client.uaclient.protocol.timeout = 4.0
+        data = await mes.client.uaclient.protocol.send_request(request, timeout=1.0)
+        response = ua.ua_binary.struct_from_binary(ua.CallResponse, data)
+        [answer] = response.Results
         assert answer.StatusCode.name == "Uncertain"
         assert return_status(answer) == RS_UNABLE_TO_ACCEPT, "the spec's bit alone"
 

@@ -145,10 +145,11 @@ def _parameter_text(value: object) -> str:
     return text if text is not None else str(inner)
 
 
-def canonical_id(text: str) -> str:
+def canonical_id(text: Any) -> Any:
     """An id as the MES sent it, in Unicode normal form NFC: the form the cell keeps ids in, so
-    an MES that sends the same id decomposed (NFD) names the same job."""
-    return unicodedata.normalize("NFC", text)
+    an MES that sends the same id decomposed (NFD) names the same job. A null String (None) is
+    passed on as it is, for the jobs service to refuse."""
+    return unicodedata.normalize("NFC", text) if isinstance(text, str) else text
 
 
 def _program_of(program_id: object) -> int | OrderProblem:

@@ -265,3 +265,36 @@ async def test_a_full_job_order_list_reads_whole_with_node_opcuas_default_client
     assert by_node[order_list]["status"] == "Good", by_node
     assert by_node[order_list]["count"] == JOB_ORDER_LIMITS.job_orders_max, by_node
     assert by_node[responses]["status"] == "Good", by_node
+
+
+async def test_the_advertised_limits_carry_the_largest_lists() -> None:
+    """Message size and chunk count agree, and hold both lists at the maximum count."""
+    from asyncua.common.connection import MessageChunk
+
+    from cell import Settings
+    from gateways.mes._server import load_model
+    from gateways.mes._transport import transport_limits
+
+    model = await load_model(Settings(sim=True), ROOT / "share" / "nodesets")
+    sizing = transport_limits(model.nodes.ns.isa95)
+    limits = sizing.limits
+    assert limits.max_message_size >= sizing.job_order_list_bytes + sizing.response_list_bytes
+    body_per_chunk = MessageChunk.max_body_size(_Sized(), limits.max_send_buffer)
+    assert limits.max_chunk_count * body_per_chunk >= limits.max_message_size
+    print(f"advertised {limits.max_message_size >> 20} MiB in {limits.max_chunk_count} chunks")
+
+
+class _Sized:
+    """The largest per-chunk cost of the policies offered: AES blocks, a SHA-256 HMAC."""
+
+    def encrypted_block_size(self) -> int:
+        return 16
+
+    def plain_block_size(self) -> int:
+        return 16
+
+    def signature_size(self) -> int:
+        return 32
+
+    def min_padding_size(self) -> int:
+        return 1

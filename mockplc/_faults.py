@@ -7,6 +7,7 @@ arguments and what a client sees are written down once.
 from __future__ import annotations
 
 import enum
+import random
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -27,6 +28,8 @@ FaultArgs = Mapping[str, FaultValue]
 
 # Modbus exception codes a server may send (1..11 without the unassigned 9).
 MODBUS_EXCEPTION_CODES: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8, 10, 11)
+# How a wrong-length fault bends a read's answer (see its FaultSpec).
+WRONG_LENGTH_VARIANTS: tuple[str, ...] = ("short", "long", "odd", "lying", "empty")
 
 
 class FaultKind(enum.StrEnum):
@@ -44,6 +47,9 @@ class FaultKind(enum.StrEnum):
     TRUNCATE = "truncate"
     MODBUS_EXCEPTION = "modbus-exception"
     CORRUPT_IMAGE = "corrupt-image"
+    GARBAGE_IMAGE = "garbage-image"
+    WRONG_LENGTH = "wrong-length"
+    EXCEPTION_STORM = "exception-storm"
     CHATTER = "chatter"
     ROBOT_FAULT = "robot-fault"
     SAFETY_RESET = "safety-reset"
@@ -200,6 +206,48 @@ FAULT_SPECS: tuple[FaultSpec, ...] = (
             ),
         ),
         key="variant",
+    ),
+    FaultSpec(
+        FaultKind.GARBAGE_IMAGE,
+        "publish a status block of garbage instead of the cell's image (the cell runs on)",
+        "random: every scan's registers 0..39 are random words (from SEED); zeros: all 0; "
+        "ones: all 0xFFFF; both faces serve it, registers 100..104 are untouched",
+        (
+            FaultParam(
+                "variant",
+                ParamType.CHOICE,
+                "what the block holds",
+                "random",
+                choices=("random", "zeros", "ones"),
+            ),
+            FaultParam("seed", ParamType.INT, "seed of the random words", 1, 0, 65535),
+        ),
+    ),
+    FaultSpec(
+        FaultKind.WRONG_LENGTH,
+        "answer every register read (FC3) with a frame of the wrong length",
+        "short: one register fewer than asked; long: one more; odd: a byte count with half a "
+        "register; lying: a byte count 10 above the bytes sent; empty: no registers (each a "
+        "well-formed Modbus TCP frame otherwise; writes pass unchanged)",
+        (
+            FaultParam(
+                "variant",
+                ParamType.CHOICE,
+                "how the answer is wrong",
+                "short",
+                choices=WRONG_LENGTH_VARIANTS,
+            ),
+        ),
+    ),
+    FaultSpec(
+        FaultKind.EXCEPTION_STORM,
+        "answer requests with Modbus exceptions of random codes",
+        "each request, with probability RATE, gets an exception response with a code drawn "
+        "from 1..11 (from SEED); the others are served (writes refused are not applied)",
+        (
+            FaultParam("rate", ParamType.NUMBER, "share of requests refused", 1.0, 0.01, 1.0),
+            FaultParam("seed", ParamType.INT, "seed of the draws", 1, 0, 65535),
+        ),
     ),
     FaultSpec(
         FaultKind.CHATTER,
@@ -370,6 +418,8 @@ class LinkFaults:
     latency_s: float = 0.0
     cut_bytes: int = 0
     exception_code: int = 0
+    # "" or one of WRONG_LENGTH_VARIANTS: how read answers are bent.
+    wrong_length: str = ""
 
 
 class FaultState:
@@ -377,11 +427,18 @@ class FaultState:
 
     def __init__(self) -> None:
         self._active: dict[tuple[FaultKind, str], ActiveFault] = {}
+        # The draws of garbage-image and exception-storm, reseeded by each injection.
+        self._garbage = random.Random(1)
+        self._storm = random.Random(1)
 
     def activate(self, spec: FaultSpec, args: FaultArgs, now_s: float) -> None:
         """Put a lasting fault in force; injecting the same instance again replaces it."""
         key = str(args[spec.key]) if spec.key else ""
         self._active[(spec.kind, key)] = ActiveFault(spec.kind, dict(args), now_s)
+        if spec.kind is FaultKind.GARBAGE_IMAGE:
+            self._garbage = random.Random(int(args["seed"]))
+        elif spec.kind is FaultKind.EXCEPTION_STORM:
+            self._storm = random.Random(int(args["seed"]))
 
     def clear(self, kind: FaultKind) -> bool:
         """Remove every instance of a kind; whether any was active."""
@@ -462,15 +519,39 @@ class FaultState:
             wrong_map_version="version" in variants,
         )
 
+    def published_status(self, status: Sequence[int]) -> Sequence[int]:
+        """The status block as published: the scan's, or garbage while garbage-image is on."""
+        garbage = self._of(FaultKind.GARBAGE_IMAGE)
+        if not garbage:
+            return status
+        variant = garbage[0].args["variant"]
+        if variant == "zeros":
+            return [0] * len(status)
+        if variant == "ones":
+            return [0xFFFF] * len(status)
+        return [self._garbage.randrange(0x1_0000) for _ in status]
+
+    def exception_for_request(self) -> int:
+        """The Modbus exception code to answer one request with, 0 to serve it."""
+        fixed = self._of(FaultKind.MODBUS_EXCEPTION)
+        if fixed:
+            return int(fixed[0].args["code"])
+        storm = self._of(FaultKind.EXCEPTION_STORM)
+        if storm and self._storm.random() < float(storm[0].args["rate"]):
+            return self._storm.choice(MODBUS_EXCEPTION_CODES)
+        return 0
+
     def link_faults(self) -> LinkFaults:
         """How the faults act on the Modbus link."""
         latency = self._of(FaultKind.LATENCY)
         cut = self._of(FaultKind.TRUNCATE)
         exception = self._of(FaultKind.MODBUS_EXCEPTION)
+        wrong = self._of(FaultKind.WRONG_LENGTH)
         return LinkFaults(
             link_down=self.is_active(FaultKind.DROP_LINK),
             blackhole=self.is_active(FaultKind.BLACKHOLE),
             latency_s=int(latency[0].args["latency_ms"]) / 1000 if latency else 0.0,
             cut_bytes=int(cut[0].args["cut_bytes"]) if cut else 0,
             exception_code=int(exception[0].args["code"]) if exception else 0,
+            wrong_length=str(wrong[0].args["variant"]) if wrong else "",
         )

@@ -107,7 +107,7 @@ class MockPlc:
         self._journal = CommandJournal(self._config.journal_capacity)
         self._faults = FaultState()
         self._cell = SimulatedCell(boot_s=monotonic(), seed=self._config.seed)
-        self._face = ModbusFace(lambda: self._faults.link_faults().exception_code)
+        self._face = ModbusFace(self._faults.exception_for_request)
         self._proxy: FaultProxy | None = None
         self._opcua: OpcUaFace | None = None
         self._opcua_proxy: FaultProxy | None = None
@@ -226,6 +226,7 @@ class MockPlc:
             upstream_host=_INTERNAL_HOST,
             upstream_port=opcua.port,
             link_faults=self._faults.link_faults,
+            modbus_frames=False,
         )
         resources.push_async_callback(self._opcua_proxy.aclose)
         await self._opcua_proxy.start()
@@ -272,7 +273,7 @@ class MockPlc:
             self._faults.field_inputs(now_s),
             self._faults.image_faults(),
         )
-        self._face.publish(result.status, result.speed_override_pct)
+        self._face.publish(self._faults.published_status(result.status), result.speed_override_pct)
         self._scans += 1
         for record in result.commands:
             self._journal_record(record, now_s)
@@ -413,7 +414,7 @@ class MockPlc:
         result = self._cell.sense(
             now_s, self._faults.field_inputs(now_s), self._faults.image_faults()
         )
-        self._face.publish(result.status, result.speed_override_pct)
+        self._face.publish(self._faults.published_status(result.status), result.speed_override_pct)
         self._log_events(result.events)
 
     async def clear(self, kind: str) -> ControlReply:

@@ -1,7 +1,8 @@
 """The public Modbus port: an asyncio TCP proxy in front of the internal pymodbus server.
 
 Link faults (drop, blackhole, latency, truncated frames) live here because a real network does
-these things between the PLC and the supervisor, not inside the PLC.
+these things between the PLC and the supervisor, not inside the PLC; so do answers of the wrong
+length, which are easiest to make from the frame a correct server sent.
 """
 
 from __future__ import annotations
@@ -18,6 +19,40 @@ from mockplc._faults import LinkFaults
 
 _log = logging.getLogger("mockplc.proxy")
 _CHUNK_BYTES = 4096
+_MBAP_BYTES = 7  # transaction id, protocol id, length, unit id
+_READ_HOLDING_REGISTERS = 3
+
+
+def bend_read_answer(frame: bytes, variant: str) -> bytes:
+    """A Modbus TCP read answer (FC3) made the wrong length, the frame kept well-formed.
+
+    Anything that is not one whole FC3 answer (a write's answer, an exception response, two
+    frames in one chunk) passes unchanged: the server answers one request at a time per
+    connection, so an answer arrives whole in one chunk in practice.
+    """
+    if len(frame) < _MBAP_BYTES + 2 or frame[_MBAP_BYTES] != _READ_HOLDING_REGISTERS:
+        return frame
+    byte_count = frame[_MBAP_BYTES + 1]
+    data = frame[_MBAP_BYTES + 2 :]
+    if len(data) != byte_count:
+        return frame
+    claimed = None
+    if variant == "short":
+        data = data[:-2]
+    elif variant == "long":
+        data = data + b"\x00\x2a"
+    elif variant == "odd":
+        data = data + b"\x00"
+    elif variant == "empty":
+        data = b""
+    elif variant == "lying":
+        claimed = min(byte_count + 10, 0xFF)
+    else:
+        return frame
+    pdu = bytes([_READ_HOLDING_REGISTERS, len(data) if claimed is None else claimed]) + data
+    # The MBAP length counts the unit id and the PDU actually sent.
+    header = frame[:4] + struct.pack(">H", 1 + len(pdu)) + frame[6:_MBAP_BYTES]
+    return header + pdu
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,11 +87,14 @@ class FaultProxy:
         upstream_host: str,
         upstream_port: int,
         link_faults: Callable[[], LinkFaults],
+        modbus_frames: bool = True,
     ) -> None:
         self._listen_host = listen_host
         self._port = listen_port
         self._upstream = (upstream_host, upstream_port)
         self._link_faults = link_faults
+        # Whether the bytes are Modbus TCP, so answers can be bent (not the OPC UA face's).
+        self._modbus_frames = modbus_frames
         self._server: asyncio.Server | None = None
         self._connections: dict[asyncio.Task[None], tuple[asyncio.StreamWriter, ...]] = {}
         self._closed = False
@@ -164,6 +202,8 @@ class FaultProxy:
                             await asyncio.wait_for(self._closing.wait(), faults.latency_s)
                         if self._closing.is_set():
                             return
+                    if faults.wrong_length and self._modbus_frames:
+                        data = bend_read_answer(data, faults.wrong_length)
                     if faults.cut_bytes:
                         self._bytes["swallowed"] += min(len(data), faults.cut_bytes)
                         data = data[: -faults.cut_bytes]

@@ -118,8 +118,11 @@ class ModbusPlcLink(ReconnectingLink):
         self._lock = asyncio.Lock()
         self._urgent: Any = None
         self._urgent_lock = asyncio.Lock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._outer_handler: Any = None
 
     async def _start(self) -> None:
+        self._catch_frame_errors()
         self._health.starting()
         if await self._connect():
             _log.info("PLC link %s connected", self.address, extra={"plc": self.address})
@@ -132,6 +135,34 @@ class ModbusPlcLink(ReconnectingLink):
     async def _release(self) -> None:
         self._drop_client()
         self._drop_urgent()
+        if self._loop is not None:
+            self._loop.set_exception_handler(self._outer_handler)
+            self._loop = None
+
+    # pymodbus decodes an answer inside asyncio's transport callback, so an answer that does
+    # not decode (a byte count that lies, say) raises there: asyncio closes the connection and
+    # logs the exception with a traceback through the loop's handler. That is the PLC's
+    # fault and this link's business: it is taken here as the link's break, logged once with
+    # its cause; anything else goes on to the handler that was there before.
+    def _catch_frame_errors(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._loop, self._outer_handler = loop, loop.get_exception_handler()
+        loop.set_exception_handler(self._on_loop_error)
+
+    def _on_loop_error(self, loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        error, protocol = context.get("exception"), context.get("protocol")
+        if isinstance(error, ModbusException) and protocol is not None:
+            if self._client is not None and protocol is self._client.ctx:
+                self._mark_broken(f"an answer from the PLC does not decode ({error})")
+                return
+            if self._urgent is not None and protocol is self._urgent.ctx:
+                _log.warning("PLC stop lane: an answer does not decode (%s); reconnecting", error)
+                self._drop_urgent()
+                return
+        if self._outer_handler is not None:
+            self._outer_handler(loop, context)
+        else:
+            loop.default_exception_handler(context)
 
     async def read_status_block(self) -> tuple[int, ...]:
         """Read the whole status block (registers 0..39) in one FC3 request."""

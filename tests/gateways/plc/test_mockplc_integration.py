@@ -222,3 +222,32 @@ async def test_every_estop_trips_safety_and_the_reset_clears_it(
         f"\nestop -> on_safety: median {statistics.median(samples_ms):.1f} ms, "
         f"max {max(samples_ms):.1f} (poll 20 ms, scan 10 ms, n={len(samples_ms)})"
     )
+
+
+async def test_an_answer_that_does_not_decode_breaks_the_link_in_one_line_without_a_traceback(
+    gateway: Gateway, mock_plc: MockPlcProcess, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A read answered with a byte count that lies makes pymodbus raise inside asyncio's
+    transport callback; that is the PLC's fault, told once as the link's break, not a traceback
+    from asyncio for every reconnect."""
+    caplog.set_level(logging.INFO)
+    await gateway.until_safety(lambda s: s.ok, timeout_s=1.0, what="ok")
+    await mock_plc.inject("wrong-length", "lying")
+    await gateway.until_safety(lambda s: not s.ok, timeout_s=2.0, what="not ok")
+    failures = gateway.link.statistics().failures
+    await eventually(
+        lambda: gateway.link.statistics().failures >= failures + 3,
+        timeout_s=5.0,
+        what="several answers that do not decode",
+    )
+    assert not gateway.poller.safety.ok
+    await mock_plc.clear("wrong-length")
+    await gateway.until_safety(lambda s: s.ok, timeout_s=5.0, what="ok after the fault")
+    with_traceback = [r for r in caplog.records if r.exc_info]
+    assert not with_traceback, [f"{r.name}: {r.getMessage()}" for r in with_traceback]
+    down = [
+        r.getMessage()
+        for r in caplog.records
+        if r.name == "gateways.plc._link" and r.levelno == logging.WARNING
+    ]
+    assert len(down) == 1 and "does not decode" in down[0], down

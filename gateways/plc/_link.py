@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import struct
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
@@ -34,6 +35,26 @@ DEFAULT_RECONNECT_DELAY_MAX_S = 2.0
 # FC16 carries at most 123 registers, FC3 at most 125 (Modbus spec §6.3, §6.12).
 _MAX_WRITE_COUNT = 123
 _MAX_READ_COUNT = 125
+_MBAP_BYTES = 7  # transaction id, protocol id, length, unit id
+_READ_HOLDING_REGISTERS = 3
+
+
+def read_answer_problem(packet: bytes) -> str:
+    """What is wrong with a whole FC3 answer's byte count, or "" (also for anything else).
+
+    pymodbus reads registers two bytes at a time up to the byte count and drops an odd last
+    byte, so an answer of 40 and a half registers would pass as 40: a frame whose byte count
+    is odd, or is not what the frame carries, is not believed.
+    """
+    if len(packet) < _MBAP_BYTES + 2 or packet[_MBAP_BYTES] != _READ_HOLDING_REGISTERS:
+        return ""
+    (length,) = struct.unpack(">H", packet[4:6])
+    if len(packet) < 6 + length:
+        return ""  # not all here yet
+    byte_count, carried = packet[_MBAP_BYTES + 1], length - 3
+    if byte_count % 2 or byte_count != carried:
+        return f"a read answer with byte count {byte_count} carrying {carried} bytes"
+    return ""
 
 
 class PlcLink(Protocol):
@@ -120,6 +141,8 @@ class ModbusPlcLink(ReconnectingLink):
         self._urgent_lock = asyncio.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outer_handler: Any = None
+        # What was wrong with the last answer's frame, "" when nothing (see `_check_packet`).
+        self._frame_problem = ""
 
     async def _start(self) -> None:
         self._catch_frame_errors()
@@ -180,7 +203,13 @@ class ModbusPlcLink(ReconnectingLink):
         def call(client: Any) -> Any:
             return client.read_holding_registers(address, count=count, device_id=device_id)
 
+        self._frame_problem = ""
         response = await self._request(f"read of {count} registers at {address}", call, probe)
+        if self._frame_problem:
+            # Nothing of a malformed frame is evidence: judged as an image of no registers.
+            raise PlcImageError(
+                f"read of {count} registers at {address}: {self._frame_problem}", ()
+            )
         registers = tuple(int(value) for value in response.registers)
         if len(registers) != count:
             raise PlcImageError(
@@ -326,6 +355,11 @@ class ModbusPlcLink(ReconnectingLink):
         def on_transport(connected: bool) -> None:
             self._on_transport(client, connected)
 
+        def check_packet(sending: bool, packet: bytes) -> bytes:
+            if not sending and client is self._client:
+                self._frame_problem = read_answer_problem(packet) or self._frame_problem
+            return packet
+
         client = AsyncModbusTcpClient(
             self._host,
             port=self._port,
@@ -334,6 +368,7 @@ class ModbusPlcLink(ReconnectingLink):
             reconnect_delay=self._reconnect_delay_s,
             reconnect_delay_max=self._reconnect_delay_max_s,
             trace_connect=on_transport,
+            trace_packet=check_packet,
         )
         self._client = client
         failure = "cannot connect: connection refused or timed out"

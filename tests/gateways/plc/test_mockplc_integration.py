@@ -251,3 +251,19 @@ async def test_an_answer_that_does_not_decode_breaks_the_link_in_one_line_withou
         if r.name == "gateways.plc._link" and r.levelno == logging.WARNING
     ]
     assert len(down) == 1 and "does not decode" in down[0], down
+
+
+@pytest.mark.parametrize("variant", ["short", "long", "odd", "empty"])
+async def test_a_read_answered_with_the_wrong_length_is_a_corrupt_image(
+    gateway: Gateway, mock_plc: MockPlcProcess, variant: str
+) -> None:
+    """One register short or long, none, or a byte count with half a register (which pymodbus
+    reads as 40 registers, dropping the odd byte): never a trusted image."""
+    await gateway.until_safety(lambda s: s.ok, timeout_s=1.0, what="ok")
+    await mock_plc.inject("wrong-length", variant)
+    snapshot = await gateway.until_safety(
+        lambda s: SafetyReason.IMAGE_CORRUPT in s.reasons, timeout_s=2.0, what="image corrupt"
+    )
+    assert not snapshot.ok
+    await mock_plc.clear("wrong-length")
+    await gateway.until_safety(lambda s: s.ok, timeout_s=5.0, what="ok after the fault")

@@ -35,6 +35,8 @@ class LoginResult:
     ok: bool
     reason: str = ""
     session: Session | None = None
+    # Set when a failed-login limit refused the attempt: the seconds until this source may try.
+    retry_after_s: int = 0
 
 
 class ApprovalAction(enum.Enum):

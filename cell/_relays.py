@@ -132,9 +132,11 @@ class IdentityRelay:
             return LoginResult(ok=False, reason="this service holds no CertificateSessions")
         return await self._certificates.client.open(name, role, thumbprint, terminal)
 
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
         """Relay: the identity service checks the password, never the calling process."""
-        return await self._grant.client.login(username, password, terminal)
+        return await self._grant.client.login(username, password, terminal, source)
 
     async def check(self, token: str, touch: bool = True) -> Session | None:
         """Relay a session check."""

@@ -3,6 +3,5 @@ function."""
 
 from web._app import create_app
 from web._ports import ApprovalDeskPort, IdentityPort, JobOrdersPort
-from web._ratelimit import LoginLimit
 
-__all__ = ["ApprovalDeskPort", "IdentityPort", "JobOrdersPort", "LoginLimit", "create_app"]
+__all__ = ["ApprovalDeskPort", "IdentityPort", "JobOrdersPort", "create_app"]

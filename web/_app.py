@@ -55,7 +55,6 @@ from web._ports import (
     StopPort,
     UserAdminPort,
 )
-from web._ratelimit import LoginLimit, LoginLimiter
 from web._roles import rule_for
 from web._seat import DEFAULT_IDLE_S, ControlSeat
 from web._seatroutes import sweep_seat
@@ -99,7 +98,6 @@ def create_app(
     heartbeat_s: float = 15.0,
     clock: Clock | None = None,
     secure_cookies: bool = False,
-    login_limit: LoginLimit | None = None,
     job_poll_s: float = 1.0,
     record: Recorder | None = None,
     alarms: AlarmsPort | None = None,
@@ -170,7 +168,6 @@ def create_app(
         approvals=approvals,
         jobs=jobs,
         clock=clock,
-        login_limiter=LoginLimiter(login_limit or LoginLimit(), clock),
         secure_cookies=secure_cookies,
         seat=seat,
         late_calls=late_calls,

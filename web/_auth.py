@@ -62,6 +62,11 @@ def client_address(request: Request) -> str:
     return request.client.host if request.client is not None else "unknown"
 
 
+def login_source(address: str) -> str:
+    """Where a login came from, for the identity service that counts failed logins per source."""
+    return f"http:{address}"
+
+
 def session_tag(session_token: str) -> str:
     """A short name for a session that says nothing about its token (for ledgers and logs)."""
     return hashlib.sha256(session_token.encode()).hexdigest()[:12]

@@ -25,7 +25,6 @@ from web._ports import (
     StopPort,
     UserAdminPort,
 )
-from web._ratelimit import LoginLimiter
 from web._seat import ControlSeat
 
 Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
@@ -47,7 +46,6 @@ class Console:
     approvals: ApprovalDeskPort
     jobs: JobOrdersPort
     clock: Clock
-    login_limiter: LoginLimiter
     secure_cookies: bool
     # Which console session controls the cell (see web._seat).
     seat: ControlSeat

@@ -36,8 +36,14 @@ from cell._types import Actor, CommandResult
 class IdentityPort(Protocol):
     """Logs people in with their own credentials and vouches for their sessions."""
 
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
-        """Verify the credentials (the identity service does, never the web) and open a session."""
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
+        """Verify the credentials (the identity service does, never the web) and open a session.
+
+        `source` is where the attempt came from (`http:<address>`): the identity service counts
+        failed logins per source and refuses a locked one with `retry_after_s` set.
+        """
         ...
 
     async def check(self, token: str, touch: bool = True) -> Session | None:

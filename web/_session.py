@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from cell._approvaltypes import Role, Session
 from cell._errors import CapabilityError
-from web._auth import CallerDep, client_address, csrf_token, session_tag
+from web._auth import CallerDep, client_address, csrf_token, login_source, session_tag
 from web._console import Console, ConsoleDep
 from web._cookies import SESSION_COOKIE, clear_session_cookie, set_session_cookie
 from web._errors import COMMON_RESPONSES, ApiError, answer
@@ -74,19 +74,19 @@ async def log_in(
 ) -> SessionOut:
     """Log in: sets the HttpOnly session cookie and returns the CSRF token."""
     address = client_address(request)
-    wait_s = console.login_limiter.retry_after_s(address)
-    if wait_s:
-        raise ApiError(
-            429,
-            f"too many failed logins from this address; try again in {wait_s} s",
-            headers={"Retry-After": str(wait_s)},
-        )
-    result = await console.identity.login(body.username, body.password, address)
+    # The identity service counts failed logins per source and refuses a locked one; it logs
+    # and records them itself, so the console neither counts nor logs them a second time.
+    result = await console.identity.login(
+        body.username, body.password, address, login_source(address)
+    )
     session = result.session
     if not result.ok or session is None:
-        if console.login_limiter.failed(address):
-            # Once per burst: the identity service records each failed login itself.
-            log.warning("failed logins from %s reached the limit; refusing it for a while", address)
+        if result.retry_after_s:
+            raise ApiError(
+                429,
+                result.reason or f"too many failed logins; try again in {result.retry_after_s} s",
+                headers={"Retry-After": str(result.retry_after_s)},
+            )
         raise ApiError(401, result.reason or GENERIC_LOGIN_REFUSAL)
     if not session.roles & CONSOLE_ROLES:
         # The password was right, so the session exists: end it rather than leave it unused.

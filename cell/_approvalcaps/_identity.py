@@ -25,8 +25,10 @@ from cell._errors import rpc_call
 class IdentityHandler(Protocol):
     """What an Identity server delegates to."""
 
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
-        """Verify credentials and open a session."""
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
+        """Verify credentials and open a session; failures are limited per `source`."""
         ...
 
     async def check(self, token: str, touch: bool = True) -> Session | None:
@@ -49,10 +51,10 @@ class IdentityServer(schema.identity.Identity.Server):  # type: ignore[misc]
         self._handler = handler
 
     async def login(
-        self, username: str, password: str, terminal: str, _context: Any, **_: Any
+        self, username: str, password: str, terminal: str, source: str, _context: Any, **_: Any
     ) -> None:
         """Verify credentials and open a session."""
-        result = await self._handler.login(str(username), str(password), str(terminal))
+        result = await self._handler.login(str(username), str(password), str(terminal), str(source))
         login_result_to_wire(result, _context.results.init("result"))
 
     async def check(self, token: str, touch: bool, _context: Any, **_: Any) -> None:
@@ -79,9 +81,12 @@ class IdentityClient:
         self._cap = cap
 
     @rpc_call
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
-        """Verify the credentials (the identity service does) and open a session."""
-        response = await self._cap.login(username, password, terminal)
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
+        """Verify the credentials (the identity service does) and open a session; `source` is
+        where the attempt came from, which failed logins are counted and limited by."""
+        response = await self._cap.login(username, password, terminal, source)
         return login_result_from_wire(response.result)
 
     @rpc_call

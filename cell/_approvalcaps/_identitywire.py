@@ -47,6 +47,7 @@ def login_result_to_wire(result: LoginResult, msg: Any) -> None:
     """Fill a LoginResult struct in place."""
     msg.ok = result.ok
     msg.reason = result.reason
+    msg.retryAfterS = max(0, min(result.retry_after_s, 0xFFFFFFFF))
     if result.session is not None:
         session_to_wire(result.session, msg.session)
 
@@ -55,7 +56,8 @@ def login_result_from_wire(msg: Any) -> LoginResult:
     """Read a LoginResult struct."""
     session = session_from_wire(msg.session) if msg._has("session") else None
     ok = bool(msg.ok) and session is not None
-    return LoginResult(ok=ok, reason=str(msg.reason), session=session)
+    retry_after_s = 0 if ok else int(msg.retryAfterS)
+    return LoginResult(ok=ok, reason=str(msg.reason), session=session, retry_after_s=retry_after_s)
 
 
 def roles_to_wire(roles: frozenset[Role]) -> list[str]:

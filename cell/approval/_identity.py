@@ -2,9 +2,11 @@
 
 A password is checked for one use (`CredentialUse`) at a time, each with its own limiter (in
 `_passwordlimits`) and hash slots of its own: a flood at the login page can neither lock nor
-delay a signer or a supervisor revoking a lease. An unknown name costs the same hash as a known
-one, and a login never replaces a stronger hash with a weaker one. Every login, failed login and
-logout goes to the ledger. The users and sessions themselves live in the identity store
+delay a signer or a supervisor revoking a lease. Failed logins are limited per source (where the
+relaying service says the login came from), never per name: a flood from one client locks that
+client, not the account for anyone else. An unknown name costs the same hash as a known one, and
+a login never replaces a stronger hash with a weaker one. Every login, failed login and logout
+goes to the ledger. The users and sessions themselves live in the identity store
 (`_identitystore`).
 """
 
@@ -34,6 +36,8 @@ from cell.approval._passwordlimits import (
     LoginLimits,
     NameLimiter,
     SignatureLimits,
+    SourceTurns,
+    login_source,
 )
 
 log = logging.getLogger(__name__)
@@ -78,6 +82,7 @@ class Authentication:
     failure: AuthFailure
     reason: str = ""  # what the person is told
     roles: frozenset[Role] = frozenset()
+    retry_after_s: int = 0  # set when a limit refused the attempt before any password check
 
     @property
     def ok(self) -> bool:
@@ -112,12 +117,14 @@ class IdentityService:
         self._store = store
         self._clock = clock
         self._record = record
-        # Anyone can send logins for any name; signatures and revocations come from a person
-        # already logged in. Their failures are counted apart, so a stranger at the login page
-        # can lock neither a signer nor a supervisor about to revoke a lease.
+        # Anyone can send logins for any name, so they are counted per source, never per name;
+        # signatures and revocations come from a person already logged in and are counted per
+        # person. The counts are apart, so a stranger at the login page can lock neither a
+        # signer nor a supervisor about to revoke a lease.
         signing = signature_limits or SignatureLimits()
-        self._limiters: dict[CredentialUse, LoginLimiter | NameLimiter] = {
-            CredentialUse.LOGIN: LoginLimiter(limits or LoginLimits()),
+        self._logins_limiter = LoginLimiter(limits or LoginLimits())
+        self._turns = SourceTurns()
+        self._limiters: dict[CredentialUse, NameLimiter] = {
             CredentialUse.SIGNATURE: NameLimiter(signing, "wrong passwords at signing"),
             CredentialUse.REVOCATION: NameLimiter(signing, "wrong passwords at revoking"),
         }
@@ -142,7 +149,10 @@ class IdentityService:
 
     def statistics(self) -> dict[str, int]:
         """Counters for diagnostics."""
+        sources = self._logins_limiter.statistics(self._clock.monotonic_ns())
         return {
+            "login_sources": sources.sources,
+            "login_sources_locked": sources.locked,
             "users": self._store.user_count(),
             "sessions": self._store.session_count(),
             "logins": self._logins,
@@ -207,16 +217,19 @@ class IdentityService:
     # -- credentials -----------------------------------------------------------------------
 
     async def authenticate(
-        self, username: str, password: str, *, use: CredentialUse
+        self, username: str, password: str, *, use: CredentialUse, source: str = ""
     ) -> Authentication:
         """Check a user name and password for one use, rate-limited by that use's limiter and
         hashed in that use's slots; records nothing in the ledger.
 
-        For a signature or a revocation, `username` is the person of the session that signs.
+        A login is limited per `source`, where the relaying service says it came from; for a
+        signature or a revocation, `username` is the person of the session that signs.
         """
         name = normalize_user_name(username)[: MAX_USER_NAME_LENGTH + 1]
         if not self.has_users():
             return Authentication(name, AuthFailure.NO_USERS, NO_USERS)
+        if use is CredentialUse.LOGIN:
+            return await self._authenticate_login(name, password, login_source(source))
         limiter = self._limiters[use]
         # The lock is checked inside the hash slot, so a burst of parallel guesses cannot all
         # pass the check before the first of them is counted.
@@ -224,20 +237,62 @@ class IdentityService:
             lock, wait_s = limiter.lockout(name, self._clock.monotonic_ns())
             if wait_s:
                 text = LOCKED_TEXT[(use, lock)].format(name=name, wait_s=wait_s)
-                return Authentication(name, lock, text)
+                return Authentication(name, lock, text, retry_after_s=wait_s)
             stored = self._store.password_hash(name)
-            # An unknown name costs the same hash as a known one, so timing reveals nothing.
-            matches = len(password) <= MAX_PASSWORD_LENGTH and await self._verify(
-                stored or await self._dummy(), password
-            )
-            if stored is None or not matches:
+            failure = await self._mismatch(name, stored, password, use)
+            if failure is not None:
                 limiter.failed(name, self._clock.monotonic_ns())
-                self._failed_checks[use] += 1
-                failure = AuthFailure.UNKNOWN_USER if stored is None else AuthFailure.WRONG_PASSWORD
                 return Authentication(name, failure, WRONG_CREDENTIALS)
         limiter.succeeded(name)
+        return self._verdict_for(name, stored, password)
+
+    async def _authenticate_login(self, name: str, password: str, source: str) -> Authentication:
+        limiter = self._logins_limiter
+        # A source that is locked is refused before it waits for anything; one that is not
+        # waits for its own turn (one check at a time per source), and the lock is checked
+        # again then, so a burst of parallel guesses is counted like a sequence.
+        held_back = self._held_back(name, source)
+        if held_back is not None:
+            return held_back
+        async with self._turns.turn(source):
+            held_back = self._held_back(name, source)
+            if held_back is not None:
+                return held_back
+            async with self._hash_slots[CredentialUse.LOGIN]:
+                stored = self._store.password_hash(name)
+                failure = await self._mismatch(name, stored, password, CredentialUse.LOGIN)
+            if failure is not None:
+                limiter.failed(source, name, self._clock.monotonic_ns())
+                return Authentication(name, failure, WRONG_CREDENTIALS)
+        limiter.succeeded(source, name)
+        return self._verdict_for(name, stored, password)
+
+    def _held_back(self, name: str, source: str) -> Authentication | None:
+        now_ns = self._clock.monotonic_ns()
+        lock, wait_s = self._logins_limiter.lockout(source, now_ns)
+        if not wait_s:
+            return None
+        self._logins_limiter.held_back(source, now_ns)
+        text = LOCKED_TEXT[(CredentialUse.LOGIN, lock)].format(wait_s=wait_s)
+        return Authentication(name, lock, text, retry_after_s=wait_s)
+
+    async def _mismatch(
+        self, name: str, stored: str | None, password: str, use: CredentialUse
+    ) -> AuthFailure | None:
+        # Called holding a hash slot. An unknown name costs the same hash as a known one, so
+        # timing reveals nothing.
+        matches = len(password) <= MAX_PASSWORD_LENGTH and await self._verify(
+            stored or await self._dummy(), password
+        )
+        if stored is not None and matches:
+            return None
+        self._failed_checks[use] += 1
+        return AuthFailure.UNKNOWN_USER if stored is None else AuthFailure.WRONG_PASSWORD
+
+    def _verdict_for(self, name: str, stored: str | None, password: str) -> Authentication:
+        # After a right password: the account as it stands now.
         user = self._store.user(name)
-        if user is None:
+        if user is None or stored is None:
             return Authentication(name, AuthFailure.UNKNOWN_USER, WRONG_CREDENTIALS)
         if user.disabled:
             # Said plainly only after the right password: a guesser learns nothing from it.
@@ -342,10 +397,17 @@ class IdentityService:
 
     # -- sessions --------------------------------------------------------------------------
 
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
-        """Check the credentials and open a session; every outcome goes to the ledger."""
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
+        """Check the credentials and open a session; every outcome goes to the ledger.
+
+        `source` is where the login came from, as the relaying service saw it (its failures
+        are counted per source); without one, the terminal stands for it.
+        """
         terminal = terminal[:128]
-        auth = await self.authenticate(username, password, use=CredentialUse.LOGIN)
+        source = login_source(source or terminal)
+        auth = await self.authenticate(username, password, use=CredentialUse.LOGIN, source=source)
         if not auth.ok:
             self._failed_logins += 1
             if auth.failure is AuthFailure.NO_USERS:
@@ -355,10 +417,14 @@ class IdentityService:
                     action="identity.login_failed",
                     result=auth.failure.value,
                     person=auth.username[:MAX_USER_NAME_LENGTH],
-                    parameters={"reason": auth.failure.value, "terminal": terminal},
+                    parameters={
+                        "reason": auth.failure.value,
+                        "terminal": terminal,
+                        "source": source,
+                    },
                 )
             )
-            return LoginResult(ok=False, reason=auth.reason)
+            return LoginResult(ok=False, reason=auth.reason, retry_after_s=auth.retry_after_s)
         now_ns = self._clock.wall_ns()
         token = self._store.create_session(auth.username, terminal, now_ns)
         try:
@@ -369,6 +435,7 @@ class IdentityService:
                     person=auth.username,
                     parameters={
                         "terminal": terminal,
+                        "source": source,
                         "roles": sorted(role.value for role in auth.roles),
                     },
                 )
@@ -421,6 +488,11 @@ class IdentityService:
             await self._record_quietly(
                 AuditEntryDraft(action="identity.logout", result="ok", person=username)
             )
+
+    def report_refused_logins(self) -> None:
+        """Log the counts of login sources whose minute since their last line has passed (the
+        housekeeping calls it, so the tail of a burst is logged once the burst stops)."""
+        self._logins_limiter.report_due(self._clock.monotonic_ns())
 
     def end_expired_sessions(self) -> int:
         """Delete sessions past either expiry (they are refused anyway; this keeps it small)."""

@@ -1,20 +1,30 @@
 """How many wrong passwords are tolerated, for each use a password is checked for.
 
 A password is checked for one use (`CredentialUse`): a login, a signature or a revocation.
-Failed logins are limited per user name and for the whole cell; wrong passwords at signing and
-at revoking are limited per person, each apart from logins and from the other, with no overall
-lock. The limiters count on monotonic time, and a name is locked whether it exists or not.
+Failed logins are limited per source, the client a login came from (an OPC UA client
+certificate at an address, an HTTP client address), never per user name and never for the whole
+cell: anyone may try any name, so a limit on the name or on the cell would let a stranger lock
+the MES or everyone out. A locked source keeps no other source from logging in, with any name.
+Wrong passwords at signing and at revoking are limited per person (they need a session, so they
+are no stranger's lever), each apart from logins and from the other. The limiters count on
+monotonic time passed in by the caller; a source's refusals are logged once a minute with counts.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import enum
 import logging
-from collections import deque
-from collections.abc import Mapping
+from collections import OrderedDict, deque
+from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass, field
 
 log = logging.getLogger(__name__)
+
+_NS = 1_000_000_000
+UNKNOWN_SOURCE = "unknown"
+SOURCE_MAX_CHARS = 160
 
 
 class AuthFailure(enum.Enum):
@@ -25,8 +35,8 @@ class AuthFailure(enum.Enum):
     UNKNOWN_USER = "unknown_user"
     WRONG_PASSWORD = "wrong_password"
     DISABLED = "disabled"
-    LOCKED = "locked"  # this name, for this use of the password, after its own failures
-    LOCKED_OVERALL = "locked_overall"  # every login, after too many failures on the cell
+    LOCKED = "locked"  # a login source, or a person for signing, after its own failures
+    TOO_SOON = "too_soon"  # a login source tried again before its delay after a failure ended
 
 
 class CredentialUse(enum.Enum):
@@ -40,15 +50,31 @@ class CredentialUse(enum.Enum):
 
 @dataclass(frozen=True, slots=True)
 class LoginLimits:
-    """How many failed logins are tolerated, per user name and for the whole cell."""
+    """How failed logins are limited per source: `max_failures` within `window_s` lock the
+    source for `first_lock_s`, each lock in a row twice as long up to `max_lock_s`; after each
+    failure short of that the source waits `first_delay_s`, doubling up to `max_delay_s`, before
+    its next try. There is no lock per name and none for the whole cell."""
 
     max_failures: int = 5
     window_s: float = 300.0
     first_lock_s: float = 30.0
     max_lock_s: float = 900.0
-    overall_max_failures: int = 50
-    overall_lock_s: float = 60.0
-    tracked_names: int = 1000
+    first_delay_s: float = 0.25
+    max_delay_s: float = 2.0
+    # Sources remembered at once; beyond this the least recently seen is forgotten, so a spray
+    # of sources cannot grow memory without bound.
+    tracked_sources: int = 4096
+    # A source's refusals are logged at most once in this long, with counts; at most
+    # `reported_sources` sources are named in that time, the rest are summed in one line.
+    report_every_s: float = 60.0
+    reported_sources: int = 20
+
+    def __post_init__(self) -> None:
+        numbers = (self.max_failures, self.window_s, self.first_lock_s, self.max_lock_s)
+        sizes = (self.tracked_sources, self.report_every_s, self.reported_sources)
+        delays = (self.first_delay_s, self.max_delay_s)
+        if min(numbers + sizes) <= 0 or min(delays) < 0:
+            raise ValueError(f"login limits need positive numbers, got {self}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,14 +90,14 @@ class SignatureLimits:
     tracked_names: int = 1000
 
 
-# What a person is told when a limit refuses them; a name is locked whether it exists or not,
-# so none of these reveals an account.
+# What a person is told when a limit refuses them. A login is refused for where it came from,
+# whatever the name; a signing name is a session's own person. None of these reveals an account.
 LOCKED_TEXT: Mapping[tuple[CredentialUse, AuthFailure], str] = {
     (CredentialUse.LOGIN, AuthFailure.LOCKED): (
-        "too many failed logins for this user name; try again in {wait_s} s"
+        "too many failed logins from this client; try again in {wait_s} s"
     ),
-    (CredentialUse.LOGIN, AuthFailure.LOCKED_OVERALL): (
-        "too many failed logins on this cell, so every login is refused; try again in {wait_s} s"
+    (CredentialUse.LOGIN, AuthFailure.TOO_SOON): (
+        "a failed login from this client waits a moment before the next; try again in {wait_s} s"
     ),
     (CredentialUse.SIGNATURE, AuthFailure.LOCKED): (
         "too many wrong passwords at signing, so signing is locked for {name}; "
@@ -101,7 +127,7 @@ class NameLimiter:
     """Counts failed attempts per name tried (known or not); each lock of a name in a row lasts
     twice as long as the one before. Monotonic time."""
 
-    def __init__(self, limits: LoginLimits | SignatureLimits, attempts: str) -> None:
+    def __init__(self, limits: SignatureLimits, attempts: str) -> None:
         self._limits = limits
         self._attempts = attempts  # what is counted, for the log: "failed logins", ...
         self._names: dict[str, _NameFailures] = {}
@@ -145,43 +171,220 @@ class NameLimiter:
                 del self._names[name]
 
 
+def login_source(source: str) -> str:
+    """The key a login is counted under: the source as the relaying service named it
+    (`opcua:<thumbprint>@<address>`, `http:<address>`), cut to a bounded length."""
+    source = source.strip()[:SOURCE_MAX_CHARS]
+    return source or UNKNOWN_SOURCE
+
+
+@dataclass
+class _SourceFailures:
+    failures: deque[tuple[int, str]] = field(default_factory=deque)  # (when, name tried)
+    locked_until_ns: int = 0
+    locks: int = 0  # locks in a row; forgotten after a quiet `max_lock_s`
+    not_before_ns: int = 0  # the delay after the last failure
+    last_failure_ns: int = 0
+    # Refusals not logged yet, and when this source was last logged.
+    wrong: int = 0
+    held_back: int = 0  # refused while locked or too soon, without a password check
+    reported_ns: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class LoginLimiterStatistics:
+    """How many sources are remembered, and how many are locked right now."""
+
+    sources: int
+    locked: int
+
+
 class LoginLimiter:
-    """Counts failed logins per user name tried (known or not) and overall; monotonic time."""
+    """Counts failed logins per source (never per name, never overall) on monotonic time: a
+    short growing delay after each failure, a doubling lock after `max_failures`, bounded
+    memory, and a log line per source at most once per `report_every_s` with its counts."""
 
     def __init__(self, limits: LoginLimits) -> None:
         self._limits = limits
-        self._names = NameLimiter(limits, "failed logins")
-        self._overall: deque[int] = deque()
-        self._overall_locked_until_ns = 0
-        self._window_ns = round(limits.window_s * 1e9)
+        self._sources: OrderedDict[str, _SourceFailures] = OrderedDict()
+        self._window_ns = round(limits.window_s * _NS)
+        self._report_ns = round(limits.report_every_s * _NS)
+        self._pending: set[str] = set()  # sources with refusals not logged yet
+        self._lines_since_ns: int | None = None
+        self._lines = 0
+        self._unnamed_sources = 0
+        self._unnamed_refusals = 0
 
-    def lockout(self, name: str, now_ns: int) -> tuple[AuthFailure, int]:
-        """The lock that keeps `name` waiting longest (LOCKED for the name, LOCKED_OVERALL for
-        every name) and the seconds to wait; (NONE, 0) when it may try now."""
-        name_lock = self._names.lockout(name, now_ns)
-        overall_s = _seconds_until(self._overall_locked_until_ns, now_ns)
-        if overall_s and overall_s >= name_lock[1]:
-            return AuthFailure.LOCKED_OVERALL, overall_s
-        return name_lock
+    def lockout(self, source: str, now_ns: int) -> tuple[AuthFailure, int]:
+        """(LOCKED or TOO_SOON, seconds to wait) while `source` may not try; else (NONE, 0)."""
+        entry = self._sources.get(source)
+        if entry is None:
+            return AuthFailure.NONE, 0
+        locked_s = _seconds_until(entry.locked_until_ns, now_ns)
+        if locked_s:
+            return AuthFailure.LOCKED, locked_s
+        soon_s = _seconds_until(entry.not_before_ns, now_ns)
+        return (AuthFailure.TOO_SOON, soon_s) if soon_s else (AuthFailure.NONE, 0)
 
-    def retry_after_s(self, name: str, now_ns: int) -> int:
-        """Seconds until `name` may try again; 0 when it may now."""
-        return self.lockout(name, now_ns)[1]
+    def failed(self, source: str, name: str, now_ns: int) -> None:
+        """Count a wrong name or password from `source`; delay or lock the source."""
+        limits = self._limits
+        entry = self._entry(source, now_ns)
+        _trim_pairs(entry.failures, now_ns - self._window_ns)
+        entry.failures.append((now_ns, name))
+        entry.last_failure_ns = now_ns
+        entry.wrong += 1
+        if len(entry.failures) >= limits.max_failures:
+            entry.locks += 1
+            lock_s = min(limits.first_lock_s * 2 ** (entry.locks - 1), limits.max_lock_s)
+            entry.locked_until_ns = now_ns + round(lock_s * _NS)
+            entry.failures.clear()
+            entry.not_before_ns = 0
+        else:
+            delay_s = limits.first_delay_s * 2 ** (len(entry.failures) - 1)
+            entry.not_before_ns = now_ns + round(min(delay_s, limits.max_delay_s) * _NS)
+        self._noted(source, entry, now_ns)
 
-    def failed(self, name: str, now_ns: int) -> None:
-        """Count one failed attempt; lock the name (or everything) when the limit is reached."""
-        self._names.failed(name, now_ns)
-        _trim(self._overall, now_ns - self._window_ns)
-        self._overall.append(now_ns)
-        if len(self._overall) >= self._limits.overall_max_failures:
-            lock_s = self._limits.overall_lock_s
-            self._overall_locked_until_ns = now_ns + round(lock_s * 1e9)
-            self._overall.clear()
-            log.warning("all logins refused for %.0f s: too many failures", lock_s)
+    def held_back(self, source: str, now_ns: int) -> None:
+        """Count a login refused because `source` was locked or too soon (no password checked)."""
+        entry = self._entry(source, now_ns)
+        entry.held_back += 1
+        self._noted(source, entry, now_ns)
 
-    def succeeded(self, name: str) -> None:
-        """A correct login: the name's count and its lock history start over."""
-        self._names.succeeded(name)
+    def succeeded(self, source: str, name: str) -> None:
+        """A right password for `name`: that name's failures from `source` are forgotten. The
+        source's other failures and its lock history stay, so logging in to an account of one's
+        own does not buy more guesses at another."""
+        entry = self._sources.get(source)
+        if entry is not None:
+            kept = [(at, tried) for at, tried in entry.failures if tried != name]
+            entry.failures = deque(kept)
+
+    def report_due(self, now_ns: int) -> None:
+        """Log the counts of sources whose minute has passed since their last line (called
+        periodically, so the last refusals of a burst are logged too)."""
+        for source in list(self._pending):
+            entry = self._sources.get(source)
+            if entry is None:
+                self._pending.discard(source)
+            elif entry.reported_ns is None or now_ns - entry.reported_ns >= self._report_ns:
+                self._report(source, entry, now_ns)
+        self._report_unnamed(now_ns)
+
+    def statistics(self, now_ns: int) -> LoginLimiterStatistics:
+        """For diagnostics."""
+        locked = sum(1 for entry in self._sources.values() if entry.locked_until_ns > now_ns)
+        return LoginLimiterStatistics(sources=len(self._sources), locked=locked)
+
+    def _entry(self, source: str, now_ns: int) -> _SourceFailures:
+        entry = self._sources.get(source)
+        if entry is None:
+            entry = self._sources[source] = _SourceFailures()
+            while len(self._sources) > self._limits.tracked_sources:
+                self._forget(*self._sources.popitem(last=False))
+        else:
+            self._sources.move_to_end(source)  # least recently seen first
+            quiet_ns = round(self._limits.max_lock_s * _NS)
+            if (
+                entry.locked_until_ns + quiet_ns <= now_ns
+                and entry.last_failure_ns + max(quiet_ns, self._window_ns) <= now_ns
+            ):
+                entry.locks = 0  # quiet for long enough: the next lock is a first one again
+        return entry
+
+    def _forget(self, source: str, entry: _SourceFailures) -> None:
+        # The counts of a source forgotten for room are still logged, summed with others.
+        self._pending.discard(source)
+        if entry.wrong + entry.held_back:
+            self._unnamed_sources += 1
+            self._unnamed_refusals += entry.wrong + entry.held_back
+
+    def _noted(self, source: str, entry: _SourceFailures, now_ns: int) -> None:
+        if entry.reported_ns is None or now_ns - entry.reported_ns >= self._report_ns:
+            self._report(source, entry, now_ns)
+        else:
+            self._pending.add(source)
+
+    def _report(self, source: str, entry: _SourceFailures, now_ns: int) -> None:
+        self._pending.discard(source)
+        refused = entry.wrong + entry.held_back
+        if not refused:
+            return
+        period_s = (
+            self._limits.report_every_s
+            if entry.reported_ns is None
+            else (now_ns - entry.reported_ns) / _NS
+        )
+        wrong, held_back = entry.wrong, entry.held_back
+        entry.wrong = entry.held_back = 0
+        entry.reported_ns = now_ns
+        if self._lines_since_ns is None or now_ns - self._lines_since_ns >= self._report_ns:
+            self._report_unnamed(now_ns)
+            self._lines_since_ns, self._lines = now_ns, 0
+        if self._lines >= self._limits.reported_sources:
+            self._unnamed_sources += 1
+            self._unnamed_refusals += refused
+            return
+        self._lines += 1
+        locked_s = _seconds_until(entry.locked_until_ns, now_ns)
+        log.warning(
+            "source %s refused %d login%s in the last %.0f s "
+            "(%d wrong, %d while locked or too soon; %s)",
+            source,
+            refused,
+            "" if refused == 1 else "s",
+            period_s,
+            wrong,
+            held_back,
+            f"locked {locked_s} s, lock {entry.locks} in a row" if locked_s else "not locked",
+        )
+
+    def _report_unnamed(self, now_ns: int) -> None:
+        if not self._unnamed_sources:
+            return
+        if self._lines_since_ns is not None and now_ns - self._lines_since_ns < self._report_ns:
+            return
+        log.warning(
+            "%d more sources refused %d logins in the last %.0f s (not named one by one: at "
+            "most %d sources are named per %.0f s)",
+            self._unnamed_sources,
+            self._unnamed_refusals,
+            self._limits.report_every_s,
+            self._limits.reported_sources,
+            self._limits.report_every_s,
+        )
+        self._unnamed_sources = self._unnamed_refusals = 0
+
+
+class SourceTurns:
+    """One password check at a time per login source: a burst from one source waits on its own
+    turn instead of filling the shared hash slots, so it never queues ahead of other sources."""
+
+    def __init__(self) -> None:
+        self._turns: dict[str, tuple[asyncio.Lock, int]] = {}
+
+    @contextlib.asynccontextmanager
+    async def turn(self, source: str) -> AsyncIterator[None]:
+        """Hold `source`'s turn; the entry goes once nobody holds or waits for it."""
+        lock, users = self._turns.get(source, (asyncio.Lock(), 0))
+        self._turns[source] = (lock, users + 1)
+        try:
+            async with lock:
+                yield
+        finally:
+            lock, users = self._turns[source]
+            if users <= 1:
+                del self._turns[source]
+            else:
+                self._turns[source] = (lock, users - 1)
+
+    def __len__(self) -> int:
+        return len(self._turns)
+
+
+def _trim_pairs(times: deque[tuple[int, str]], before_ns: int) -> None:
+    while times and times[0][0] < before_ns:
+        times.popleft()
 
 
 def _trim(times: deque[int], before_ns: int) -> None:

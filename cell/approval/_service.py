@@ -103,7 +103,8 @@ async def _first_state(feed: Feed[SafetySnapshot], status: Feed[CellStatus], clo
 
 
 async def _housekeeping(identity: IdentityService, clock: Clock) -> None:
-    """Copy user changes made by `cell user` into the ledger; drop expired sessions."""
+    """Copy user changes made by `cell user` into the ledger; drop expired sessions; log the
+    refused logins due."""
     failing = False
     while True:
         try:
@@ -111,6 +112,7 @@ async def _housekeeping(identity: IdentityService, clock: Clock) -> None:
             if copied:
                 log.info("recorded %d user change(s) in the ledger", copied)
             identity.end_expired_sessions()
+            identity.report_refused_logins()
             if failing:
                 log.info("identity housekeeping works again")
                 failing = False

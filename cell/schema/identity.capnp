@@ -31,13 +31,22 @@ struct LoginResult {
   # Generic to the person (`wrong user name or password`), precise in the ledger.
   session @2 :Session;
   # Set only when ok.
+  retryAfterS @3 :UInt32;
+  # Set when a failed-login limit refused the attempt before any password was checked: the
+  # seconds until the login's source may try again (it says nothing about the account).
 }
 
 interface Identity {
   # Holding this cap grants authority to log people in with their own credentials and to check
   # sessions; it grants no access to password hashes, no user management and no way to mint a
   # session without a credential.
-  login @0 (username :Text, password :Text, terminal :Text) -> (result :LoginResult);
+  login @0 (username :Text, password :Text, terminal :Text, source :Text)
+      -> (result :LoginResult);
+  # `source` is where the attempt came from, as the relaying service saw it: `http:<address>`
+  # from the console, `opcua:<client certificate thumbprint, 16 hex digits>@<address>` (or
+  # `opcua:<address>` without a certificate) from the MES gateway. Failed logins are counted and
+  # locked per source, never per user name, so a flood from one source never locks the account
+  # for another; an empty source is counted under the terminal.
   check @1 (token :Text, touch :Bool = true) -> (valid :Bool, session :Session);
   # With `touch` (the default, so older callers keep it) the check also refreshes the inactivity
   # timer; without, it only reads, so a page left open on a live stream does not keep a session

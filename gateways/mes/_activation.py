@@ -5,7 +5,10 @@ synchronous (`InternalSession.activate_session` calls it, and `UaProcessor` call
 awaiting), but the identity service is another process reached through a capability. So each
 connection's `UaProcessor.process_message` is wrapped when the connection is made: an
 ActivateSession request is read ahead (from a copy of the buffer), the password is checked with
-`Identity.login(..., terminal="opcua:<client address>")` bounded by a timeout, and the verdict is
+`Identity.login(..., terminal="opcua:<client address>", source=...)` bounded by a timeout (the
+source, `opcua:<channel certificate thumbprint>@<client address>`, is what the identity service
+counts failed logins by, so a flood from one client never locks the account for another), and
+the verdict is
 handed to `get_user` through a context variable of that request. A CreateSession request on a
 secured channel has the channel's certificate checked against the trust store there too (asyncua
 checks only the certificate a client chooses to repeat in CreateSession). When the wrap cannot be
@@ -69,6 +72,7 @@ class _Verdict:
     username: str = ""
     password_sha256: bytes = b""
     certificate: bytes = b""
+    checked: bool = False  # the identity service checked the password (and logs its refusals)
 
 
 _VERDICT: contextvars.ContextVar[_Verdict | None] = contextvars.ContextVar(
@@ -248,13 +252,17 @@ class _Activation:
                 username, password = self._iserver.decrypt_user_token(session, token)
             except Exception:
                 return _Verdict("username", None, "unreadable user token", username=name)
-            user, reason = await self._password_user(str(username), str(password), peer)
+            source = _login_source(processor, peer)
+            user, reason, checked = await self._password_user(
+                str(username), str(password), peer, source
+            )
             return _Verdict(
                 "username",
                 user,
                 reason,
                 username=str(username),
                 password_sha256=hashlib.sha256(str(password).encode()).digest(),
+                checked=checked,
             )
         if isinstance(token, ua.X509IdentityToken):
             if not encrypted:
@@ -319,22 +327,24 @@ class _Activation:
         return replace(verdict, user=replace(user, identity_token=result.session.token))
 
     async def _password_user(
-        self, username: str, password: str, peer: str
-    ) -> tuple[MesUser | None, str]:
+        self, username: str, password: str, peer: str, source: str
+    ) -> tuple[MesUser | None, str, bool]:
+        """The user a password logs in, or why not, and whether the refusal is the identity
+        service's (which logs its refusals itself, once a minute per source)."""
         try:
             result = await within(
                 self._clock,
                 LOGIN_TIMEOUT_S,
-                self._identity.login(username, password, f"opcua:{peer}"),
+                self._identity.login(username, password, f"opcua:{peer}", source),
             )
         except TimeoutError:
             log.error("the identity service did not answer a login within %s s", LOGIN_TIMEOUT_S)
-            return None, "the identity service did not answer in time"
+            return None, "the identity service did not answer in time", False
         except Exception as err:
             log.error("the identity service failed a login: %s", err)
-            return None, "the identity service is not available"
+            return None, "the identity service is not available", False
         if not result.ok or result.session is None:
-            return None, result.reason or "refused by the identity service"
+            return None, result.reason or "refused by the identity service", True
         session = result.session
         roles = session.roles & OPCUA_ROLES
         # Kept for users who may act on jobs or alarms: the jobs and alarm services resolve the
@@ -346,9 +356,9 @@ class _Activation:
             except Exception as err:
                 log.warning("could not close the identity session of %r: %s", session.username, err)
         if not roles:
-            return None, "the account has no OPC UA role (mes, viewer or admin)"
+            return None, "the account has no OPC UA role (mes, viewer or admin)", False
         token = session.token if keep else ""
-        return MesUser(session.username, roles, "password", f"opcua:{peer}", token), ""
+        return MesUser(session.username, roles, "password", f"opcua:{peer}", token), "", True
 
     async def _note_outcome(self, processor: Any, verdict: _Verdict, peer: str) -> None:
         session = processor.session
@@ -378,7 +388,12 @@ class _Activation:
             )
             return
         reason = verdict.reason or "refused"
-        log.warning("OPC UA login refused for %r from %s: %s", name, peer, reason)
+        if verdict.kind == "username" and verdict.checked:
+            # The identity service logs its refusals once a minute per source with counts; a
+            # line here for each would let a flood of guesses flood the log.
+            log.debug("OPC UA login refused for %r from %s: %s", name, peer, reason)
+        else:
+            log.warning("OPC UA login refused for %r from %s: %s", name, peer, reason)
         await self._ledger.note(
             "opcua.login_refused",
             "refused",
@@ -389,6 +404,15 @@ class _Activation:
 
 def _channel_certificate(processor: Any) -> bytes:
     return bytes(processor._connection.security_policy.peer_certificate or b"")
+
+
+def _login_source(processor: Any, peer: str) -> str:
+    """Where a login comes from, as failed logins are counted: the client's channel certificate
+    (its thumbprint's first 16 hex digits) at its address, or the address alone without one."""
+    certificate = _channel_certificate(processor)
+    if not certificate:
+        return f"opcua:{peer}"
+    return f"opcua:{thumbprint_of(certificate)[:16]}@{peer}"
 
 
 def _peer(processor: Any) -> str:

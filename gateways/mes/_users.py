@@ -45,8 +45,10 @@ JOB_METHODS = frozenset(
 class IdentityPort(Protocol):
     """The part of the Identity capability the MES server uses (`cell.IdentityClient`)."""
 
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
-        """Verify the credentials and open a session."""
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
+        """Verify the credentials and open a session; failures are limited per `source`."""
         ...
 
     async def logout(self, token: str) -> None:

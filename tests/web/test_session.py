@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import secrets
+from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
+import pytest
 from fastapi import FastAPI
 
-from tests.web.web_support import GENERIC_REFUSAL, LoggedIn, Services, log_in
+from cell._types import AuditEntryDraft
+from cell.approval import IdentityService, IdentityStore
+from tests.cell.approval.conftest import cheap_hasher
+from tests.web.web_support import GENERIC_REFUSAL, Feeds, LoggedIn, Services, log_in
+from web import create_app
 from web._console import console_of
 
 
@@ -35,7 +43,7 @@ async def test_login_sets_an_http_only_strict_cookie_and_returns_a_csrf_token(
     assert len(body["csrf_token"]) == 64
     assert body["csrf_token"] != token
     login = services.identity.called("login")[0]
-    assert login.args == ("op1", "op1-sim", "127.0.0.1")
+    assert login.args == ("op1", "op1-sim", "127.0.0.1", "http:127.0.0.1")
 
 
 async def test_the_csrf_token_is_an_hmac_of_the_session_token(
@@ -88,28 +96,89 @@ async def test_the_mes_account_may_not_log_in_to_the_console(
     assert len(services.identity.called("logout")) == 1
 
 
-async def test_failed_logins_are_limited_per_address(
+async def test_the_login_names_its_source_and_a_locked_source_is_told_when_to_retry(
     client: httpx.AsyncClient, services: Services
 ) -> None:
-    for _ in range(10):
-        response = await client.post("/api/session", json={"username": "op1", "password": "x"})
-        assert response.status_code == 401
+    response = await client.post("/api/session", json={"username": "op1", "password": "x"})
+    assert response.status_code == 401
+    # The identity service counts failed logins per source: the console says which address.
+    assert services.identity.called("login")[-1].args[-1] == "http:127.0.0.1"
 
-    # The eleventh try is refused before the identity service hears of it, right password or not.
+    services.identity.locked_sources["http:127.0.0.1"] = 30
     response = await client.post("/api/session", json={"username": "op1", "password": "op1-sim"})
     assert response.status_code == 429
-    assert response.headers["retry-after"] == "60"
-    assert "too many failed logins" in response.json()["error"]
-    assert len(services.identity.called("login")) == 10
+    assert response.headers["retry-after"] == "30"
+    assert response.json()["error"] == (
+        "too many failed logins from this client; try again in 30 s"
+    )
+    assert "set-cookie" not in response.headers
 
-    await services.clock.advance(61)
+    del services.identity.locked_sources["http:127.0.0.1"]
     response = await client.post("/api/session", json={"username": "op1", "password": "op1-sim"})
     assert response.status_code == 200
 
 
-async def test_successful_logins_do_not_count_against_the_limit(client: httpx.AsyncClient) -> None:
-    for _ in range(15):
-        await log_in(client, "viewer")
+@pytest.fixture
+def identity_app(feeds: Feeds, services: Services, tmp_path: Path) -> Iterator[FastAPI]:
+    """The console in front of the real identity service (in-process, on the fake clock)."""
+    store = IdentityStore(
+        tmp_path / "identity.sqlite3", cheap_hasher(), services.clock.wall_ns, "test"
+    )
+    identity = IdentityService(store, services.clock, _no_ledger)
+    identity.prepare_users(sim=True)
+    try:
+        yield create_app(
+            safety=feeds.safety,
+            cell=feeds.cell,
+            sim=True,
+            identity=identity,
+            approvals=services.desk,
+            jobs=services.jobs,
+            secret=secrets.token_bytes(32),
+            clock=services.clock,
+        )
+    finally:
+        store.close()
+
+
+async def _no_ledger(draft: AuditEntryDraft) -> int:
+    return 0
+
+
+async def test_failed_logins_lock_the_address_not_the_account(
+    identity_app: FastAPI, services: Services
+) -> None:
+    clock = services.clock
+    stranger = httpx.ASGITransport(app=identity_app, client=("10.0.0.66", 40000))
+    panel = httpx.ASGITransport(app=identity_app, client=("10.0.0.7", 40001))
+    async with (
+        httpx.AsyncClient(transport=stranger, base_url="http://console") as guesser,
+        httpx.AsyncClient(transport=panel, base_url="http://console") as operator,
+    ):
+        answers = []
+        for n in range(5):
+            response = await guesser.post(
+                "/api/session", json={"username": "op1", "password": f"guess-{n}"}
+            )
+            answers.append(response.status_code)
+            if n < 4:
+                await clock.advance(2)  # past the short delay after each failure
+        assert answers == [401] * 5
+        refused = await guesser.post(
+            "/api/session", json={"username": "op1", "password": "op1-sim"}
+        )
+        assert refused.status_code == 429, "the guessing address is locked, right password or not"
+        assert refused.headers["retry-after"] == "30"
+        # The same account from another address logs in at once.
+        response = await operator.post(
+            "/api/session", json={"username": "op1", "password": "op1-sim"}
+        )
+        assert response.status_code == 200, response.text
+        await clock.advance(30)
+        response = await guesser.post(
+            "/api/session", json={"username": "op1", "password": "op1-sim"}
+        )
+        assert response.status_code == 200, "the lock ends after its 30 s"
 
 
 async def test_a_second_login_ends_the_first_session(

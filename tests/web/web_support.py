@@ -192,6 +192,8 @@ class FakeIdentity(_Fake):
         self.clock = clock
         self.users = dict(users)
         self.sessions: dict[str, Session] = {}
+        # Sources the identity service's failed-login limit refuses now, with the wait.
+        self.locked_sources: dict[str, int] = {}
 
     def password_ok(self, username: str, password: str) -> bool:
         """What the approval service checks at signing, with its own copy of the store."""
@@ -202,9 +204,15 @@ class FakeIdentity(_Fake):
         """End every session, as inactivity or an administrator would."""
         self.sessions.clear()
 
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
-        """Open a session for the right password."""
-        self._called("login", username, password, terminal)
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
+        """Open a session for the right password, unless `source` is in `locked_sources`."""
+        self._called("login", username, password, terminal, source)
+        wait_s = self.locked_sources.get(source, 0)
+        if wait_s:
+            reason = f"too many failed logins from this client; try again in {wait_s} s"
+            return LoginResult(ok=False, reason=reason, retry_after_s=wait_s)
         if not self.password_ok(username, password):
             return LoginResult(ok=False, reason=GENERIC_REFUSAL)
         session = Session(

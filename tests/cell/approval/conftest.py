@@ -256,9 +256,10 @@ def identity_store(tmp_path: Path, clock: FakeClock) -> Iterator[IdentityStore]:
 def identity(
     identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
 ) -> IdentityService:
-    """The identity service with the simulated cell's users (op1, op2, sup1, admin, viewer, mes)."""
+    """The identity service with the simulated cell's users (op1, op2, sup1, admin, viewer, mes);
+    without the short delay after a failed login (tests of the delay set it themselves)."""
     service = IdentityService(
-        identity_store, clock, ledger, limits=LoginLimits(overall_max_failures=1000)
+        identity_store, clock, ledger, limits=LoginLimits(first_delay_s=0.0)
     )
     service.ensure_sim_users()
     return service

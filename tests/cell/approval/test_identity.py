@@ -96,54 +96,91 @@ async def test_a_login_the_ledger_cannot_record_is_refused(
     assert identity_store.session_count() == 0
 
 
-async def test_five_failures_lock_the_name_for_a_growing_time_even_with_the_right_password(
+async def test_five_failures_lock_the_source_for_a_growing_time_even_with_the_right_password(
     identity: IdentityService, clock: FakeClock, ledger: FakeLedger
 ) -> None:
     for _ in range(5):
-        assert (await identity.login("op1", "guess", "t")).reason == WRONG_CREDENTIALS
-    locked = await identity.login("op1", "op1-sim", "t")
-    assert not locked.ok
-    assert locked.reason == "too many failed logins for this user name; try again in 30 s"
-    assert ledger.last("identity.login_failed").parameters["reason"] == "locked"
+        assert (await identity.login("op1", "guess", "t", "http:10.0.0.66")).reason == (
+            WRONG_CREDENTIALS
+        )
+    locked = await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")
+    assert not locked.ok and locked.retry_after_s == 30
+    assert locked.reason == "too many failed logins from this client; try again in 30 s"
+    failed = ledger.last("identity.login_failed")
+    assert failed.parameters["reason"] == "locked"
+    assert failed.parameters["source"] == "http:10.0.0.66"
     await clock.advance(20)
-    assert (await identity.login("op1", "op1-sim", "t")).reason.endswith("try again in 10 s")
-    await identity.login("op2", "op2-sim", "t")  # other names are not affected
-    assert (await identity.login("op2", "op2-sim", "t")).ok
+    again = await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")
+    assert again.reason.endswith("try again in 10 s")
+    # The account itself is not locked: from any other source it logs in.
+    assert (await identity.login("op1", "op1-sim", "t", "http:10.0.0.7")).ok
     await clock.advance(10)
     for _ in range(5):
-        await identity.login("op1", "guess", "t")
+        await identity.login("op1", "guess", "t", "http:10.0.0.66")
     # The second lock in a row lasts twice as long.
-    assert (await identity.login("op1", "op1-sim", "t")).reason.endswith("try again in 60 s")
+    second = await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")
+    assert second.reason.endswith("try again in 60 s")
     await clock.advance(60)
-    assert (await identity.login("op1", "op1-sim", "t")).ok
+    assert (await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")).ok
 
 
-async def test_unknown_names_are_locked_too_so_locking_reveals_nothing(
-    identity: IdentityService,
-) -> None:
-    for _ in range(5):
-        await identity.login("ghost", "guess", "t")
-    assert (await identity.login("ghost", "guess", "t")).reason == (
-        "too many failed logins for this user name; try again in 30 s"
+async def test_a_source_is_locked_whatever_names_it_tries(identity: IdentityService) -> None:
+    for n in range(5):
+        await identity.login(f"ghost{n}", "guess", "t", "opcua:0123456789abcdef@10.0.0.66")
+    refused = await identity.login("op1", "op1-sim", "t", "opcua:0123456789abcdef@10.0.0.66")
+    assert refused.reason == "too many failed logins from this client; try again in 30 s"
+    # Unknown names lock like known ones, so a lock reveals nothing about the accounts.
+    assert (await identity.login("ghost0", "guess", "t", "http:10.0.0.8")).reason == (
+        WRONG_CREDENTIALS
     )
 
 
-async def test_too_many_failures_overall_lock_every_name(
+async def test_a_spray_from_many_sources_locks_no_other_source(
     identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
 ) -> None:
-    identity = IdentityService(
-        identity_store, clock, ledger, limits=LoginLimits(overall_max_failures=10)
-    )
+    # The default limits: no lock for the whole cell that a flood could set off.
+    identity = IdentityService(identity_store, clock, ledger)
     identity.ensure_sim_users()
-    for n in range(10):
-        await identity.login(f"spray{n}", "guess", "t")
-    refused = await identity.login("op1", "op1-sim", "t")
-    assert refused.reason == (
-        "too many failed logins on this cell, so every login is refused; try again in 60 s"
+    for n in range(200):
+        await identity.login("mes", "guess", "t", f"http:10.0.{n // 250}.{n % 250}")
+    result = await identity.login("mes", "mes-sim", "t", "opcua:0123456789abcdef@10.0.0.1")
+    assert result.ok
+    assert identity.statistics()["login_sources"] == 200
+
+
+async def test_a_wrong_password_delays_the_next_try_from_that_source_a_little(
+    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+) -> None:
+    identity = IdentityService(identity_store, clock, ledger)  # 0.25 s, doubling, at most 2 s
+    identity.ensure_sim_users()
+    assert (await identity.login("op1", "guess", "t", "http:10.0.0.66")).reason == (
+        WRONG_CREDENTIALS
     )
-    assert ledger.last("identity.login_failed").parameters["reason"] == "locked_overall"
-    await clock.advance(60)
-    assert (await identity.login("op1", "op1-sim", "t")).ok
+    soon = await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")
+    assert not soon.ok and soon.retry_after_s == 1
+    assert soon.reason == (
+        "a failed login from this client waits a moment before the next; try again in 1 s"
+    )
+    assert ledger.last("identity.login_failed").parameters["reason"] == "too_soon"
+    assert (await identity.login("op1", "op1-sim", "t", "http:10.0.0.7")).ok, "others log in"
+    await clock.advance(0.25)
+    assert (await identity.login("op1", "guess", "t", "http:10.0.0.66")).reason == (
+        WRONG_CREDENTIALS
+    )
+    await clock.advance(0.25)
+    assert not (await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")).ok, "now 0.5 s"
+    await clock.advance(0.25)
+    assert (await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")).ok
+
+
+async def test_without_a_source_the_terminal_stands_for_it(
+    identity: IdentityService, ledger: FakeLedger
+) -> None:
+    for _ in range(5):
+        await identity.login("op1", "guess", "opcua:10.0.0.66")
+    assert not (await identity.login("op1", "op1-sim", "opcua:10.0.0.66")).ok
+    assert ledger.last("identity.login_failed").parameters["source"] == "opcua:10.0.0.66"
+    assert (await identity.login("op1", "op1-sim", "opcua:10.0.0.7")).ok
 
 
 async def test_a_disabled_user_cannot_log_in_and_their_sessions_end(
@@ -234,6 +271,7 @@ async def test_sim_users_exist_only_in_sim_and_are_created_once(
     sim.set_password("op1", "a-better-password")
     assert identity.prepare_users(sim=True) == []  # idempotent: nothing reset
     assert not (await identity.login("op1", "op1-sim", "t")).ok
+    await clock.advance(1)  # the short delay after a failed login
     assert (await identity.login("op1", "a-better-password", "t")).ok
     roles = {user.username: user.roles for user in sim.users()}
     assert roles == {
@@ -280,14 +318,16 @@ def test_the_database_uses_wal_and_full_sync(identity_store: IdentityStore, tmp_
 async def test_a_burst_of_parallel_guesses_is_locked_like_a_sequence(
     identity: IdentityService, ledger: FakeLedger
 ) -> None:
-    results = await asyncio.gather(*(identity.login("op1", f"guess{n}", "t") for n in range(20)))
+    results = await asyncio.gather(
+        *(identity.login("op1", f"guess{n}", "t", "http:10.0.0.66") for n in range(20))
+    )
     assert not any(result.ok for result in results)
     reasons = [
         e.parameters["reason"] for e in ledger.entries if e.action == "identity.login_failed"
     ]
-    # At most one guess per hash slot beyond the limit gets checked before the lock holds.
-    assert reasons.count("wrong_password") <= 6
-    assert reasons.count("locked") >= 14
+    # One check at a time per source: exactly the limit is checked before the lock holds.
+    assert reasons.count("wrong_password") == 5
+    assert reasons.count("locked") == 15
 
 
 async def test_a_login_never_replaces_a_stronger_hash_with_a_weaker_one(
@@ -331,23 +371,20 @@ LOCKED_AT = {CredentialUse.SIGNATURE: "signing", CredentialUse.REVOCATION: "revo
 async def test_failed_logins_do_not_lock_signing_or_revoking(identity: IdentityService) -> None:
     for _ in range(5):
         await identity.login("sup1", "guess", "t")
-    login = await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.LOGIN)
+    login = await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.LOGIN, source="t")
     assert login.failure is AuthFailure.LOCKED
     for use in SIGNING_USES:
         assert (await identity.authenticate("sup1", "sup1-sim", use=use)).ok
     # Nor does a right password at signing lift the login lock: the counts are apart.
     assert (await identity.login("sup1", "sup1-sim", "t")).reason.startswith(
-        "too many failed logins for this user name"
+        "too many failed logins from this client"
     )
 
 
-async def test_the_overall_login_lock_does_not_touch_signing_or_revoking(
-    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+async def test_a_locked_login_source_does_not_touch_signing_or_revoking(
+    identity: IdentityService,
 ) -> None:
-    identity = IdentityService(
-        identity_store, clock, ledger, limits=LoginLimits(overall_max_failures=10)
-    )
-    identity.ensure_sim_users()
+    # Signing and revoking come from a session's person, never from a login source.
     for n in range(10):
         await identity.login(f"spray{n}", "guess", "t")
     assert not (await identity.login("op2", "op2-sim", "t")).ok
@@ -425,15 +462,40 @@ async def test_a_login_flood_never_makes_a_signature_or_a_revocation_wait(
         asyncio.ensure_future(identity.login("sup1", f"flood{n}", "attacker")) for n in range(50)
     ]
     await asyncio.sleep(0.05)
-    assert not any(login.done() for login in flood), "the login slots are taken and queued"
+    assert not any(login.done() for login in flood), "the flood waits on its slow check"
     async with asyncio.timeout(2):
         assert (await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.REVOCATION)).ok
         assert (await identity.authenticate("op2", "op2-sim", use=CredentialUse.SIGNATURE)).ok
     hasher.gate.set()
     results = await asyncio.gather(*flood)
     assert not any(result.ok for result in results)
-    assert not (await identity.login("sup1", "sup1-sim", "t")).ok  # the flood locked the login
+    assert not (await identity.login("sup1", "sup1-sim", "attacker")).ok, "the flood is held"
+    assert (await identity.login("sup1", "sup1-sim", "console-1")).ok, "sup1 is not locked"
     assert (await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.REVOCATION)).ok
+
+
+async def test_a_flood_from_one_source_never_queues_ahead_of_another_sources_login(
+    gated: tuple[_GatedHasher, IdentityStore], clock: FakeClock, ledger: FakeLedger
+) -> None:
+    hasher, store = gated
+    identity = IdentityService(store, clock, ledger)
+    identity.prepare_users(sim=True)
+    before = hasher.checks
+    # Fifty guesses at once from one client, the first of them a slow check: the rest wait on
+    # that client's own turn, not in the shared hash slots.
+    flood = [
+        asyncio.ensure_future(identity.login("mes", f"flood{n}", "t", "opcua:aa@10.0.0.66"))
+        for n in range(50)
+    ]
+    await asyncio.sleep(0.05)
+    assert hasher.checks == before + 1, "one check at a time for the flooding source"
+    async with asyncio.timeout(2):
+        result = await identity.login("mes", "mes-sim", "t", "opcua:bb@10.0.0.66")
+    assert result.ok, "the real MES, with its own certificate, logs in at once"
+    hasher.gate.set()
+    results = await asyncio.gather(*flood)
+    assert not any(result.ok for result in results)
+    assert hasher.checks == before + 2, "the rest were refused without a check (too soon)"
 
 
 @pytest.mark.parametrize("use", list(CredentialUse), ids=lambda use: use.value)
@@ -447,8 +509,8 @@ async def test_an_unknown_name_costs_a_hash_for_every_use(
     identity = IdentityService(store, clock, ledger)
     identity.prepare_users(sim=True)
     before = hasher.checks
-    unknown = await identity.authenticate("nobody", "guess", use=use)
-    known = await identity.authenticate("op1", "guess", use=use)
+    unknown = await identity.authenticate("nobody", "guess", use=use, source="http:10.0.0.1")
+    known = await identity.authenticate("op1", "guess", use=use, source="http:10.0.0.2")
     assert hasher.checks == before + 2, "an unknown name is hashed like a known one"
     assert unknown.reason == known.reason == WRONG_CREDENTIALS
     assert (unknown.failure, known.failure) == (

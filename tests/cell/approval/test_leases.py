@@ -26,6 +26,7 @@ from cell.approval import (
     CycleLease,
     IdentityService,
     IdentityStore,
+    LoginLimits,
     ProgramTiming,
 )
 from tests.cell.approval.conftest import (
@@ -375,8 +376,9 @@ async def test_the_approver_may_revoke_their_lease(approvals: ApprovalService) -
 async def test_failed_logins_never_block_a_revocation(
     identity_store: IdentityStore, cell: Cell
 ) -> None:
-    # The default login limits: 5 per name, and 50 anywhere lock every login.
-    identity = IdentityService(identity_store, cell.clock, cell.ledger)
+    # Five failures lock the source they came from (no delay between them, so no time passes).
+    limits = LoginLimits(first_delay_s=0.0)
+    identity = IdentityService(identity_store, cell.clock, cell.ledger, limits=limits)
     identity.ensure_sim_users()
     async with open_approvals(cell, identity) as approvals:
         lease = await _lease(approvals)
@@ -385,7 +387,7 @@ async def test_failed_logins_never_block_a_revocation(
             await identity.login("sup1", f"guess{n}", "login page")
         for n in range(50):
             await identity.login(f"stranger{n}", "guess", "login page")
-        assert not (await identity.login("sup1", "sup1-sim", "console-3")).ok
+        assert not (await identity.login("sup1", "sup1-sim", "login page")).ok
         done, reason = await approvals.revoke_lease(
             lease.lease_id, Signature("sup1", "sup1-sim", "revoke", "login flood", "console-3")
         )

@@ -24,6 +24,7 @@ from cell.approval import (
     ApprovalService,
     IdentityService,
     IdentityStore,
+    LoginLimits,
 )
 from tests.cell.approval.conftest import (
     EXPIRY_S,
@@ -226,8 +227,9 @@ async def test_wrong_passwords_at_signing_lock_signing_for_that_person_only(
 
 
 async def test_failed_logins_never_lock_a_signer(identity_store: IdentityStore, cell: Cell) -> None:
-    # The default login limits: 5 per name, and 50 anywhere lock every login.
-    identity = IdentityService(identity_store, cell.clock, cell.ledger)
+    # Five failures lock the source they came from (no delay between them, so no time passes).
+    limits = LoginLimits(first_delay_s=0.0)
+    identity = IdentityService(identity_store, cell.clock, cell.ledger, limits=limits)
     identity.ensure_sim_users()
     async with open_approvals(cell, identity) as approvals:
         approval_id = await _asked(approvals)
@@ -235,8 +237,8 @@ async def test_failed_logins_never_lock_a_signer(identity_store: IdentityStore, 
             await identity.login("op2", f"guess{n}", "login page")
         for n in range(50):
             await identity.login(f"stranger{n}", "guess", "login page")
-        refused = await identity.login("op2", "op2-sim", "console-2")
-        assert not refused.ok and "every login is refused" in refused.reason
+        refused = await identity.login("op2", "op2-sim", "login page")
+        assert not refused.ok and "too many failed logins from this client" in refused.reason
         decision = await approvals.sign(approval_id, approve("op2"))
         assert decision.accepted, decision.reason
 

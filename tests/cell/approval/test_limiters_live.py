@@ -1,6 +1,6 @@
 """The password limits against a real `cell run --sim`: a flood of failed logins for a
-supervisor's name, sent by anyone to the console's login page, does not keep that supervisor,
-already logged in, from revoking the lease in force."""
+supervisor's name, sent by anyone to the console's login page, holds back the flooding address
+only: it does not keep that supervisor, already logged in, from revoking the lease in force."""
 
 from __future__ import annotations
 
@@ -71,15 +71,17 @@ def test_a_login_flood_for_a_supervisors_name_does_not_stop_their_revocation(
             ).status_code
             for n in range(FLOOD)
         ]
-    # 401 from the identity service, 429 once the console's per-address limit holds.
+    # 401 for a wrong password, 429 once the identity service holds the address back (a short
+    # delay after each failure, a lock after five).
     assert len(answers) == FLOOD and set(answers) <= {401, 429}, set(answers)
-    assert answers.count(401) >= 5, "enough guesses reached the identity service to lock sup1"
+    assert 1 <= answers.count(401) <= 5 and answers.count(429) >= FLOOD - 5
     login_failures = [
         record.parameters["reason"]
         for record in search(ledger_paths(running_cell.settings.state_dir).db, limit=100_000)
         if record.action == "identity.login_failed" and record.person == "sup1"
     ]
-    assert "locked" in login_failures, "the flood locked sup1's login name"
+    assert len(login_failures) == FLOOD, "every attempt is in the ledger"
+    assert {"locked", "too_soon"} & set(login_failures), "the flood's address was held back"
     assert _lease_for(sup1, approval["id"]) is not None, "the lease is still in force"
 
     revoked = sup1.post(

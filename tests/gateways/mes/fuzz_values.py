@@ -103,6 +103,8 @@ class FuzzValue:
 
     variant: ua.Variant
     label: str
+    # A JobOrder whose encoding is broken (cut, padded, random, lying): never to be accepted.
+    malformed: bool = False
 
 
 class ValueMaker:
@@ -364,7 +366,9 @@ class ValueMaker:
                 ua.Variant(ua.ExtensionObject(), vt.ExtensionObject), "empty ExtensionObject"
             ),
             lambda: FuzzValue(
-                ua.Variant(self.job_order_object()[0], vt.ExtensionObject), "bent JobOrder object"
+                ua.Variant(self.job_order_object()[0], vt.ExtensionObject),
+                "bent JobOrder object",
+                malformed=True,
             ),
         ]
         return rng.choice(makers)()
@@ -376,7 +380,7 @@ class ValueMaker:
         if name == "JobOrder":
             if self.rng.random() < 0.3:
                 value, label = self.job_order_object()
-                return FuzzValue(ua.Variant(value, vt.ExtensionObject), label)
+                return FuzzValue(ua.Variant(value, vt.ExtensionObject), label, malformed=True)
             order, label = self.job_order()
             return FuzzValue(ua.Variant(order, vt.ExtensionObject), label)
         if name == "JobOrderID":

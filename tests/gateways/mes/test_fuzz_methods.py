@@ -14,6 +14,9 @@ What an MES would notice is asserted, after every call and batch:
 - a refused call (any Bad status, or Uncertain, or a ReturnStatus without bit 0) changed
   nothing: JobOrderList, read by the client, is as before, and the mock PLC's journal has no
   new entry; a refusal that takes effect later is caught by a second look at the batch's end;
+- a JobOrder whose encoding is broken (cut, padded, random, a length that lies) is never
+  accepted, and the `mes` user is never answered BadUserAccessDenied by a method it may call
+  (a client's encoding bug must not read as a permission problem);
 - the server still answers on the same session after each batch (a read of ServerStatus);
 - no service's log (<state>/logs/<service>.jsonl) holds a traceback.
 
@@ -57,6 +60,25 @@ VALID_SHARE = 0.35
 # How long a refused call is given to show an effect it should not have, at a batch's end.
 SETTLE_S = 0.4
 USERS = {"mes": "mes-sim", "viewer": "viewer-sim"}
+# What the `mes` role may call (gateways/mes/_users.py): never answered BadUserAccessDenied.
+MES_MAY_CALL = frozenset(
+    {
+        "Store",
+        "StoreAndStart",
+        "Update",
+        "Start",
+        "RevokeStart",
+        "Pause",
+        "Resume",
+        "Stop",
+        "Abort",
+        "Cancel",
+        "Clear",
+        "RequestJobResponseByJobOrderID",
+        "RequestJobResponseByJobOrderState",
+        "RequestFaultReset",
+    }
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,6 +107,11 @@ class Answer:
         if not self.status.is_good():
             return False
         return self.return_status is None or bool(self.return_status & 1)
+
+    @property
+    def denied(self) -> bool:
+        """Whether the answer says the caller may not call this."""
+        return bool(self.status.value == ua.StatusCodes.BadUserAccessDenied)
 
     @property
     def undecided(self) -> bool:
@@ -282,6 +309,11 @@ async def _batch(
             findings.append(f"{what}: {answer}")
         if user != "mes" and answer.accepted:
             findings.append(f"{what}: a viewer's call was accepted: {answer}")
+        if answer.accepted and any(v.malformed for v in values):
+            findings.append(f"{what}: a JobOrder that does not decode was accepted: {answer}")
+        if user == "mes" and target.name in MES_MAY_CALL and answer.denied:
+            # The MES may call this: a refusal for lack of rights hides what was wrong.
+            findings.append(f"{what}: the MES was answered {answer}")
         if answer.accepted or answer.undecided:
             tally.accepted += 1
             refused.clear()

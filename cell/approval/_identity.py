@@ -254,6 +254,7 @@ class IdentityService:
         held_back = self._held_back(name, source)
         if held_back is not None:
             return held_back
+        delay_s = 0.0
         async with self._turns.turn(source):
             held_back = self._held_back(name, source)
             if held_back is not None:
@@ -261,10 +262,16 @@ class IdentityService:
             async with self._hash_slots[CredentialUse.LOGIN]:
                 stored = self._store.password_hash(name)
                 failure = await self._mismatch(name, stored, password, CredentialUse.LOGIN)
-            if failure is not None:
-                limiter.failed(source, name, self._clock.monotonic_ns())
-                return Authentication(name, failure, WRONG_CREDENTIALS)
-        limiter.succeeded(source, name)
+            if failure is None:
+                limiter.succeeded(source, name)
+            else:
+                delay_s = limiter.failed(source, name, self._clock.monotonic_ns())
+        if failure is not None:
+            # Answered a moment later, growing with each failure; the turn is free meanwhile,
+            # so the next try (a right password after a typo) is not refused for it.
+            if delay_s:
+                await self._clock.sleep(delay_s)
+            return Authentication(name, failure, WRONG_CREDENTIALS)
         return self._verdict_for(name, stored, password)
 
     def _held_back(self, name: str, source: str) -> Authentication | None:

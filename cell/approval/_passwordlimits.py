@@ -36,7 +36,6 @@ class AuthFailure(enum.Enum):
     WRONG_PASSWORD = "wrong_password"
     DISABLED = "disabled"
     LOCKED = "locked"  # a login source, or a person for signing, after its own failures
-    TOO_SOON = "too_soon"  # a login source tried again before its delay after a failure ended
 
 
 class CredentialUse(enum.Enum):
@@ -51,16 +50,17 @@ class CredentialUse(enum.Enum):
 @dataclass(frozen=True, slots=True)
 class LoginLimits:
     """How failed logins are limited per source: `max_failures` within `window_s` lock the
-    source for `first_lock_s`, each lock in a row twice as long up to `max_lock_s`; after each
-    failure short of that the source waits `first_delay_s`, doubling up to `max_delay_s`, before
-    its next try. There is no lock per name and none for the whole cell."""
+    source for `first_lock_s`, each lock in a row twice as long up to `max_lock_s`; each failure
+    short of that is answered only after `first_delay_s`, doubling up to `max_delay_s` (a
+    guesser's sequence slows down; a right password right after a typo is not refused). There
+    is no lock per name and none for the whole cell."""
 
     max_failures: int = 5
     window_s: float = 300.0
     first_lock_s: float = 30.0
     max_lock_s: float = 900.0
     first_delay_s: float = 0.25
-    max_delay_s: float = 2.0
+    max_delay_s: float = 1.0  # well below the MES gateway's 3 s bound on a login
     # Sources remembered at once; beyond this the least recently seen is forgotten, so a spray
     # of sources cannot grow memory without bound.
     tracked_sources: int = 4096
@@ -95,9 +95,6 @@ class SignatureLimits:
 LOCKED_TEXT: Mapping[tuple[CredentialUse, AuthFailure], str] = {
     (CredentialUse.LOGIN, AuthFailure.LOCKED): (
         "too many failed logins from this client; try again in {wait_s} s"
-    ),
-    (CredentialUse.LOGIN, AuthFailure.TOO_SOON): (
-        "a failed login from this client waits a moment before the next; try again in {wait_s} s"
     ),
     (CredentialUse.SIGNATURE, AuthFailure.LOCKED): (
         "too many wrong passwords at signing, so signing is locked for {name}; "
@@ -183,11 +180,10 @@ class _SourceFailures:
     failures: deque[tuple[int, str]] = field(default_factory=deque)  # (when, name tried)
     locked_until_ns: int = 0
     locks: int = 0  # locks in a row; forgotten after a quiet `max_lock_s`
-    not_before_ns: int = 0  # the delay after the last failure
     last_failure_ns: int = 0
     # Refusals not logged yet, and when this source was last logged.
     wrong: int = 0
-    held_back: int = 0  # refused while locked or too soon, without a password check
+    held_back: int = 0  # refused while locked, without a password check
     reported_ns: int | None = None
 
 
@@ -201,8 +197,8 @@ class LoginLimiterStatistics:
 
 class LoginLimiter:
     """Counts failed logins per source (never per name, never overall) on monotonic time: a
-    short growing delay after each failure, a doubling lock after `max_failures`, bounded
-    memory, and a log line per source at most once per `report_every_s` with its counts."""
+    short growing delay for each failure, a doubling lock after `max_failures`, bounded memory,
+    and a log line per source at most once per `report_every_s` with its counts."""
 
     def __init__(self, limits: LoginLimits) -> None:
         self._limits = limits
@@ -216,18 +212,14 @@ class LoginLimiter:
         self._unnamed_refusals = 0
 
     def lockout(self, source: str, now_ns: int) -> tuple[AuthFailure, int]:
-        """(LOCKED or TOO_SOON, seconds to wait) while `source` may not try; else (NONE, 0)."""
+        """(LOCKED, seconds to wait) while `source` is locked; (NONE, 0) when it may try now."""
         entry = self._sources.get(source)
-        if entry is None:
-            return AuthFailure.NONE, 0
-        locked_s = _seconds_until(entry.locked_until_ns, now_ns)
-        if locked_s:
-            return AuthFailure.LOCKED, locked_s
-        soon_s = _seconds_until(entry.not_before_ns, now_ns)
-        return (AuthFailure.TOO_SOON, soon_s) if soon_s else (AuthFailure.NONE, 0)
+        locked_s = 0 if entry is None else _seconds_until(entry.locked_until_ns, now_ns)
+        return (AuthFailure.LOCKED, locked_s) if locked_s else (AuthFailure.NONE, 0)
 
-    def failed(self, source: str, name: str, now_ns: int) -> None:
-        """Count a wrong name or password from `source`; delay or lock the source."""
+    def failed(self, source: str, name: str, now_ns: int) -> float:
+        """Count a wrong name or password from `source`, locking it at the limit; the seconds
+        to hold this failure's answer back (0 when it locked the source)."""
         limits = self._limits
         entry = self._entry(source, now_ns)
         _trim_pairs(entry.failures, now_ns - self._window_ns)
@@ -239,14 +231,14 @@ class LoginLimiter:
             lock_s = min(limits.first_lock_s * 2 ** (entry.locks - 1), limits.max_lock_s)
             entry.locked_until_ns = now_ns + round(lock_s * _NS)
             entry.failures.clear()
-            entry.not_before_ns = 0
+            delay_s = 0.0
         else:
-            delay_s = limits.first_delay_s * 2 ** (len(entry.failures) - 1)
-            entry.not_before_ns = now_ns + round(min(delay_s, limits.max_delay_s) * _NS)
+            delay_s = min(limits.first_delay_s * 2 ** (len(entry.failures) - 1), limits.max_delay_s)
         self._noted(source, entry, now_ns)
+        return delay_s
 
     def held_back(self, source: str, now_ns: int) -> None:
-        """Count a login refused because `source` was locked or too soon (no password checked)."""
+        """Count a login refused because `source` was locked (no password checked)."""
         entry = self._entry(source, now_ns)
         entry.held_back += 1
         self._noted(source, entry, now_ns)
@@ -328,8 +320,7 @@ class LoginLimiter:
         self._lines += 1
         locked_s = _seconds_until(entry.locked_until_ns, now_ns)
         log.warning(
-            "source %s refused %d login%s in the last %.0f s "
-            "(%d wrong, %d while locked or too soon; %s)",
+            "source %s refused %d login%s in the last %.0f s (%d wrong, %d while locked; %s)",
             source,
             refused,
             "" if refused == 1 else "s",

@@ -13,7 +13,7 @@ import pytest
 from fastapi import FastAPI
 
 from cell._types import AuditEntryDraft
-from cell.approval import IdentityService, IdentityStore
+from cell.approval import IdentityService, IdentityStore, LoginLimits
 from tests.cell.approval.conftest import cheap_hasher
 from tests.web.web_support import GENERIC_REFUSAL, Feeds, LoggedIn, Services, log_in
 from web import create_app
@@ -124,7 +124,9 @@ def identity_app(feeds: Feeds, services: Services, tmp_path: Path) -> Iterator[F
     store = IdentityStore(
         tmp_path / "identity.sqlite3", cheap_hasher(), services.clock.wall_ns, "test"
     )
-    identity = IdentityService(store, services.clock, _no_ledger)
+    # Without the short delay for each failure (tests/cell/approval covers it).
+    limits = LoginLimits(first_delay_s=0.0)
+    identity = IdentityService(store, services.clock, _no_ledger, limits=limits)
     identity.prepare_users(sim=True)
     try:
         yield create_app(
@@ -161,8 +163,6 @@ async def test_failed_logins_lock_the_address_not_the_account(
                 "/api/session", json={"username": "op1", "password": f"guess-{n}"}
             )
             answers.append(response.status_code)
-            if n < 4:
-                await clock.advance(2)  # past the short delay after each failure
         assert answers == [401] * 5
         refused = await guesser.post(
             "/api/session", json={"username": "op1", "password": "op1-sim"}

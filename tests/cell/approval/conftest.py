@@ -258,9 +258,7 @@ def identity(
 ) -> IdentityService:
     """The identity service with the simulated cell's users (op1, op2, sup1, admin, viewer, mes);
     without the short delay after a failed login (tests of the delay set it themselves)."""
-    service = IdentityService(
-        identity_store, clock, ledger, limits=LoginLimits(first_delay_s=0.0)
-    )
+    service = IdentityService(identity_store, clock, ledger, limits=LoginLimits(first_delay_s=0.0))
     service.ensure_sim_users()
     return service
 

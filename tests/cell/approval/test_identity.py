@@ -5,9 +5,9 @@ from __future__ import annotations
 import asyncio
 import sqlite3
 import threading
-from collections.abc import Iterator
+from collections.abc import Awaitable, Iterator
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypeVar
 
 import pytest
 from argon2 import PasswordHasher, Type
@@ -26,6 +26,8 @@ from cell.approval import (
 )
 from cell.approval._passwordlimits import CredentialUse
 from tests.cell.approval.conftest import FakeLedger, cheap_hasher
+
+T = TypeVar("T")
 
 
 def _db_text(path: Path) -> str:
@@ -97,7 +99,7 @@ async def test_a_login_the_ledger_cannot_record_is_refused(
 
 
 async def test_five_failures_lock_the_source_for_a_growing_time_even_with_the_right_password(
-    identity: IdentityService, clock: FakeClock, ledger: FakeLedger
+    identity: IdentityService, clock: SleepWatch, ledger: FakeLedger
 ) -> None:
     for _ in range(5):
         assert (await identity.login("op1", "guess", "t", "http:10.0.0.66")).reason == (
@@ -136,10 +138,10 @@ async def test_a_source_is_locked_whatever_names_it_tries(identity: IdentityServ
 
 
 async def test_a_spray_from_many_sources_locks_no_other_source(
-    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+    identity_store: IdentityStore, clock: SleepWatch, ledger: FakeLedger
 ) -> None:
-    # The default limits: no lock for the whole cell that a flood could set off.
-    identity = IdentityService(identity_store, clock, ledger)
+    # The default limits but the delay: no lock for the whole cell that a flood could set off.
+    identity = IdentityService(identity_store, clock, ledger, limits=LoginLimits(first_delay_s=0.0))
     identity.ensure_sim_users()
     for n in range(200):
         await identity.login("mes", "guess", "t", f"http:10.0.{n // 250}.{n % 250}")
@@ -148,29 +150,62 @@ async def test_a_spray_from_many_sources_locks_no_other_source(
     assert identity.statistics()["login_sources"] == 200
 
 
-async def test_a_wrong_password_delays_the_next_try_from_that_source_a_little(
-    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+class SleepWatch(FakeClock):
+    """The fake clock, telling when something starts to sleep on it and for how long."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.slept: list[float] = []
+        self.asleep = asyncio.Event()
+
+    async def sleep(self, seconds: float) -> None:
+        """Sleep on the fake clock, and say so."""
+        self.slept.append(seconds)
+        self.asleep.set()
+        await super().sleep(seconds)
+
+
+@pytest.fixture
+def clock() -> SleepWatch:
+    return SleepWatch()
+
+
+async def _answered(clock: SleepWatch, calls: Awaitable[T]) -> T:
+    """Await `calls`, moving the fake clock on whenever they sleep (a failed login's delay)."""
+    task = asyncio.ensure_future(calls)
+    while True:
+        clock.asleep.clear()
+        asleep = asyncio.ensure_future(clock.asleep.wait())
+        await asyncio.wait({task, asleep}, return_when=asyncio.FIRST_COMPLETED)
+        asleep.cancel()
+        if task.done():
+            return task.result()
+        await clock.advance(clock.slept[-1])
+
+
+async def test_each_wrong_password_is_answered_a_little_later_and_a_right_one_at_once(
+    identity_store: IdentityStore, clock: SleepWatch, ledger: FakeLedger
 ) -> None:
-    identity = IdentityService(identity_store, clock, ledger)  # 0.25 s, doubling, at most 2 s
+    identity = IdentityService(identity_store, clock, ledger)  # 0.25 s, doubling, at most 1 s
     identity.ensure_sim_users()
-    assert (await identity.login("op1", "guess", "t", "http:10.0.0.66")).reason == (
-        WRONG_CREDENTIALS
-    )
-    soon = await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")
-    assert not soon.ok and soon.retry_after_s == 1
-    assert soon.reason == (
-        "a failed login from this client waits a moment before the next; try again in 1 s"
-    )
-    assert ledger.last("identity.login_failed").parameters["reason"] == "too_soon"
-    assert (await identity.login("op1", "op1-sim", "t", "http:10.0.0.7")).ok, "others log in"
+    for _ in range(4):
+        result = await _answered(clock, identity.login("op1", "guess", "t", "http:10.0.0.66"))
+        assert result.reason == WRONG_CREDENTIALS
+    assert clock.slept == [0.25, 0.5, 1.0, 1.0]
+    # A wrong answer still on its way holds up nobody: the right password right after a typo
+    # (the same source) and other sources log in at once.
+    clock.asleep.clear()
+    typo = asyncio.ensure_future(identity.login("viewer", "typo", "t", "http:10.0.0.7"))
+    await clock.asleep.wait()
+    assert (await identity.login("viewer", "viewer-sim", "t", "http:10.0.0.7")).ok
+    assert (await identity.login("op1", "op1-sim", "t", "http:10.0.0.8")).ok
+    assert not typo.done()
     await clock.advance(0.25)
-    assert (await identity.login("op1", "guess", "t", "http:10.0.0.66")).reason == (
-        WRONG_CREDENTIALS
-    )
-    await clock.advance(0.25)
-    assert not (await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")).ok, "now 0.5 s"
-    await clock.advance(0.25)
-    assert (await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")).ok
+    assert (await typo).reason == WRONG_CREDENTIALS
+    # The fifth failure locks the source and is answered at once.
+    await identity.login("op1", "guess", "t", "http:10.0.0.66")
+    assert len(clock.slept) == 5
+    assert not (await identity.login("op1", "op1-sim", "t", "http:10.0.0.66")).ok
 
 
 async def test_without_a_source_the_terminal_stands_for_it(
@@ -199,7 +234,7 @@ async def test_a_disabled_user_cannot_log_in_and_their_sessions_end(
 
 
 async def test_a_session_expires_after_15_minutes_idle_and_each_check_refreshes_it(
-    identity: IdentityService, clock: FakeClock
+    identity: IdentityService, clock: SleepWatch
 ) -> None:
     session = (await identity.login("op1", "op1-sim", "t")).session
     assert session is not None
@@ -215,7 +250,7 @@ async def test_a_session_expires_after_15_minutes_idle_and_each_check_refreshes_
 
 
 async def test_a_session_checked_only_without_touch_expires_after_15_minutes_idle(
-    identity: IdentityService, clock: FakeClock
+    identity: IdentityService, clock: SleepWatch
 ) -> None:
     # What the console's event stream does: it keeps asking, but only a person's use counts.
     session = (await identity.login("op1", "op1-sim", "t")).session
@@ -231,7 +266,7 @@ async def test_a_session_checked_only_without_touch_expires_after_15_minutes_idl
 
 
 async def test_a_session_ends_after_12_hours_however_busy(
-    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger
+    identity_store: IdentityStore, clock: SleepWatch, ledger: FakeLedger
 ) -> None:
     identity = IdentityService(identity_store, clock, ledger, sessions=SessionPolicy())
     identity.ensure_sim_users()
@@ -251,7 +286,7 @@ async def test_garbage_tokens_are_not_sessions(identity: IdentityService) -> Non
 
 
 async def test_sim_users_exist_only_in_sim_and_are_created_once(
-    tmp_path: Path, clock: FakeClock, ledger: FakeLedger
+    tmp_path: Path, clock: SleepWatch, ledger: FakeLedger
 ) -> None:
     real = IdentityStore(tmp_path / "real.sqlite3", cheap_hasher(), clock.wall_ns, "test")
     identity = IdentityService(real, clock, ledger)
@@ -270,8 +305,7 @@ async def test_sim_users_exist_only_in_sim_and_are_created_once(
     assert identity.prepare_users(sim=True) == ["op1", "op2", "sup1", "admin", "viewer", "mes"]
     sim.set_password("op1", "a-better-password")
     assert identity.prepare_users(sim=True) == []  # idempotent: nothing reset
-    assert not (await identity.login("op1", "op1-sim", "t")).ok
-    await clock.advance(1)  # the short delay after a failed login
+    assert not (await _answered(clock, identity.login("op1", "op1-sim", "t"))).ok
     assert (await identity.login("op1", "a-better-password", "t")).ok
     roles = {user.username: user.roles for user in sim.users()}
     assert roles == {
@@ -296,7 +330,7 @@ async def test_user_changes_reach_the_ledger_once(
 
 
 async def test_a_hash_made_with_old_parameters_is_upgraded_at_login(
-    identity: IdentityService, identity_store: IdentityStore, tmp_path: Path, clock: FakeClock
+    identity: IdentityService, identity_store: IdentityStore, tmp_path: Path, clock: SleepWatch
 ) -> None:
     stronger = IdentityStore(tmp_path / "identity.sqlite3", default_hasher(), clock.wall_ns, "test")
     upgraded = IdentityService(stronger, clock, FakeLedger())
@@ -331,7 +365,7 @@ async def test_a_burst_of_parallel_guesses_is_locked_like_a_sequence(
 
 
 async def test_a_login_never_replaces_a_stronger_hash_with_a_weaker_one(
-    tmp_path: Path, clock: FakeClock
+    tmp_path: Path, clock: SleepWatch
 ) -> None:
     # A user added with the production hasher (`cell user add`) logs in to a simulated cell.
     strong = IdentityStore(tmp_path / "identity.sqlite3", default_hasher(), clock.wall_ns, "test")
@@ -394,7 +428,7 @@ async def test_a_locked_login_source_does_not_touch_signing_or_revoking(
 
 @pytest.mark.parametrize("use", SIGNING_USES, ids=lambda use: use.value)
 async def test_wrong_passwords_at_signing_lock_only_that_use_for_that_person(
-    identity: IdentityService, clock: FakeClock, use: CredentialUse
+    identity: IdentityService, clock: SleepWatch, use: CredentialUse
 ) -> None:
     for _ in range(5):
         wrong = await identity.authenticate("op2", "guess", use=use)
@@ -416,7 +450,7 @@ async def test_wrong_passwords_at_signing_lock_only_that_use_for_that_person(
 
 @pytest.mark.parametrize("use", SIGNING_USES, ids=lambda use: use.value)
 async def test_signing_has_no_overall_lock_a_spray_of_names_could_set_off(
-    identity_store: IdentityStore, clock: FakeClock, ledger: FakeLedger, use: CredentialUse
+    identity_store: IdentityStore, clock: SleepWatch, ledger: FakeLedger, use: CredentialUse
 ) -> None:
     identity = IdentityService(identity_store, clock, ledger)  # the default limits
     identity.ensure_sim_users()
@@ -442,7 +476,7 @@ class _GatedHasher(PasswordHasher):
 
 
 @pytest.fixture
-def gated(tmp_path: Path, clock: FakeClock) -> Iterator[tuple[_GatedHasher, IdentityStore]]:
+def gated(tmp_path: Path, clock: SleepWatch) -> Iterator[tuple[_GatedHasher, IdentityStore]]:
     hasher = _GatedHasher()
     store = IdentityStore(tmp_path / "gated.sqlite3", hasher, clock.wall_ns, "test")
     try:
@@ -453,7 +487,7 @@ def gated(tmp_path: Path, clock: FakeClock) -> Iterator[tuple[_GatedHasher, Iden
 
 
 async def test_a_login_flood_never_makes_a_signature_or_a_revocation_wait(
-    gated: tuple[_GatedHasher, IdentityStore], clock: FakeClock, ledger: FakeLedger
+    gated: tuple[_GatedHasher, IdentityStore], clock: SleepWatch, ledger: FakeLedger
 ) -> None:
     hasher, store = gated
     identity = IdentityService(store, clock, ledger)
@@ -467,7 +501,7 @@ async def test_a_login_flood_never_makes_a_signature_or_a_revocation_wait(
         assert (await identity.authenticate("sup1", "sup1-sim", use=CredentialUse.REVOCATION)).ok
         assert (await identity.authenticate("op2", "op2-sim", use=CredentialUse.SIGNATURE)).ok
     hasher.gate.set()
-    results = await asyncio.gather(*flood)
+    results = await _answered(clock, asyncio.gather(*flood))
     assert not any(result.ok for result in results)
     assert not (await identity.login("sup1", "sup1-sim", "attacker")).ok, "the flood is held"
     assert (await identity.login("sup1", "sup1-sim", "console-1")).ok, "sup1 is not locked"
@@ -475,7 +509,7 @@ async def test_a_login_flood_never_makes_a_signature_or_a_revocation_wait(
 
 
 async def test_a_flood_from_one_source_never_queues_ahead_of_another_sources_login(
-    gated: tuple[_GatedHasher, IdentityStore], clock: FakeClock, ledger: FakeLedger
+    gated: tuple[_GatedHasher, IdentityStore], clock: SleepWatch, ledger: FakeLedger
 ) -> None:
     hasher, store = gated
     identity = IdentityService(store, clock, ledger)
@@ -493,15 +527,15 @@ async def test_a_flood_from_one_source_never_queues_ahead_of_another_sources_log
         result = await identity.login("mes", "mes-sim", "t", "opcua:bb@10.0.0.66")
     assert result.ok, "the real MES, with its own certificate, logs in at once"
     hasher.gate.set()
-    results = await asyncio.gather(*flood)
+    results = await _answered(clock, asyncio.gather(*flood))
     assert not any(result.ok for result in results)
-    assert hasher.checks == before + 2, "the rest were refused without a check (too soon)"
+    assert hasher.checks == before + 1 + 5, "five checks, then the source was locked"
 
 
 @pytest.mark.parametrize("use", list(CredentialUse), ids=lambda use: use.value)
 async def test_an_unknown_name_costs_a_hash_for_every_use(
     gated: tuple[_GatedHasher, IdentityStore],
-    clock: FakeClock,
+    clock: SleepWatch,
     ledger: FakeLedger,
     use: CredentialUse,
 ) -> None:
@@ -509,8 +543,12 @@ async def test_an_unknown_name_costs_a_hash_for_every_use(
     identity = IdentityService(store, clock, ledger)
     identity.prepare_users(sim=True)
     before = hasher.checks
-    unknown = await identity.authenticate("nobody", "guess", use=use, source="http:10.0.0.1")
-    known = await identity.authenticate("op1", "guess", use=use, source="http:10.0.0.2")
+    unknown = await _answered(
+        clock, identity.authenticate("nobody", "guess", use=use, source="http:10.0.0.1")
+    )
+    known = await _answered(
+        clock, identity.authenticate("op1", "guess", use=use, source="http:10.0.0.2")
+    )
     assert hasher.checks == before + 2, "an unknown name is hashed like a known one"
     assert unknown.reason == known.reason == WRONG_CREDENTIALS
     assert (unknown.failure, known.failure) == (

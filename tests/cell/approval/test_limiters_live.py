@@ -71,17 +71,17 @@ def test_a_login_flood_for_a_supervisors_name_does_not_stop_their_revocation(
             ).status_code
             for n in range(FLOOD)
         ]
-    # 401 for a wrong password, 429 once the identity service holds the address back (a short
-    # delay after each failure, a lock after five).
+    # 401 for a wrong password (each a little later than the one before), 429 once the
+    # identity service locked the address after five.
     assert len(answers) == FLOOD and set(answers) <= {401, 429}, set(answers)
-    assert 1 <= answers.count(401) <= 5 and answers.count(429) >= FLOOD - 5
+    assert answers.count(401) == 5 and answers.count(429) == FLOOD - 5
     login_failures = [
         record.parameters["reason"]
         for record in search(ledger_paths(running_cell.settings.state_dir).db, limit=100_000)
         if record.action == "identity.login_failed" and record.person == "sup1"
     ]
     assert len(login_failures) == FLOOD, "every attempt is in the ledger"
-    assert {"locked", "too_soon"} & set(login_failures), "the flood's address was held back"
+    assert login_failures.count("locked") == FLOOD - 5, "the flood's address was locked"
     assert _lease_for(sup1, approval["id"]) is not None, "the lease is still in force"
 
     revoked = sup1.post(

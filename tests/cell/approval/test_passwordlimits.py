@@ -71,20 +71,11 @@ async def test_failures_leave_the_window_after_five_minutes() -> None:
     assert limiter.lockout(GUESSER, clock.monotonic_ns()) == (AuthFailure.NONE, 0)
 
 
-async def test_each_failure_delays_the_next_try_a_little_longer() -> None:
-    clock = FakeClock()
+def test_each_failure_is_answered_a_little_later_until_the_lock() -> None:
     limiter = LoginLimiter(LoginLimits(first_delay_s=0.5, max_delay_s=1.5))
-    delays = []
-    for _ in range(4):
-        limiter.failed(GUESSER, "mes", clock.monotonic_ns())
-        waited = 0.0
-        while limiter.lockout(GUESSER, clock.monotonic_ns())[0] is AuthFailure.TOO_SOON:
-            await clock.advance(0.25)
-            waited += 0.25
-        delays.append(waited)
-    assert delays == [0.5, 1.0, 1.5, 1.5]
-    limiter.failed(GUESSER, "mes", clock.monotonic_ns())
-    assert limiter.lockout(GUESSER, clock.monotonic_ns())[0] is AuthFailure.LOCKED
+    delays = [limiter.failed(GUESSER, "mes", 0) for _ in range(5)]
+    assert delays == [0.5, 1.0, 1.5, 1.5, 0.0], "the locking failure is answered at once"
+    assert limiter.lockout(GUESSER, 0)[0] is AuthFailure.LOCKED
 
 
 def test_logging_in_to_ones_own_account_buys_no_more_guesses_at_another() -> None:
@@ -126,8 +117,7 @@ async def test_refusals_are_logged_once_a_minute_per_source_with_counts(
 
     attempt(GUESSER)  # the first refusal of a quiet source is logged at once
     assert _refusals(caplog) == [
-        f"source {GUESSER} refused 1 login in the last 60 s "
-        "(1 wrong, 0 while locked or too soon; not locked)"
+        f"source {GUESSER} refused 1 login in the last 60 s (1 wrong, 0 while locked; not locked)"
     ]
     for _ in range(36):
         attempt(GUESSER)
@@ -138,7 +128,7 @@ async def test_refusals_are_logged_once_a_minute_per_source_with_counts(
     limiter.report_due(clock.monotonic_ns())
     assert _refusals(caplog)[2] == (
         f"source {GUESSER} refused 36 logins in the last 60 s "
-        "(4 wrong, 32 while locked or too soon; locked 62 s, lock 1 in a row)"
+        "(4 wrong, 32 while locked; locked 62 s, lock 1 in a row)"
     )
     limiter.report_due(clock.monotonic_ns())
     await clock.advance(120)

@@ -142,9 +142,9 @@ async def test_guesses_from_one_certificate_and_one_address_never_lock_out_the_m
     mes_after_http_s = await _mes_logs_in(cell)
     assert mes_after_http_s < 10, f"the MES took {mes_after_http_s:.1f} s to log in"
     # A person at another address logs in to the console at once.
-    panel = httpx.HTTPTransport(local_address="127.0.0.2")
-    with httpx.Client(base_url=cell.base_url, timeout=10.0, transport=panel) as operator:
-        response = operator.post("/api/session", json={"username": "op1", "password": "op1-sim"})
+    panel = httpx.AsyncHTTPTransport(local_address="127.0.0.2")
+    async with httpx.AsyncClient(base_url=cell.base_url, timeout=10.0, transport=panel) as op1:
+        response = await op1.post("/api/session", json={"username": "op1", "password": "op1-sim"})
         assert response.status_code == 200, response.text
     assert len(_failed_logins(cell, "http:127.0.0.1")) == GUESSES
 

@@ -28,7 +28,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 from cell import FakeClock, LoginResult, Role, Session, Settings, SystemClock, load_settings
 from cell._certs import CertificateStore, create_application_certificate, thumbprint_of
 from cell._types import AuditEntryDraft
-from cell.approval import IdentityService, IdentityStore
+from cell.approval import IdentityService, IdentityStore, LoginLimits
 from gateways.mes._security import configure_security
 from gateways.mes._truststore import ledger_trust_changes
 from gateways.mes._users import LOGIN_TIMEOUT_S, MesUser, current_user
@@ -85,12 +85,16 @@ class Identity:
         self.service = service
         self.hang = False
         self.logins: list[tuple[str, str]] = []
+        self.sources: list[str] = []
 
-    async def login(self, username: str, password: str, terminal: str) -> LoginResult:
+    async def login(
+        self, username: str, password: str, terminal: str, source: str = ""
+    ) -> LoginResult:
         self.logins.append((username, terminal))
+        self.sources.append(source)
         if self.hang:
             await asyncio.Event().wait()
-        return await self.service.login(username, password, terminal)
+        return await self.service.login(username, password, terminal, source)
 
     async def logout(self, token: str) -> None:
         await self.service.logout(token)
@@ -180,7 +184,10 @@ async def world(tmp_path_factory: pytest.TempPathFactory) -> AsyncIterator[World
         ledger.append(draft)
         return len(ledger)
 
-    service = IdentityService(store, SystemClock(), identity_record)
+    # One client certificate logs in right after another test's wrong password: without the
+    # short delay after a failure (tests/cell/approval covers it).
+    limits = LoginLimits(first_delay_s=0.0)
+    service = IdentityService(store, SystemClock(), identity_record, limits=limits)
     service.prepare_users(sim=False)
     identity = Identity(service)
 
@@ -287,6 +294,9 @@ async def test_the_mes_user_calls_a_job_method_over_sign_and_encrypt(
         await client.disconnect()
     assert plant.callers[-1] == MesUser("mes", frozenset({Role.MES}), "password", "opcua:127.0.0.1")
     assert ("mes", "opcua:127.0.0.1") in world.identity.logins
+    # Failed logins are counted per source: this client's certificate at its address.
+    thumbprint = thumbprint_of(world.trusted_client.der)
+    assert world.identity.sources[-1] == f"opcua:{thumbprint[:16]}@127.0.0.1"
     assert "identity.login" in world.actions()
     assert "opcua.session_activated" in world.actions()
 

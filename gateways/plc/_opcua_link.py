@@ -49,6 +49,32 @@ from gateways.plc._opcua_security import (
 from gateways.plc._registers import REGISTER_MAP, STATUS_BLOCK, U16_MASK
 
 _log = logging.getLogger(__name__)
+# asyncua's client logs with a traceback a publish answer it cannot decode and a session it
+# cannot close on a broken connection, then carries on; from the PLC that is a malformed answer
+# or a dead link, the link's business (it breaks and reconnects, logging that once), so those
+# lines are kept without the traceback.
+_ASYNCUA_CLIENT_LOGS = (
+    logging.getLogger("asyncua.client.ua_session.UaSession"),
+    logging.getLogger("asyncua.client.client"),
+)
+_EXPECTED_FROM_A_BAD_LINK = ("Error parsing", "close_session raised during disconnect")
+
+
+class _LinkErrorsInOneLine(logging.Filter):
+    """Turns those asyncua exception records into one-line warnings naming the exception."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and record.getMessage().startswith(_EXPECTED_FROM_A_BAD_LINK):
+            error = record.exc_info[1]
+            record.msg = f"{record.getMessage()} ({error!r})"
+            record.args = ()
+            record.exc_info = None
+            record.exc_text = None
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+        return True
+
+
+_LINK_ERRORS_IN_ONE_LINE = _LinkErrorsInOneLine()
 
 NAMESPACE_URI = "urn:cell-supervisor:mockplc"
 STATUS_VARIABLE = "Status"
@@ -152,6 +178,8 @@ class OpcUaPlcLink(ReconnectingLink):
         return self._publishes
 
     async def _start(self) -> None:
+        for logger in _ASYNCUA_CLIENT_LOGS:
+            logger.addFilter(_LINK_ERRORS_IN_ONE_LINE)
         self._health.starting()
         if await self._connect():
             _log.info(

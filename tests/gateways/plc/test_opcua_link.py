@@ -198,3 +198,20 @@ def test_config_refuses_opcua_outside_sim_and_finds_the_mock_in_sim() -> None:
     assert opcua_endpoint(settings) == "opc.tcp://127.0.0.1:4841/"
     custom = load_settings(None, {"sim": True, "plc_opcua_endpoint": "opc.tcp://192.0.2.10:4840/"})
     assert opcua_endpoint(custom) == "opc.tcp://192.0.2.10:4840/"
+
+
+async def test_cut_frames_break_the_link_without_a_traceback_in_the_log(
+    opcua_plc: MockPlcProcess, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Frames cut short make asyncua's client fail to decode a publish answer; it logs that
+    with a traceback unless the link turns it into one line (the break is logged by the link)."""
+    caplog.set_level(logging.INFO)
+    async with _link(opcua_plc) as link:
+        for cut in (1, 7, 1):
+            await opcua_plc.inject("truncate", str(cut))
+            await eventually(lambda: not link.is_up, timeout_s=3.0, what="link down")
+            await asyncio.sleep(0.5)
+            await opcua_plc.clear("truncate")
+            await eventually(lambda: link.is_up, timeout_s=8.0, what="reconnect")
+    with_traceback = [f"{r.name}: {r.getMessage()}" for r in caplog.records if r.exc_info]
+    assert not with_traceback, with_traceback

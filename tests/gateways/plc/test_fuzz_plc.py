@@ -1,5 +1,6 @@
-"""A seeded, bounded PLC-side fuzzer against a real cell: the mock PLC answers the PLC gateway
-with garbage, and the gateway must hold safety NOT OK, never crash, and come back when it ends.
+"""A seeded, bounded PLC-side fuzzer against a real cell (Modbus) and the real mock (OPC UA):
+the mock PLC answers the PLC gateway with garbage, and the gateway must hold safety NOT OK,
+never crash, and come back when it ends.
 
 Each phase draws one hostile answer (or two at once) from the mock's fault kinds: status blocks
 of random words, all zeros or all ones; reads answered one register short or long, with half a
@@ -12,12 +13,22 @@ cleared and the cell must be safe again (with the physical reset pressed when th
 one, as an operator would). Throughout, the PLC gateway keeps its pid (no restart) and no
 service's log holds a traceback.
 
+The OPC UA link gets the phases its face can carry (garbage and corrupt images, cut frames)
+with the link and poller in the test's process on the real mock: the safety is what the poller
+publishes after every poll, no snapshot may say OK while a fault is held, the poller still polls
+at the end and no log record carries a traceback. (A cell of its own would add ~20 s of start
+under load for the same gateway code.)
+
 The seed is printed; it is fixed for CI and `CELL_FUZZ_SEED` changes it (`CELL_FUZZ_PLC_PHASES`
-the number of phases). A failure names the seed, the phase and what the console showed.
+and `CELL_FUZZ_PLC_OPCUA_PHASES` the number of phases). A failure names the seed, the phase and
+what was seen. Measured on the 2-core machine under load: the Modbus run 20 s after a cell
+start of 7-25 s, the OPC UA run 13 s.
 """
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import os
 import random
 import time
@@ -27,8 +38,10 @@ from typing import Any
 
 import pytest
 
-from cell import Settings
+from cell import CellStatus, SafetySnapshot, Settings, SystemClock
+from gateways.plc import OpcUaPlcLink, PlcPoller
 from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
+from tests.gateways.plc.conftest import eventually, launch_mock_plc
 from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(300)
@@ -93,11 +106,10 @@ def _phases(rng: random.Random, protocol: str, count: int) -> list[list[Fault]]:
     return phases[:count]
 
 
-@pytest.fixture(params=["modbus", "opcua"])
-def fuzz_settings(request: pytest.FixtureRequest, tmp_path: Path) -> Settings:
-    """A cell of its own on each PLC link: the phases leave the PLC in states other tests do
-    not expect."""
-    return make_sim_settings(tmp_path / "state", request.param)
+@pytest.fixture
+def fuzz_settings(tmp_path: Path) -> Settings:
+    """A cell of its own: the phases leave the PLC in states other tests do not expect."""
+    return make_sim_settings(tmp_path / "state")
 
 
 @pytest.fixture
@@ -138,12 +150,12 @@ def _safe_again(cell: RunningCell, plc: MockPlc) -> bool:
     return False
 
 
-def test_the_gateway_holds_safety_not_ok_through_hostile_plc_answers_and_recovers(
+def test_the_gateway_holds_safety_not_ok_through_hostile_modbus_answers_and_recovers(
     fuzz_cell: RunningCell,
 ) -> None:
     cell = fuzz_cell
     plc = MockPlc(cell.settings.mockplc_control, "127.0.0.1", cell.settings.plc_port)
-    protocol = cell.settings.plc_protocol
+    protocol = "modbus"
     rng = random.Random(f"{SEED}:{protocol}")
     phases = _phases(rng, protocol, PHASES[protocol])
     print(f"\nPLC fuzzer ({protocol}): CELL_FUZZ_SEED={SEED}, {len(phases)} phases of {HOLD_S} s")
@@ -171,3 +183,73 @@ def test_the_gateway_holds_safety_not_ok_through_hostile_plc_answers_and_recover
         assert not _tracebacks(cell), f"{what}:\n" + "\n".join(_tracebacks(cell)[:5])
     took_s = time.monotonic() - started
     print(f"PLC fuzzer ({protocol}): {len(phases)} phases, {reads} safety reads, {took_s:.1f} s")
+
+
+async def test_the_opcua_link_holds_safety_not_ok_through_hostile_values_and_recovers(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The same phases on the OPC UA link (the faults its face carries: garbage and corrupt
+    images, cut frames), with the link and poller in this process on the real mock: the safety
+    is what the poller publishes to its consumers after every poll, and it must be NOT OK in
+    every snapshot while a fault is held."""
+    caplog.set_level(logging.WARNING)
+    rng = random.Random(f"{SEED}:opcua")
+    phases = _phases(rng, "opcua", PHASES["opcua"])
+    print(f"\nPLC fuzzer (opcua): CELL_FUZZ_SEED={SEED}, {len(phases)} phases of {HOLD_S} s")
+    published: list[SafetySnapshot] = []
+
+    async def on_safety(snapshot: SafetySnapshot) -> None:
+        published.append(snapshot)
+
+    async def on_status(status: CellStatus) -> None:
+        pass
+
+    clock = SystemClock()
+    started = time.monotonic()
+    async with launch_mock_plc(tmp_path / "mockplc.log", opcua_port=0) as mock:
+        plc = MockPlc(str(mock.control_path), mock.host, mock.port)
+        async with (
+            OpcUaPlcLink(mock.opcua_endpoint, clock=clock, allow_no_security=True) as link,
+            PlcPoller(
+                link, clock, source=link.address, on_safety=on_safety, on_status=on_status
+            ) as poller,
+        ):
+            await eventually(lambda: poller.safety.ok, timeout_s=10.0, what="safe at start")
+            for phase, faults in enumerate(phases):
+                what = f"seed {SEED} opcua phase {phase} {faults}"
+                for kind, args in faults:
+                    await asyncio.to_thread(plc.inject, kind, **args)
+                await eventually(
+                    lambda: not poller.safety.ok, timeout_s=NOTICE_S, what=f"{what}: NOT OK"
+                )
+                held_from = len(published)
+                await asyncio.sleep(HOLD_S)
+                held = published[held_from:]
+                assert held, f"{what}: no safety published for {HOLD_S} s"
+                assert not any(s.ok for s in held), f"{what}: published OK while held"
+                seen = {reason.value for s in held for reason in s.reasons}
+                await asyncio.to_thread(plc.clear, everything=True)
+                await eventually(
+                    lambda: _poller_safe_again(poller, plc),
+                    timeout_s=RECOVER_S,
+                    what=f"{what}: OK",
+                    interval_s=0.1,
+                )
+                print(f"  phase {phase:2} {faults}: NOT OK ({', '.join(sorted(seen))}), then OK")
+            polls = poller.statistics().polls
+            await eventually(
+                lambda: poller.statistics().polls > polls, timeout_s=2.0, what="still polling"
+            )
+    with_traceback = [f"{r.name}: {r.getMessage()}" for r in caplog.records if r.exc_info]
+    assert not with_traceback, with_traceback[:5]
+    took_s = time.monotonic() - started
+    print(f"PLC fuzzer (opcua): {len(phases)} phases, {len(published)} snapshots, {took_s:.1f} s")
+
+
+def _poller_safe_again(poller: PlcPoller, plc: MockPlc) -> bool:
+    safety = poller.safety
+    if safety.ok:
+        return True
+    if safety.reasons and {r.value for r in safety.reasons} <= LATCHED:
+        plc.request({"op": "inject", "kind": "safety-reset", "args": {}})
+    return False

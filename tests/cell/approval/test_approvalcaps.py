@@ -143,6 +143,17 @@ async def test_login_check_logout_through_the_wire(clients: Clients) -> None:
     assert await clients.identity.check("") is None
 
 
+async def test_a_logins_source_and_its_lock_cross_the_wire(clients: Clients) -> None:
+    for n in range(5):
+        bad = await clients.identity.login("op1", f"guess{n}", "console-1", "http:10.0.0.66")
+        assert not bad.ok and bad.retry_after_s == 0
+    locked = await clients.identity.login("op1", "op1-sim", "console-1", "http:10.0.0.66")
+    assert not locked.ok and locked.retry_after_s == 30
+    assert locked.reason == "too many failed logins from this client; try again in 30 s"
+    # The same account from another source logs in.
+    assert (await clients.identity.login("op1", "op1-sim", "console-1", "http:10.0.0.7")).ok
+
+
 async def test_a_failing_service_reaches_the_client_as_a_capability_error(
     clients: Clients, approvals: ApprovalService, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -243,6 +243,15 @@ DEFINITIONS: tuple[AlarmDefinition, ...] = (
         "UA) server and the register map.",
         on_delay_s=0.5,
     ),
+    # Reads fail now and then: safety reads not ok between them; raised only if it goes on.
+    _safety(
+        R.LINK_UNSTEADY,
+        _P.MEDIUM,
+        "Reads from the PLC keep failing now and then; check the network to the PLC and the "
+        "load on the PLC's Modbus (or OPC UA) server.",
+        on_delay_s=2.0,
+        off_delay_s=1.0,
+    ),
     AlarmDefinition(
         key="robot.fault",
         source="CellStatus.robot_mode == fault or CellStatus.faulted",

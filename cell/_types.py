@@ -51,6 +51,9 @@ class SafetyReason(enum.Enum):
     # The PLC answers, but refuses the status read (a Modbus exception, a Bad OPC UA status):
     # the link is up, the data is missing. The snapshot's `detail` names the refusal.
     PLC_READ_REFUSED = "plc_read_refused"
+    # The data reads as trusted again, but a read failed or was untrusted less than the steady
+    # time ago: a link that fails now and then is not believed between its failures.
+    LINK_UNSTEADY = "plc_link_unsteady"
     # Set by a consumer, never by the gateway: its own copy of the safety state is older than the
     # data-age limit (the gateway froze, its push stream died, or it is restarting).
     STREAM_LOST = "safety_stream_lost"
@@ -89,6 +92,7 @@ _REASON_TEXT = {
     SafetyReason.MODE_UNKNOWN: "Operating mode unknown",
     SafetyReason.SUPERVISOR_HEARTBEAT_NOT_SEEN: "PLC does not see the supervisor heartbeat",
     SafetyReason.PLC_READ_REFUSED: "PLC refuses the status read",
+    SafetyReason.LINK_UNSTEADY: "PLC link not yet steady after a failed read",
     SafetyReason.STREAM_LOST: "No current safety state from the PLC gateway",
 }
 

@@ -21,6 +21,7 @@ from gateways.plc._safety import (
     SafetyLimits,
     derive_cell_status,
     derive_safety,
+    image_problems,
     observe_heartbeats,
 )
 
@@ -133,6 +134,8 @@ class PlcPoller(TaskGroupOwner):
             read_failure="not polled yet",
         )
         self._last_read_at_ns: int | None = None
+        # The newest poll whose read failed or whose image was untrusted (LINK_UNSTEADY).
+        self._untrusted_at_ns: int | None = None
         # When the status read in flight was sent; None while no read is in flight.
         self._reading_since_ns: int | None = None
         # Held while a new view is derived and published, so subscribers get revisions in order.
@@ -241,6 +244,8 @@ class PlcPoller(TaskGroupOwner):
         now_ns = self._clock.monotonic_ns()
         self._polls += 1
         self._last_poll_duration_ns = now_ns - started_ns
+        if image is None or image_problems(image):
+            self._untrusted_at_ns = now_ns
         if image is None:
             self._failures += 1
             # Counters seen before an outage prove nothing about the PLC after it.
@@ -265,6 +270,7 @@ class PlcPoller(TaskGroupOwner):
             source=self._source,
             limits=self._limits,
             refused=refused,
+            untrusted_at_ns=self._untrusted_at_ns,
         )
         status = derive_cell_status(
             image,

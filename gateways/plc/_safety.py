@@ -81,6 +81,9 @@ HEARTBEAT_MARGIN_S = 0.070
 # A status image older than this when judged is not evidence of the present. The link timeout
 # (0.3 s) bounds a single read, so this mostly catches a stalled poller or a slow PLC.
 DEFAULT_DATA_AGE_LIMIT_MS = 200
+# After a failed or untrusted read, this long of trusted reads before safety may read ok again:
+# under an exception storm or a flaky link the good reads between the bad ones prove nothing.
+DEFAULT_STEADY_AFTER_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +93,7 @@ class SafetyLimits:
     plc_scan_period_s: float = DEFAULT_PLC_SCAN_PERIOD_S
     heartbeat_margin_s: float = HEARTBEAT_MARGIN_S
     data_age_limit_ms: int = DEFAULT_DATA_AGE_LIMIT_MS
+    steady_after_s: float = DEFAULT_STEADY_AFTER_S
 
     @property
     def heartbeat_stale_after_ns(self) -> int:
@@ -218,6 +222,7 @@ def derive_safety(
     source: str,
     limits: SafetyLimits = DEFAULT_LIMITS,
     refused: str = "",
+    untrusted_at_ns: int | None = None,
 ) -> SafetySnapshot:
     """The safety snapshot for one poll (DESIGN §5); `revision` +1 when anything but the data's
     age and time changed.
@@ -225,7 +230,8 @@ def derive_safety(
     `image` is the status block, or None when the read failed; `refused` is the refusal the PLC
     answered the read with, in words ("" when it did not refuse); `read_at_ns` is the monotonic
     time the read that produced the newest image was sent (None before the first), and
-    `heartbeats` must already have observed `image`.
+    `heartbeats` must already have observed `image`; `untrusted_at_ns` is the monotonic time of
+    the newest poll whose read failed or whose image was not trusted (None when none has been).
     """
     age_ms = _age_ms(now_ns, read_at_ns)
     found: set[SafetyReason] = set()
@@ -250,6 +256,14 @@ def derive_safety(
             SafetyReason.STATUS_INVALID,
         }:
             found.update(_unmet_conditions(image, heartbeats, now_ns, limits))
+            steady_ns = round(limits.steady_after_s * 1e9)
+            if untrusted_at_ns is not None and now_ns - untrusted_at_ns < steady_ns:
+                found.add(SafetyReason.LINK_UNSTEADY)
+                # Constant while it lasts: a detail that counted up would be a change each poll.
+                detail = (
+                    f"a read failed or was untrusted less than {steady_ns // 1_000_000} ms ago; "
+                    "ok again after that long of trusted reads"
+                )
             status = SAFETY_STATUS.value(image)
             mode = mode_from_status(status)
             stop_cause = STOP_CAUSES[STOP_CAUSE.value(image)]

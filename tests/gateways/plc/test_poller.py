@@ -127,8 +127,11 @@ async def test_link_loss_is_published_at_once_and_only_once(rig: Rig) -> None:
     assert rig.poller.statistics().failures == 25
     rig.plc.is_up = True
     await rig.run_for(0.1)
-    assert rig.poller.safety.ok
+    # Back, and trusted, but not believed until the link has been steady for a second.
+    assert rig.poller.safety.reasons == (SafetyReason.LINK_UNSTEADY,)
     assert rig.subscriber.status[-1].link_up
+    await rig.run_for(SafetyLimits().steady_after_s)
+    assert rig.poller.safety.ok
 
 
 async def test_a_modbus_exception_on_the_status_read_says_so_not_link_down(
@@ -147,12 +150,37 @@ async def test_a_modbus_exception_on_the_status_read_says_so_not_link_down(
     assert view.read_exception_code == 4
     rig.plc.fail = None
     await rig.run_for(0.1)
+    assert rig.poller.safety.reasons == (SafetyReason.LINK_UNSTEADY,)
+    await rig.run_for(SafetyLimits().steady_after_s)
     assert rig.poller.safety.ok
     messages = [record.getMessage() for record in caplog.records]
     # Once when it starts and once when it ends, for the read and the heartbeat write each.
     for what in ("status read", "SUP_HEARTBEAT write"):
         assert sum(what in m and "failing" in m for m in messages) == 1, messages
         assert sum(what in m and "working again after 500 ms" in m for m in messages) == 1
+
+
+async def test_good_reads_between_failed_ones_never_read_ok(rig: Rig) -> None:
+    await rig.run_for(0.2)
+    assert rig.poller.safety.ok
+    storm_started = len(rig.subscriber.safety)
+    refused = PlcExceptionResponse("refused", function_code=0x83, exception_code=6)
+    # One read in five refused for 2 s: four good, fresh images in a row each time, none of
+    # them believed.
+    for _ in range(20):
+        rig.plc.fail = refused
+        await rig.run_for(POLL_S)
+        rig.plc.fail = None
+        await rig.run_for(4 * POLL_S)
+    during = [snapshot for _, snapshot in rig.subscriber.safety[storm_started:]]
+    assert during and not any(snapshot.ok for snapshot in during)
+    assert SafetyReason.LINK_UNSTEADY in {r for snapshot in during for r in snapshot.reasons}
+    steady_s = SafetyLimits().steady_after_s
+    # The last refused read was 4 polls ago.
+    await rig.run_for(steady_s - 6 * POLL_S)
+    assert not rig.poller.safety.ok  # it was under a second ago
+    await rig.run_for(3 * POLL_S)
+    assert rig.poller.safety.ok
 
 
 @pytest.mark.parametrize(

@@ -5,8 +5,9 @@ never crash, and come back when it ends.
 Each phase draws one hostile answer (or two at once) from the mock's fault kinds: status blocks
 of random words, all zeros or all ones; reads answered one register short or long, with half a
 register, a byte count that lies, or no registers; storms of Modbus exceptions with random
-codes (every request, or half of them while every served read is garbage); a fixed exception;
-cut frames; a corrupt inverse copy, STATUS_VALID clear or an unknown map version. It is
+codes (every request, half or a fifth of them, alone or while every served read is garbage or
+of the wrong length); a fixed exception; cut frames; a corrupt inverse copy, STATUS_VALID clear
+or an unknown map version. It is
 injected through the mock's control socket, then for `HOLD_S` the safety is read as the console
 shows it (GET /api/status as a viewer) and must be NOT OK at every read; then the faults are
 cleared and the cell must be safe again (with the physical reset pressed when the PLC latched
@@ -49,7 +50,7 @@ pytestmark = pytest.mark.timeout(300)
 SEED = int(os.environ.get("CELL_FUZZ_SEED", "1207"))
 # Phases per PLC link: every kind of hostile answer it can carry once, then random draws.
 PHASES = {
-    "modbus": int(os.environ.get("CELL_FUZZ_PLC_PHASES", "15")),
+    "modbus": int(os.environ.get("CELL_FUZZ_PLC_PHASES", "17")),
     "opcua": int(os.environ.get("CELL_FUZZ_PLC_OPCUA_PHASES", "6")),
 }
 # How long each hostile answer is held while the console's safety is read.
@@ -93,6 +94,10 @@ def _menu(rng: random.Random, protocol: str) -> list[list[Fault]]:
                 ("wrong-length", {"variant": rng.choice(("short", "long", "lying"))}),
             ],
             [("modbus-exception", {"code": rng.choice((1, 2, 3, 4, 5, 6, 8, 10, 11))})],
+            # Partial storms alone: the good, fresh images between the refusals must not read
+            # OK either (the gateway's steady hold, plc_link_unsteady).
+            [("exception-storm", {"rate": 0.5, "seed": seed})],
+            [("exception-storm", {"rate": 0.2, "seed": seed})],
         ]
     return menu
 

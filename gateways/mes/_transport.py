@@ -10,9 +10,11 @@ worst-case job with the model's own structures, multiplies, adds room for the re
 and derives a chunk count that carries that many bytes in chunks of `CHUNK_BYTES`: message size
 and chunk count consistent. With the default limits that is 19 MiB in 308 chunks of 64 KiB.
 
-asyncua applies the same limits to requests (a request is far smaller: one job order); what a
-connection may hold before it is a session is capped by the connection limits
-(gateways/mes/_security.py).
+asyncua applies one set of limits both ways; `ServerTransportLimits` keeps the advertised ones
+for what the server sends and bounds what it receives at `REQUEST_BYTES` (a request is far
+smaller: one job order is about 17 KiB), so a connection that is not yet a session can make the
+server buffer 2 MiB, not 19: with the connection pools (gateways/mes/_slots.py) that bounds what
+unauthenticated peers can hold in memory at about 400 MiB rather than 3.6 GiB.
 """
 
 from __future__ import annotations
@@ -45,6 +47,30 @@ _CHUNK_OVERHEAD_BYTES = 512
 # Variant's own bytes; a MiB rounds it up.
 _HEADROOM_BYTES = 1024 * 1024
 _MIB = 1024 * 1024
+# The largest request the server buffers (a megabyte of hostile text still reaches the checks,
+# which refuse it with a clear answer); in chunks of CHUNK_BYTES.
+REQUEST_BYTES = 2 * _MIB
+REQUEST_CHUNKS = math.ceil(REQUEST_BYTES / (CHUNK_BYTES - _CHUNK_OVERHEAD_BYTES)) + 1
+
+
+@dataclass
+class ServerTransportLimits(TransportLimits):  # type: ignore[misc]  # asyncua is untyped
+    """asyncua's limits, with what the server receives bounded apart from what it sends.
+
+    asyncua checks `is_msg_size_within_limit` and `is_chunk_count_within_limit` only on what it
+    receives (asyncua/common/connection.py `_receive`), against the negotiated maxima, which
+    are sized for the largest response; these bound a request at `REQUEST_BYTES` instead.
+    Refused the way asyncua refuses any oversized message: BadRequestTooLarge.
+    """
+
+    max_request_bytes: int = REQUEST_BYTES
+    max_request_chunks: int = REQUEST_CHUNKS
+
+    def is_msg_size_within_limit(self, sz: int) -> bool:
+        return sz <= self.max_request_bytes and super().is_msg_size_within_limit(sz)
+
+    def is_chunk_count_within_limit(self, sz: int) -> bool:
+        return sz <= self.max_request_chunks and super().is_chunk_count_within_limit(sz)
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,7 +128,7 @@ def transport_limits(isa95_ns: int, limits: JobOrderLimits = JOB_ORDER_LIMITS) -
     message = math.ceil((job_order_list + response_list + _HEADROOM_BYTES) / _MIB) * _MIB
     chunks = math.ceil(message / (CHUNK_BYTES - _CHUNK_OVERHEAD_BYTES)) + 1
     return TransportSizing(
-        limits=TransportLimits(
+        limits=ServerTransportLimits(
             max_recv_buffer=CHUNK_BYTES,
             max_send_buffer=CHUNK_BYTES,
             max_chunk_count=chunks,

@@ -28,6 +28,7 @@ from cryptography.hazmat.primitives.asymmetric import rsa
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from cell._logpump import LINE_BYTES
+from gateways.mes._transport import REQUEST_BYTES
 from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
 from tests.gateways.mes.mes_support import (
     ISA95_URI,
@@ -191,6 +192,17 @@ async def test_a_store_with_a_megabyte_job_order_id(cell: RunningCell) -> None:
         assert time.monotonic() - started < 4, f"answered late: {answer}"
         assert not any(len(entry.JobOrder.JobOrderID) > 1_000 for entry in await mes.job_list())
     assert await _a_fresh_mes_connects_browses_and_stores(cell, "AFTER-STORE") < 5
+    _every_log_line_is_bounded_json(cell)
+
+
+async def test_a_request_past_the_request_limit_is_refused_whole(cell: RunningCell) -> None:
+    # The server sends lists of up to 19 MiB, but buffers no request past REQUEST_BYTES: a
+    # peer cannot make it hold 19 MiB per connection before it has even logged in.
+    async with connect(cell) as mes:
+        with pytest.raises(UaError) as refused:
+            await mes.store(job_order("J" * (REQUEST_BYTES + 1)))
+        assert "BadRequestTooLarge" in str(refused.value), refused.value
+    assert await _a_fresh_mes_connects_browses_and_stores(cell, "AFTER-LARGE-REQUEST") < 5
     _every_log_line_is_bounded_json(cell)
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import TypeVar
 
 from cell import Clock
+from cell._logging import bounded, cut
 from cell._types import AuditEntryDraft
 from cell._waits import within
 
@@ -22,6 +23,8 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 Recorder = Callable[[AuditEntryDraft], Awaitable[int]]
 LEDGER_TIMEOUT_S = 2.0
+# The longest text of an entry's person or parameter (a subject, a name, an address).
+PEER_FIELD_CHARS = 1_000
 
 
 @dataclass
@@ -41,7 +44,10 @@ class _Ledger:
     ) -> None:
         if self.record is None:
             return
-        draft = AuditEntryDraft(action, result, person, dict(parameters or {}))
+        # What a peer sent (a certificate's subject, a user name) is cut before it is kept: the
+        # ledger keeps every entry for years, and one 100 KB subject per attempt would fill it.
+        kept = {key: bounded(value, PEER_FIELD_CHARS) for key, value in (parameters or {}).items()}
+        draft = AuditEntryDraft(action, result, cut(person, PEER_FIELD_CHARS), kept)
         try:
             await within(self.clock, LEDGER_TIMEOUT_S, self.record(draft))
         except Exception as err:

@@ -29,6 +29,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from cell._logpump import LINE_BYTES
 from gateways.mes._transport import REQUEST_BYTES
+from tests.cell_flow import ledger
 from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
 from tests.gateways.mes.mes_support import (
     ISA95_URI,
@@ -249,6 +250,15 @@ async def test_a_client_certificate_with_a_100_kb_subject(
     assert "(OU=\\,\\," in trusted and "…[cut " in trusted
     assert trusted.endswith(" from 127.0.0.1 on first use")
     _every_log_line_is_bounded_json(cell)
+    # The ledger, kept for years, keeps the subject's head and says it was cut.
+    entries = wait_for(
+        lambda: [e for e in ledger(cell) if e.action == "opcua.cert_trusted_on_first_use"],
+        5,
+        what="the trust on first use in the ledger",
+    )
+    subjects = [str(e.parameters["subject"]) for e in entries]
+    assert any(s.startswith("OU=\\,\\,") and "…[cut " in s for s in subjects), subjects
+    assert all(len(s) < 1_100 for s in subjects)
 
 
 def _alive(pid: int) -> bool:

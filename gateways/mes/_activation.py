@@ -44,6 +44,7 @@ from cell._certs import CertificateStore, thumbprint_of
 from cell._waits import within
 from gateways.mes._securityledger import _Ledger
 from gateways.mes._sessions import _EndIdentity, _mes_user_of, _MesSession, _UaUser
+from gateways.mes._slots import refused_by_session_cap
 from gateways.mes._truststore import _ClientCertificates
 from gateways.mes._users import (
     ALARM_ACK_ROLES,
@@ -386,6 +387,12 @@ class _Activation:
                     "peer": peer,
                 },
             )
+            return
+        if refused_by_session_cap():
+            # The credentials were right; the cap refused the session and the slots log that
+            # once a minute per client with counts (a ledger entry each would let a holder of
+            # valid credentials fill the ledger by retrying).
+            log.debug("OPC UA session for %r from %s refused: session cap", name, peer)
             return
         reason = verdict.reason or "refused"
         if verdict.kind == "username" and verdict.checked:

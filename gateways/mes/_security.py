@@ -34,7 +34,7 @@ The contract the server module codes against:
       reserved for role `mes` (BadTooManySessions, BadTooManySubscriptions); anonymous
       sessions of `--sim` hold 2 subscriptions together.
 
-    `identity` is anything with `login(username, password, terminal) -> LoginResult`,
+    `identity` is anything with `login(username, password, terminal, source) -> LoginResult`,
     `logout(token)` and `account_roles(username)`: `cell.IdentityClient` in the service.
     `record` (the service's ledger recorder) receives `opcua.session_activated`,
     `opcua.login_refused`, `opcua.cert_rejected_unknown` and `opcua.cert_trusted_on_first_use`

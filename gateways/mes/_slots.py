@@ -213,6 +213,11 @@ class _Opening:
 _ACTIVATING: contextvars.ContextVar[Any] = contextvars.ContextVar(
     "mes_opcua_activating", default=None
 )
+# Set when the session cap refused the activation being served (read by the activation's
+# outcome: the credentials were right, so it is not a refused login).
+_CAP_REFUSED: contextvars.ContextVar[bool] = contextvars.ContextVar(
+    "mes_session_cap_refused", default=False
+)
 
 
 class Slots:
@@ -324,6 +329,7 @@ class Slots:
         )
         if why is not None:
             self._refusals.note("session", _client_name(holder, session), why)
+            _CAP_REFUSED.set(True)
             raise ServiceError(ua.StatusCodes.BadTooManySessions)
 
     def check_subscription(self, session: Any) -> None:
@@ -377,12 +383,18 @@ class _SlotUserManager(UserManager):  # type: ignore[misc]
 
 def activating(session: Any) -> contextvars.Token[Any]:
     """Name `session` as the one being activated (for the session cap); reset the token after."""
+    _CAP_REFUSED.set(False)
     return _ACTIVATING.set(session)
 
 
 def done_activating(token: contextvars.Token[Any]) -> None:
     """The activation named by `token` is over."""
     _ACTIVATING.reset(token)
+
+
+def refused_by_session_cap() -> bool:
+    """Whether the session cap refused the activation this task served last."""
+    return _CAP_REFUSED.get()
 
 
 def slots_of(server: Any) -> Slots | None:

@@ -30,6 +30,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from cell import FakeClock
 from gateways.mes._slots import Holder, SlotCaps, Slots, _RefusalLog, refusal
+from tests.cell_flow import ledger
 from tests.conftest import RunningCell
 from tests.gateways.mes.mes_support import (
     connect,
@@ -373,6 +374,12 @@ async def test_silent_sockets_a_greedy_viewer_and_anonymous_clients_leave_room_f
         if "OPC UA subscription refused for" in line and "user 'viewer'" in line
     ]
     assert len(viewer_lines) == 1, viewer_lines
+    # The viewer's session past its cap had the right password: not a refused login, and
+    # nothing in the ledger a holder of valid credentials could fill by retrying.
+    refused_logins = [
+        e for e in ledger(cell) if e.action == "opcua.login_refused" and e.person == "viewer"
+    ]
+    assert not refused_logins, refused_logins
 
 
 async def test_more_silent_sockets_than_their_pool_holds_still_leave_the_mes_in(

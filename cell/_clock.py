@@ -62,6 +62,14 @@ class FakeClock:
         self._sleepers.append((wake_ns, future))
         await future
 
+    def next_wake_s(self) -> float | None:
+        """Seconds until the earliest sleeper is due (0 when one is due now); None when nothing
+        sleeps on this clock."""
+        waiting = [wake_ns for wake_ns, future in self._sleepers if not future.done()]
+        if not waiting:
+            return None
+        return max(0, min(waiting) - self._monotonic_ns) / 1e9
+
     async def advance(self, seconds: float) -> None:
         """Move time forward, waking every sleeper whose time has come, in order."""
         target_ns = self._monotonic_ns + int(seconds * 1e9)

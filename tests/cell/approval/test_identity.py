@@ -171,16 +171,18 @@ def clock() -> SleepWatch:
 
 
 async def _answered(clock: SleepWatch, calls: Awaitable[T]) -> T:
-    """Await `calls`, moving the fake clock on whenever they sleep (a failed login's delay)."""
+    """Await `calls`, moving the fake clock on to each sleeper's time whenever something sleeps
+    on it (a failed login's delay); the checks themselves run in threads, so between sleeps
+    this waits for them in real time (bounded: a hang fails the test)."""
     task = asyncio.ensure_future(calls)
-    while True:
-        clock.asleep.clear()
-        asleep = asyncio.ensure_future(clock.asleep.wait())
-        await asyncio.wait({task, asleep}, return_when=asyncio.FIRST_COMPLETED)
-        asleep.cancel()
-        if task.done():
-            return task.result()
-        await clock.advance(clock.slept[-1])
+    async with asyncio.timeout(30):
+        while not task.done():
+            wake_s = clock.next_wake_s()
+            if wake_s is None:
+                await asyncio.wait({task}, timeout=0.01)
+            else:
+                await clock.advance(wake_s)
+    return task.result()
 
 
 async def test_each_wrong_password_is_answered_a_little_later_and_a_right_one_at_once(

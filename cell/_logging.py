@@ -7,8 +7,9 @@ record (our code, asyncua, uvicorn): each argument of the message, the message i
 remember and no line is longer than `LINE_CHARS`. A cut says so where it happened:
 "…[cut 998000 chars]".
 
-The lines are written by a thread of their own (`cell._logwriter`): a log call never waits for
-the pipe to the launcher, and a line that finds the queue full is dropped and counted.
+The lines go out through a `cell._logwriter.LineWriter`: a log call writes only what the pipe to
+the launcher takes at once (no thread: see that module why), the rest waits in a bounded queue,
+and a line that finds the queue full is dropped and counted.
 """
 
 from __future__ import annotations
@@ -255,9 +256,9 @@ def dropped_report(service: str) -> Any:
 def configure_logging(
     service: str, stream: Any = None, level: int = logging.INFO, *, start: bool = True
 ) -> QueuedLineHandler:
-    """Send every log record of this process to `stream` (stderr) as JSON lines, written by
-    a thread of their own. With `start=False` the lines wait until `handler.writer.start()`:
-    a service confines itself first, and confinement wants it to be the process's only thread.
+    """Send every log record of this process to `stream` (stderr) as JSON lines, never
+    waiting for it. With `start=False` the lines wait until `handler.writer.start()` (a service
+    starts writing once it has confined itself).
     """
     fd = (stream if stream is not None else sys.stderr).fileno()
     handler = QueuedLineHandler(LineWriter(fd, dropped_report(service), name=service))

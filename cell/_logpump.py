@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from cell._logwriter import LineWriter
+from cell._logwriter import LineWriter, flush_forever
 
 log = logging.getLogger("cell.launcher")
 
@@ -176,6 +176,7 @@ class ChildLogs:
         self._stdout: LineWriter | None = None
         self._files: dict[str, LineWriter] = {}
         self._pumps: set[asyncio.Task[None]] = set()
+        self._flusher: asyncio.Future[None] | None = None
 
     def start(self) -> None:
         """Open the launcher's standard output."""
@@ -183,6 +184,11 @@ class ChildLogs:
             1, dropped_report("the launcher's standard output"), name="stdout"
         )
         self._stdout.start()
+        # What an output could not take at once goes out as soon as it can, line or no line.
+        self._flusher = asyncio.ensure_future(flush_forever(self._writers))
+
+    def _writers(self) -> list[LineWriter]:
+        return [*self._files.values(), *([self._stdout] if self._stdout else [])]
 
     def follow(self, name: str, stderr: asyncio.StreamReader) -> None:
         """Pump one child's stderr (a restarted service appends to the same file)."""
@@ -210,8 +216,10 @@ class ChildLogs:
 
     def close(self, timeout_s: float) -> None:
         """Write what the outputs hold, for up to `timeout_s` in all."""
+        if self._flusher is not None:
+            self._flusher.cancel()
         deadline = time.monotonic() + timeout_s
-        for writer in [*self._files.values(), *([self._stdout] if self._stdout else [])]:
+        for writer in self._writers():
             writer.close(max(0.0, deadline - time.monotonic()))
 
 

@@ -28,7 +28,8 @@ from cell._caps import AuditWriterClient
 from cell._clock import Clock, SystemClock
 from cell._config import Settings
 from cell._errors import CapabilityError, CapabilityRevoked, rpc_call
-from cell._logging import configure_logging
+from cell._logging import QueuedLineHandler, configure_logging
+from cell._logwriter import flush_forever
 from cell._sandbox import Confinement, UnconfinedRefused, confine
 from cell._types import AuditEntryDraft
 
@@ -200,7 +201,7 @@ def run_service(
     if (build is None) == (prepare is None):
         raise TypeError("run_service takes either build or prepare")
     args = _parse_args(sys.argv[1:] if argv is None else argv)
-    # Log lines wait in memory until the writer thread starts, once the process is confined.
+    # Log lines wait in memory until the writer starts, once the process is confined.
     logs = configure_logging(name, start=False)
     settings = Settings.from_json(Path(args.settings).read_text())
     # Confined before anything else runs: no capability, no thread, no connection yet.
@@ -231,6 +232,12 @@ def run_service(
         sys.exit(2)
 
 
+async def _flush_logs_forever() -> None:
+    """Lines stderr could not take at once go out as soon as it can, logged or not."""
+    writers = [h.writer for h in logging.getLogger().handlers if isinstance(h, QueuedLineHandler)]
+    await flush_forever(lambda: writers)
+
+
 async def _serve(
     name: str,
     build: BuildService | None,
@@ -258,6 +265,7 @@ async def _serve(
     grants = Grants(caps, granted, host)
     async with asyncio.TaskGroup() as group:
         tasks = ServiceTasks(group)
+        tasks.create_task(_flush_logs_forever())  # cancelled with the rest at the end
         context = ServiceContext(name, settings, SystemClock(), grants, tasks, confinement)
         tasks.create_task(grants.follow_revocations())
         async with build(context) as exports:

@@ -89,9 +89,12 @@ typecheck: setup
 contracts: setup
 	$(BIN)/lint-imports
 
-# The slowest tests are listed at the end, so a run that grows too long says where.
+# The slowest tests are listed at the end, so a run that grows too long says where. The one test
+# that mostly waits (a job in 30 s cycles held for a minute: 150 s of sleeping on a cell of its
+# own) runs beside the rest, in a pytest of its own with its own temporary folder; both must pass.
+WAIT_TESTS := tests/cell/approval/test_lease_lifetime_live.py
 pytest: setup
-	$(BIN)/pytest -q --durations=25
+	@tmp=$$(mktemp -d); 	$(BIN)/pytest -q -p no:cacheprovider --basetemp="$$tmp/pytest" $(WAIT_TESTS) 		> "$$tmp/beside.log" 2>&1 & beside=$$!; 	$(BIN)/pytest -q --durations=25 --ignore=$(WAIT_TESTS); rest=$$?; 	wait $$beside; waited=$$?; 	echo "--- $(WAIT_TESTS), run beside the rest:"; cat "$$tmp/beside.log"; rm -rf "$$tmp"; 	test $$rest = 0 && test $$waited = 0
 
 test: lint typecheck contracts pytest
 

@@ -197,6 +197,13 @@ async def _fill(cell: RunningCell) -> None:
     async with connect(cell):  # makes the test client's certificate once, before the lanes
         pass
     await asyncio.gather(*(lane(n) for n in range(lanes)))
+    # Every Store was answered Good; JobOrderList follows the jobs service's feed, a moment
+    # behind the last answers (981 of 1000 listed once, read right after the fill).
+    async with connect(cell, timeout_s=30, watchdog_s=30) as mes:
+        deadline = time.monotonic() + 60
+        while len(await mes.job_list()) < JOB_ORDER_LIMITS.job_orders_max:
+            assert time.monotonic() < deadline, "JobOrderList never listed every stored job"
+            await asyncio.sleep(1.0)
 
 
 async def _list_node_ids(cell: RunningCell) -> tuple[str, str]:

@@ -65,6 +65,12 @@ def _parser() -> argparse.ArgumentParser:
         add_help=False,
     )
 
+    commands.add_parser(
+        "drill",
+        help="fault drills against a simulated cell: run FILE|DIR... | run --all | list | check",
+        add_help=False,
+    )
+
     sandbox = commands.add_parser(
         "sandbox", help="show what each service may reach, or run a command confined as one"
     )
@@ -101,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     if args_list[:1] == ["mockplc"]:
         # The mock is its own program (it imports nothing of the supervisor); hand over to it.
         os.execv(sys.executable, [sys.executable, "-m", "mockplc", *args_list[1:]])
+    if args_list[:1] == ["drill"]:
+        # The drill runner is a client of the cell from the outside (`python -m drills`).
+        os.execv(sys.executable, [sys.executable, "-m", "drills", *args_list[1:]])
     parser = _parser()
     # `cell sandbox exec SERVICE [flags] -- COMMAND ...`: what follows `--` is the command.
     command: list[str] = []

@@ -32,7 +32,7 @@ from typing import Any
 
 from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
-from cell._config import Settings
+from cell._config import Settings, default_mockplc_control
 from cell._launcher_events import ALARMS, SupervisorEvents
 from cell._launcher_grants import GrantWrappers
 from cell._launcher_host import Instance, _Host
@@ -242,8 +242,24 @@ class Launcher:
 
     def statistics(self) -> dict[str, object]:
         """What runs, with pids and restart counts, for diagnostics and tests."""
+        settings = self._settings
         return {
             "launcher_pid": os.getpid(),
+            # Where the cell answers, for its clients (the drill runner finds the mock here).
+            "sim": settings.sim,
+            "endpoints": {
+                "web": f"{'https' if settings.web_tls_cert else 'http'}://"
+                f"{settings.web_host}:{settings.web_port}",
+                "opcua": f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}",
+                "plc": {
+                    "protocol": settings.plc_protocol,
+                    "host": settings.plc_host,
+                    "port": settings.plc_port,
+                },
+                "mockplc_control": (settings.mockplc_control or default_mockplc_control())
+                if settings.sim
+                else None,
+            },
             "run_dir": str(self._run_dir),
             "ready_after_s": self.ready_after_s,
             "mockplc_pid": self._mock.pid if self._mock else None,

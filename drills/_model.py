@@ -17,8 +17,8 @@ DEFAULT_WITHIN_MS = 1000
 # The sim's accounts (cell/approval/_identity.py SIM_USERS); passwords are `<user>-sim`.
 SIM_USERS = ("op1", "op2", "sup1", "admin", "viewer", "mes")
 
-# The services `kill` may name: the launcher's children (cell/_launcher.py) and the mock PLC.
-SERVICES = ("audit", "plc", "approval", "jobs", "alarms", "mes", "web", "mockplc")
+# The services `kill` may name: the launcher's children, as run.json and the logs name them.
+SERVICES = ("cell.audit", "gateways.plc", "cell.approval", "jobs", "alarms", "gateways.mes", "web")
 
 # ROBOT_MODE (register 20) by name, as `expect.robot.mode` takes it.
 ROBOT_MODES = {

@@ -28,8 +28,8 @@ from cell._caps import AuditWriterClient
 from cell._clock import Clock, SystemClock
 from cell._config import Settings
 from cell._errors import CapabilityError, CapabilityRevoked, rpc_call
-from cell._logging import QueuedLineHandler, configure_logging
-from cell._logwriter import flush_forever
+from cell._logging import configure_logging
+from cell._logwriter import LineWriter, flush_forever
 from cell._sandbox import Confinement, UnconfinedRefused, confine
 from cell._types import AuditEntryDraft
 
@@ -216,7 +216,15 @@ def run_service(
         try:
             asyncio.run(
                 capnp.run(
-                    _serve(name, build, prepare, settings, Path(args.host_socket), confinement)
+                    _serve(
+                        name,
+                        build,
+                        prepare,
+                        settings,
+                        Path(args.host_socket),
+                        confinement,
+                        logs.writer,
+                    )
                 )
             )
         except* ServiceStartError as group:  # from prepare, or from build inside the TaskGroup
@@ -232,10 +240,9 @@ def run_service(
         sys.exit(2)
 
 
-async def _flush_logs_forever() -> None:
+async def _flush_logs_forever(writer: LineWriter) -> None:
     """Lines stderr could not take at once go out as soon as it can, logged or not."""
-    writers = [h.writer for h in logging.getLogger().handlers if isinstance(h, QueuedLineHandler)]
-    await flush_forever(lambda: writers)
+    await flush_forever(lambda: [writer])
 
 
 async def _serve(
@@ -245,6 +252,7 @@ async def _serve(
     settings: Settings,
     socket_path: Path,
     confinement: Confinement,
+    log_writer: LineWriter,
 ) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -265,7 +273,7 @@ async def _serve(
     grants = Grants(caps, granted, host)
     async with asyncio.TaskGroup() as group:
         tasks = ServiceTasks(group)
-        tasks.create_task(_flush_logs_forever())  # cancelled with the rest at the end
+        tasks.create_task(_flush_logs_forever(log_writer))  # cancelled with the rest at the end
         context = ServiceContext(name, settings, SystemClock(), grants, tasks, confinement)
         tasks.create_task(grants.follow_revocations())
         async with build(context) as exports:

@@ -105,6 +105,7 @@ bench: setup
 	$(BIN)/python -m bench.mes_store
 	$(BIN)/python -m bench.fail_closed
 	$(BIN)/python -m bench.confinement
+	$(BIN)/python -m bench.drills
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md

@@ -29,7 +29,15 @@ from mockplc._docs import (
     render_reference,
     render_register_table,
 )
-from mockplc._faults import FAULT_SPECS, FaultError, FaultKind, FaultParam, FaultSpec
+from mockplc._faults import (
+    FAULT_SPECS,
+    FaultError,
+    FaultKind,
+    FaultParam,
+    FaultSpec,
+    fault_spec,
+    parse_fault_args,
+)
 from mockplc._journal import JOURNAL_CAPACITY, CommandJournal, JournalEntry
 from mockplc._plc import ControlReply, MockPlc, MockPlcConfig, MockPlcStatistics
 from mockplc._programs import PROGRAMS, ProgramSpec
@@ -99,6 +107,8 @@ __all__ = [
     "StopCause",
     "SupervisorRequests",
     "default_control_path",
+    "fault_spec",
+    "parse_fault_args",
     "render_fault_table",
     "render_opcua_table",
     "render_program_table",

@@ -561,7 +561,7 @@ def test_a_folder_means_its_toml_files_in_name_order(tmp_path: Path) -> None:
 def test_an_empty_selection_is_refused(tmp_path: Path) -> None:
     with pytest.raises(DrillFileError) as refused:
         load_drills([])
-    assert [p.message for p in refused.value.problems] == ["no drill files given"]
+    assert [str(p) for p in refused.value.problems] == ["drills: no drill file or folder given"]
     with pytest.raises(DrillFileError) as refused:
         load_drills([tmp_path])
     assert [str(p) for p in refused.value.problems] == [

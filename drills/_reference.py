@@ -108,13 +108,14 @@ def _kind_section(kind: StepKind, prefix: str) -> list[str]:
         keys = {specs[0].name: kind.key}
         if kind.sibling:
             keys[specs[1].name] = kind.sibling
-        written = f"`{title} = ...`" + (
-            f", with `{kind.sibling}` beside it" if kind.sibling else ""
+        value = "N" if type_name(hints_of(kind.cls)[specs[0].name]) == "integer" else '"..."'
+        written = f"`{title} = {value}`" + (
+            f", with `{kind.sibling} = {{...}}` beside it" if kind.sibling else ""
         )
         lines += [f"Written {written}.\n", *_FIELD_HEADER, *_field_rows(kind.cls, keys), ""]
         return lines
     if kind.form is ValueForm.WRAPPED:
-        lines += [f"Written `{title} = {{...}}`, a job order (below).\n"]
+        lines += [f"Written `{title} = {{id, ...}}`, a job order (see Job order).\n"]
         return lines
     table = ", ".join(key_of(spec) for spec in specs)
     lines += [f"Written `{title} = {{{table}}}`.\n", *_FIELD_HEADER, *_field_rows(kind.cls), ""]

@@ -88,6 +88,19 @@ def _unknown_step_key(key: str) -> str:
     )
 
 
+def _misplaced(path: KeyPath, key: str) -> str:
+    """A hint for a step key written under a `[steps.expect...]` header, where TOML puts it
+    into that table rather than into the step."""
+    if path[:1] != ("steps",) or len(path) < 3 or key not in STEP_KEYS_BY_KEY:
+        return ""
+    header = ".".join(str(part) for part in ("steps", *path[2:]))
+    inline = f"expect.{path[3]}" if len(path) > 3 else "expect.KIND"
+    return (
+        f". {key} belongs to the step itself: write it above the [{header}] header, or "
+        f"write the expectation inline ({inline} = {{...}})"
+    )
+
+
 def _one_of(allowed: Iterable[str], given: str) -> str:
     allowed = list(allowed)
     close = difflib.get_close_matches(given, allowed, n=1)
@@ -188,7 +201,8 @@ class FileCheck:
         ok = True
         for key in raw:
             if key not in keys:
-                self.problem((*path, key), f"unknown key {key!r}; {_one_of(keys, key)}")
+                message = f"unknown key {key!r}; {_one_of(keys, key)}"
+                self.problem((*path, key), message + _misplaced(path, key))
                 ok = False
         given = {keys[k].name: (v, (*path, k)) for k, v in raw.items() if k in keys}
         made = self.fields(cls, given, path)
@@ -283,7 +297,8 @@ class FileCheck:
             if key not in EXPECTATIONS_BY_KEY:
                 self.problem(
                     (*path, key),
-                    f"unknown expectation {key!r}; {_one_of(EXPECTATIONS_BY_KEY, key)}",
+                    f"unknown expectation {key!r}; {_one_of(EXPECTATIONS_BY_KEY, key)}"
+                    + _misplaced(path, key),
                 )
         kinds = [kind for kind in EXPECTATIONS if kind.key in raw]
         for extra in kinds[1:]:

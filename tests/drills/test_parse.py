@@ -584,3 +584,12 @@ def test_the_example_in_the_docs_is_a_good_drill(tmp_path: Path) -> None:
     assert drill.name == "estop-mid-cycle"
     assert drill.setup.job == JobSpec("J1", program=1, runs=50)
     assert drill.steps[0].does == Inject("estop", {"circuit": 0})
+
+
+def test_a_step_key_under_an_expect_header_is_explained(tmp_path: Path) -> None:
+    text = HEAD + '[[steps]]\n[steps.expect.alarm]\nkey = "k"\nwithin_ms = 10\n'
+    problem = only_problem(tmp_path, text)
+    assert (problem.line, problem.key) == (6, "steps[1].expect.alarm.within_ms")
+    assert "within_ms belongs to the step itself: write it above the [steps.expect.alarm]" in (
+        problem.message
+    )

@@ -83,20 +83,22 @@ def _load(paths: Sequence[Path]) -> list[Drill]:
     return list(load_drills(list(paths)))
 
 
-def _library_dir() -> Path:
-    from drills._library import library_dir
+def _library() -> list[Drill]:
+    from drills._library import library
 
-    return Path(library_dir())
+    return list(library())
 
 
 def _run(args: argparse.Namespace) -> int:
     paths = [Path(p) for p in args.paths]
-    if args.all:
-        paths.append(_library_dir())
-    if not paths:
+    if not paths and not args.all:
         print("cell drill run: give drill files or folders, or --all", file=sys.stderr)
         return EXIT_USAGE
-    drills = _load(paths)  # DrillFileError: nothing started
+    # Every file is checked before anything starts (DrillFileError: exit 2, nothing touched).
+    drills = _load(paths) if paths else []
+    if args.all:
+        named = {d.name for d in drills}
+        drills += [d for d in _library() if d.name not in named]
     if not drills:
         print("cell drill run: no drill files found", file=sys.stderr)
         return EXIT_USAGE
@@ -127,7 +129,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _list(as_json: bool) -> int:
-    drills = _load([_library_dir()])
+    drills = _library()
     rows = [{"name": d.name, "file": d.file, "description": d.description} for d in drills]
     if as_json:
         print(json.dumps(rows, indent=2))

@@ -26,7 +26,6 @@ from drills._model import (
     MesCall,
     OpcuaEventSeen,
     Step,
-    Wait,
 )
 from drills._observe import DrillRecord
 from drills._observe_console import ConsoleError
@@ -342,8 +341,8 @@ class DrillRun:
                     result = await self._expect(step, step.does, cause)
                 else:
                     result = await self._act(step)
-                    if not isinstance(step.does, Wait):
-                        cause = (step, result.started_ms)
+                    # Every action is a cause, `wait_ms` too (docs/drills.md, Timing).
+                    cause = (step, result.started_ms)
                 steps.append(result)
                 self._progress.step(drill, result)
                 if result.outcome is Outcome.FAILED:

@@ -4,7 +4,6 @@ control socket, the MES client when a drill needs it, all feeding one `Recorder`
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -46,7 +45,8 @@ class CellLink:
             await self._mock_observer.start()
             self._tasks.append(asyncio.create_task(self._mock_observer.run()))
             self._tasks.append(asyncio.create_task(self.console.run()))
-            await asyncio.wait_for(self.console.connected.wait(), CONNECT_TIMEOUT_S)
+            async with asyncio.timeout(CONNECT_TIMEOUT_S):
+                await self.console.connected.wait()
         except BaseException:
             await self.aclose()
             raise
@@ -77,9 +77,8 @@ class CellLink:
         tasks, self._tasks = self._tasks, []
         for task in tasks:
             task.cancel()
-        for task in tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        if tasks:
+            await asyncio.wait(tasks, timeout=5)
         if self.mes is not None:
             await self.mes.disconnect()
         await self.sessions.aclose()

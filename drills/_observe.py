@@ -113,7 +113,8 @@ class DrillRecord:
         if timeout_s <= 0:
             return
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self.changed.wait(), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                await self.changed.wait()
 
     def sorted_timeline(self) -> tuple[TimelineEvent, ...]:
         """The timeline in time order."""

@@ -324,7 +324,12 @@ def judge_throughout(
     for t in (start_ms, *record.times(judge.channels, start_ms, end)):
         seen = judge.observe(record, t)
         if not judge.holds(seen):
-            return Verdict(False, t, seen)
+            if now_ms < t + judge.grace_ms:
+                # What made it fail may be read a moment later (the journal entry behind a
+                # CMD_SEQ change): wait for it, then say what failed at that moment.
+                return Verdict(None, None, seen)
+            # Said as it stood once the grace passed: the register and the journal together.
+            return Verdict(False, t, judge.observe(record, min(now_ms, t + judge.grace_ms)))
     last = judge.observe(record, end)
     if now_ms >= end_ms + judge.grace_ms:
         return Verdict(True, end, last)

@@ -55,7 +55,10 @@ class MockControl:
         async with self._lock:
             for attempt in (1, 2):
                 try:
-                    return await asyncio.wait_for(self._exchange(message), self._timeout_s)
+                    # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a
+                    # cancellation that arrives as the reply does, and the poller never ends.
+                    async with asyncio.timeout(self._timeout_s):
+                        return await self._exchange(message)
                 except (OSError, asyncio.IncompleteReadError, TimeoutError, ValueError) as err:
                     await self._drop()
                     if attempt == 2:

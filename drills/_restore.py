@@ -47,22 +47,17 @@ async def restore(
     """Undo what a drill left behind; `ok` False when the cell is not clean within the time."""
     loop = asyncio.get_running_loop()
     started = loop.time()
+    deadline = started + timeout_s
     try:
-        problem = await asyncio.wait_for(
-            _restore(cell, sessions, mock, recorder, list(job_ids), last_alarm_ns), timeout_s
+        problem = await _restore(
+            cell, sessions, mock, recorder, list(job_ids), last_alarm_ns, deadline
         )
-    except TimeoutError:
-        problem = f"not clean after {timeout_s:.0f} s: {_last_problem(recorder, cell)}"
     except (ConsoleError, MockError) as err:
         problem = str(err)
     took_ms = round((loop.time() - started) * 1000, 1)
     if problem:
         log.warning("cell not restored: %s", problem)
     return Restored(not problem, took_ms, problem)
-
-
-def _last_problem(recorder: Recorder, cell: CellHandle) -> str:
-    return "; ".join(_problems(recorder, cell, pending=[], alarms=[])) or "unknown"
 
 
 def _problems(
@@ -92,12 +87,17 @@ async def _restore(
     recorder: Recorder,
     jobs: list[str],
     last_alarm_ns: Callable[[], int | None],
+    deadline: float,
 ) -> str:
+    # A deadline checked in the loop, not a cancellation: every call below has its own timeout.
+    loop = asyncio.get_running_loop()
     await mock.request({"op": "clear", "all": True})
     while True:
         reset = await mock.request({"op": "inject", "kind": "safety-reset"})
         if reset.get("ok") or not reset.get("remaining_causes"):
             break
+        if loop.time() > deadline:
+            return f"safety reset refused: {reset.get('error')}"
         await asyncio.sleep(0.1)
     await _end_jobs(sessions, jobs)
     mode = (recorder.last("mock") or {}).get("ROBOT_MODE")
@@ -111,6 +111,8 @@ async def _restore(
         ]
         latched = [a["key"] for a in await sessions.get_json("/api/alarms") if a.get("latched")]
         problems = _problems(recorder, cell, pending, latched)
+        if problems and loop.time() > deadline:
+            return "not clean in time: " + "; ".join(problems)
         if not problems:
             last = last_alarm_ns()
             if last is not None:

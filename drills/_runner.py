@@ -52,6 +52,8 @@ log = logging.getLogger(__name__)
 
 SETUP_RUNNING_S = 15.0
 ROBOT_RUNNING = 3
+# How long past its window an undecided expectation is given before it fails.
+STUCK_MS = 5000
 
 
 class Progress(Protocol):
@@ -353,9 +355,7 @@ class DrillRun:
         finally:
             for task in pollers:
                 task.cancel()
-            for task in pollers:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
+            await asyncio.wait(pollers, timeout=5)
             if link.mes is not None and link.mes.connected:
                 await link.mes.disconnect()
         ledger: LedgerRange | None
@@ -457,6 +457,10 @@ class DrillRun:
             if verdict.passed is not None:
                 break
             end = window_start + limit + judge.grace_ms
+            if now > max(end, cause_ms + limit) + STUCK_MS:
+                # A judge that never decides is the runner's bug: fail rather than hang.
+                verdict = Verdict(False, now, verdict.observed)
+                break
             await record.wait_change(min(max(end - now, 0) / 1000, 0.1) or 0.001)
         at = verdict.at_ms if verdict.at_ms is not None else record.t_ms()
         seen = judge.phrase(verdict.observed)

@@ -1,0 +1,223 @@
+"""The runner on a real `cell run --sim` (one per module): a drill that passes with its reaction
+times and timeline, one whose expectation cannot hold, and `no_command` against the mock's own
+journal. Each run restores the shared cell before and after it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from drills._library import library_dir
+from drills._model import Drill
+from drills._parse import load_drills
+from drills._results import DrillResult, Lane, Outcome, RunResult, StepResult
+from drills._runner import RunOptions, run_drills
+from tests.cell_flow import journal_index, mock_of
+from tests.conftest import RunningCell
+
+pytestmark = pytest.mark.timeout(180)
+
+
+class Collected:
+    """Progress as the runner reports it, kept for the test."""
+
+    def __init__(self) -> None:
+        self.steps: list[tuple[str, StepResult]] = []
+        self.ended: list[DrillResult] = []
+        self.cell: dict[str, Any] = {}
+
+    def run_start(self, drills: Sequence[Drill], cell: dict[str, Any]) -> None:
+        self.cell = cell
+
+    def drill_start(self, drill: Drill) -> None:
+        pass
+
+    def step(self, drill: Drill, result: StepResult) -> None:
+        self.steps.append((drill.name, result))
+
+    def drill_end(self, result: DrillResult) -> None:
+        self.ended.append(result)
+
+
+def drill_file(folder: Path, name: str, body: str) -> Drill:
+    path = folder / f"{name}.toml"
+    path.write_text(f'name = "{name}"\ndescription = "a test drill"\n{body}')
+    [drill] = load_drills([path])
+    return drill
+
+
+async def run_on(cell: RunningCell, drills: list[Drill]) -> tuple[RunResult, Collected]:
+    progress = Collected()
+    options = RunOptions(cell_url=cell.base_url, state_dir=Path(cell.settings.state_dir))
+    return await run_drills(drills, options, progress), progress
+
+
+def step(result: DrillResult, index: int) -> StepResult:
+    return next(s for s in result.steps if s.index == index)
+
+
+async def test_estop_mid_cycle_passes_with_reaction_times_and_a_timeline(
+    shared_cell: RunningCell,
+) -> None:
+    [drill] = load_drills([library_dir() / "estop-mid-cycle.toml"])
+    started = time.monotonic()
+    run, progress = await run_on(shared_cell, [drill])
+    took_s = time.monotonic() - started
+    [result] = run.drills
+    assert result.outcome is Outcome.PASSED, [(s.summary, s.message) for s in result.steps]
+    assert run.passed and run.cell["url"] == shared_cell.base_url and not run.cell["fresh"]
+    # One progress line per step, as each ended.
+    assert [s.index for _, s in progress.steps] == [s.index for s in drill.steps]
+
+    safety = step(result, 2)
+    assert safety.kind == "expect.safety" and safety.outcome is Outcome.PASSED
+    assert safety.cause == "inject estop (step 1)"
+    assert safety.reaction_ms is not None and 0 <= safety.reaction_ms <= 1000
+    assert safety.observed is not None and safety.observed["ok"] is False
+    assert "estop" in safety.observed["reasons"]
+    assert safety.message.startswith("inject estop (step 1) → safety NOT OK")
+    robot = step(result, 3)
+    assert robot.observed == {"mode": "safety-stop"} and robot.reaction_ms is not None
+    quiet = step(result, 7)
+    assert quiet.kind == "expect.no_command" and quiet.outcome is Outcome.PASSED
+
+    lanes: dict[Lane, list[str]] = {}
+    for event in result.timeline:
+        lanes.setdefault(event.lane, []).append(event.label)
+    # The setup's start as the mock journalled it, the trip on both faces, the job suspended.
+    assert "START OK" in lanes[Lane.COMMAND]
+    assert "safety-stop" in lanes[Lane.ROBOT] and "running" in lanes[Lane.ROBOT]
+    assert any(label.startswith("NOT OK: estop") for label in lanes[Lane.SAFETY])
+    assert any("ESTOP_OK" in label for label in lanes[Lane.SAFETY])
+    assert any(label.endswith("Interrupted/Suspended") for label in lanes[Lane.JOB])
+    assert any(label.startswith("safety.estop") for label in lanes[Lane.ALARM])
+    times = [e.t_ms for e in result.timeline]
+    assert times == sorted(times)
+
+    assert result.ledger is not None and result.ledger.verified
+    assert result.ledger.entries > 0 and result.ledger.first_seq is not None
+    print(
+        f"\nestop-mid-cycle on the shared cell: drill {result.duration_ms / 1000:.2f} s, "
+        f"run with restores {took_s:.2f} s; safety {safety.reaction_ms} ms, "
+        f"robot {robot.reaction_ms} ms"
+    )
+
+
+async def test_an_expectation_that_cannot_hold_fails_with_what_was_seen(
+    shared_cell: RunningCell, tmp_path: Path
+) -> None:
+    drill = drill_file(
+        tmp_path,
+        "ended-while-estop",
+        """
+[setup]
+job = { id = "J1", program = 1, runs = 50 }
+
+[[steps]]
+inject = "estop"
+
+[[steps]]
+expect.job = { id = "J1", state = "Ended" }
+within_ms = 800
+
+[[steps]]
+expect.safety = { ok = false }
+""",
+    )
+    run, _ = await run_on(shared_cell, [drill])
+    [result] = run.drills
+    assert result.outcome is Outcome.FAILED and not run.passed
+    failed = step(result, 2)
+    assert failed.outcome is Outcome.FAILED
+    assert failed.expected == {"id": "J1", "state": "Ended"}
+    assert failed.observed == {"id": "J1", "state": "Interrupted", "substate": "Suspended"}
+    assert failed.limit_ms == 800 and failed.reaction_ms is None
+    assert failed.message == (
+        "not within 800 ms of inject estop (step 1): last seen job J1 Interrupted/Suspended"
+    )
+    # The verdict comes when the limit has passed, not before.
+    assert failed.ended_ms - step(result, 1).started_ms >= 800
+    assert step(result, 3).outcome is Outcome.SKIPPED
+
+
+async def test_no_command_fails_when_a_command_reached_the_mock(
+    shared_cell: RunningCell, tmp_path: Path
+) -> None:
+    drill = drill_file(
+        tmp_path,
+        "approve-sends-commands",
+        """
+[[steps]]
+job = { id = "J1", program = 1, runs = 50 }
+
+[[steps]]
+approve = "op2"
+
+[[steps]]
+expect.no_command = true
+within_ms = 2000
+""",
+    )
+    mock = mock_of(shared_cell)
+    before = journal_index(mock)
+    run, _ = await run_on(shared_cell, [drill])
+    [result] = run.drills
+    assert result.outcome is Outcome.FAILED
+    verdict = step(result, 3)
+    assert verdict.observed is not None
+    # It fails at the first command: the program selection the approval sent.
+    assert verdict.observed["commands"][0] == "SELECT_PROGRAM OK", verdict
+    assert verdict.observed["cmd_seq"] > verdict.observed["cmd_seq_before"]
+    assert "the mock executed: SELECT_PROGRAM OK" in verdict.message
+    # What the runner saw is what the mock itself journalled.
+    journal = [e for e in mock.journal(since=before) if e["source"] == "supervisor"]
+    assert [e["command_name"] for e in journal][:2] == ["SELECT_PROGRAM", "START"]
+    assert journal[0]["seq"] == verdict.observed["cmd_seq"]
+
+
+async def test_no_command_passes_when_nothing_reached_the_mock(
+    shared_cell: RunningCell, tmp_path: Path
+) -> None:
+    drill = drill_file(
+        tmp_path,
+        "estop-while-idle",
+        """
+[[steps]]
+inject = "estop"
+args = { circuit = 2 }
+
+[[steps]]
+expect.safety = { ok = false }
+
+[[steps]]
+expect.no_command = true
+for_ms = 600
+
+[[steps]]
+clear = "estop"
+
+[[steps]]
+inject = "safety-reset"
+
+[[steps]]
+expect.safety = { ok = true }
+""",
+    )
+    mock = mock_of(shared_cell)
+    before = journal_index(mock)
+    run, _ = await run_on(shared_cell, [drill])
+    [result] = run.drills
+    assert result.outcome is Outcome.PASSED, [(s.summary, s.message) for s in result.steps]
+    quiet = step(result, 3)
+    assert quiet.observed is not None and quiet.observed["commands"] == []
+    assert quiet.ended_ms - quiet.started_ms >= 600
+    # The mock's own journal agrees: nothing was executed within the window.
+    t0_ns = int(datetime.fromisoformat(result.started_at).timestamp() * 1e9)
+    window = (t0_ns + quiet.started_ms * 1e6, t0_ns + quiet.ended_ms * 1e6)
+    executed = [e["wall_time_ns"] for e in mock.journal(since=before)]
+    assert not [t for t in executed if window[0] <= t <= window[1]], executed

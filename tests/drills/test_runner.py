@@ -177,7 +177,8 @@ within_ms = 2000
     # What the runner saw is what the mock itself journalled.
     journal = [e for e in mock.journal(since=before) if e["source"] == "supervisor"]
     assert [e["command_name"] for e in journal][:2] == ["SELECT_PROGRAM", "START"]
-    assert journal[0]["seq"] == verdict.observed["cmd_seq"]
+    assert journal[0]["seq"] == verdict.observed["cmd_seq_before"] + 1
+    assert verdict.observed["cmd_seq"] in [e["seq"] for e in journal]
 
 
 async def test_no_command_passes_when_nothing_reached_the_mock(

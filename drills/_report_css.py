@@ -61,6 +61,7 @@ svg.timeline { display: block; background: #fff; border: 1px solid var(--line);
   font-size: 11px; }
 svg.timeline text { fill: var(--ink); }
 svg.timeline .lane-name { text-anchor: end; font-weight: 600; font-size: 11px; }
+svg.timeline .hidden-count { text-anchor: end; fill: var(--muted); font-size: 9px; }
 svg.timeline .axis-name { text-anchor: end; fill: var(--muted); }
 svg.timeline .tick-label { text-anchor: middle; fill: var(--muted); }
 svg.timeline .axis { stroke: var(--grey-dark); }
@@ -81,6 +82,9 @@ svg.timeline .action-line { stroke: #7d7d7d; stroke-dasharray: 4 3; }
 svg.timeline .action-dot { fill: #fff; stroke: var(--grey-dark); }
 svg.timeline .action.error .action-dot { stroke: var(--bad); fill: var(--bad-bg); }
 svg.timeline .action-no { text-anchor: middle; font-size: 9px; font-weight: 600; }
+svg.timeline .end-line { stroke: var(--ink); stroke-width: 1.5; }
+svg.timeline .end-flag { fill: var(--ink); }
+svg.timeline .end.failed .end-flag, svg.timeline .end.error .end-flag { fill: var(--bad); }
 svg.timeline .window { fill: var(--window); opacity: 0.7; }
 svg.timeline .expect.failed .window, svg.timeline .expect.error .window { fill: var(--bad-bg);
   stroke: var(--bad); stroke-dasharray: 3 2; }

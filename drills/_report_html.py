@@ -153,8 +153,9 @@ def _drill_section(drill: DrillResult, index: int) -> str:
         f'<dl class="facts drill-facts">{items}</dl>{message}'
         '<figure class="timeline-figure">'
         f"{timeline_svg(drill, anchor + '-timeline')}"
-        "<figcaption>Numbered circles: the drill's actions. Lower rows: each expectation, from "
-        "its cause to when it held (dot), inside its limit window (light band); ✕: not held. "
+        "<figcaption>Numbered circles: the drill's actions; flag: where the drill ended. "
+        "Lower rows: each expectation, from its cause to when it held (dot), inside its limit "
+        "window (light band); ✕: not held. "
         "Red marks the abnormal, amber what needs attention, grey the normal; hover a mark for "
         "its detail.</figcaption></figure>"
         f"{_steps_table(drill, anchor)}"

@@ -180,6 +180,13 @@ def _lane_rows(drill: DrillResult, scale: _Scale, top: float) -> tuple[list[str]
         )
         if lane in STATE_LANES:
             parts += _segments(events, scale, y + 6)
+        hidden = sum(1 for _, text, _ in placed if not text)
+        if hidden:
+            # Say so, or a reader could take a crowded lane for a quiet one.
+            parts.append(
+                f'<text class="hidden-count" x="{GUTTER - 8}" y="{_n(mid + 16)}">'
+                f"{hidden} unlabelled</text>"
+            )
         if not events:
             parts.append(
                 f'<text class="none" x="{GUTTER + 6}" y="{_n(mid + 4)}">nothing recorded</text>'
@@ -341,7 +348,9 @@ def _side_label(text: str, right_x: float, left_x: float, y: float) -> str:
 def _action_markers(drill: DrillResult, scale: _Scale, top: float, bottom: float) -> list[str]:
     """The drill's actions as vertical lines through every lane, numbered at the axis."""
     parts = []
-    for step in (s for s in drill.steps if not is_expectation(s)):
+    # A skipped action never happened: it has no place on the time axis.
+    ran = (s for s in drill.steps if not is_expectation(s) and s.outcome is not Outcome.SKIPPED)
+    for step in ran:
         x = scale.x(step.started_ms)
         title = f"step {step.index} at {format_ms(step.started_ms)}: {step.summary}"
         if step.message:
@@ -354,6 +363,19 @@ def _action_markers(drill: DrillResult, scale: _Scale, top: float, bottom: float
             f'<text class="action-no" x="{_n(x)}" y="{_n(top - 5.5)}">{step.index}</text></g>'
         )
     return parts
+
+
+def _end_marker(drill: DrillResult, scale: _Scale, top: float, bottom: float) -> str:
+    """Where the drill ended: an expectation's window may reach past it."""
+    x = scale.x(drill.duration_ms)
+    title = f"drill ended after {format_ms(drill.duration_ms)}: {drill.outcome.value}"
+    if drill.message:
+        title += f"\n{drill.message}"
+    return (
+        f'<g class="mark end {drill.outcome.value}"><title>{_e(title)}</title>'
+        f'<line class="end-line" x1="{_n(x)}" y1="{_n(top - 16)}" x2="{_n(x)}" y2="{_n(bottom)}"/>'
+        f'<path class="end-flag" d="M{_n(x)} {_n(top - 16)} h-9 v8 h9 z"/></g>'
+    )
 
 
 def timeline_svg(drill: DrillResult, svg_id: str) -> str:
@@ -391,6 +413,7 @@ def timeline_svg(drill: DrillResult, svg_id: str) -> str:
             *lane_parts,
             *expect_parts,
             *_action_markers(drill, scale, lanes_top, lanes_bottom),
+            _end_marker(drill, scale, lanes_top, bottom),
             "</svg>",
         ]
     )

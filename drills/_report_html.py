@@ -30,6 +30,13 @@ NOT_A_SAFETY_FUNCTION = (
     "they show how the supervisor, its console and its MES interface react to faults."
 )
 
+# The page may style itself and nothing more, wherever it is opened: were a value from a drill
+# file ever to slip past the escaping, it could still run no script and fetch nothing.
+PAGE_CSP = (
+    "default-src 'none'; style-src 'unsafe-inline'; img-src data:; base-uri 'none'; "
+    "form-action 'none'"
+)
+
 _KNOWN_CELL_KEYS = ("url", "fresh", "plc_protocol", "version")
 
 
@@ -55,6 +62,7 @@ def run_html(run: RunResult) -> str:
         "<!DOCTYPE html>\n"
         '<html lang="en">\n<head>\n<meta charset="utf-8">\n'
         '<meta name="viewport" content="width=device-width, initial-scale=1">\n'
+        f'<meta http-equiv="Content-Security-Policy" content="{PAGE_CSP}">\n'
         f"<title>{_e(f'Drill report: {verdict}, {count}, {format_wall(run.started_at)}')}</title>\n"
         f"<style>\n{REPORT_CSS}</style>\n</head>\n"
     )

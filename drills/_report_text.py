@@ -67,6 +67,9 @@ def reaction_sentence(step: StepResult) -> str:
     """
     if step.message:
         return step.message
+    if step.reaction_ms is None and step.limit_ms is not None:
+        # Held at every look (`throughout`): there is no reaction to time, only the span.
+        return f"{what_held(step)} held throughout {step.limit_ms} ms"
     cause = step.cause or "step start"
     sentence = f"{cause} → {what_held(step)}"
     if step.reaction_ms is not None:

@@ -222,6 +222,7 @@ def test_the_page_prints_each_reaction_and_the_failed_step(tmp_path: Path) -> No
     assert "inject estop → robot mode=safety-stop in 22 ms; limit 500 ms" in page
     # ...and the runner's own sentence when it wrote one.
     assert "inject estop → job j1 Interrupted/Held in 340 ms; limit 2000 ms" in page
+    assert "no_command held throughout 500 ms" in page
     assert "<strong>FAILED</strong> · 1 of 3 drills passed" in page
     assert "NOT VERIFIED</span>: entry 1239: MAC does not match" in page
     assert "is not a safety function" in page and "simulated cell" in page

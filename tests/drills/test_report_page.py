@@ -213,3 +213,28 @@ async def test_a_dense_lane_keeps_every_mark_and_no_label_overlaps(
     await expect(alarms).to_have_count(120 + 6)
     await expect(alarms.locator("> title", has_text="door_chatter raised")).to_have_count(60)
     assert await timeline.evaluate(_OVERLAPS_JS) == []
+
+
+async def test_the_page_forbids_itself_scripts_and_requests(page: Page, tmp_path: Path) -> None:
+    # Defence in depth behind the escaping: were markup ever to slip through, it could not run
+    # and could not fetch (the page's own Content-Security-Policy, wherever it is opened).
+    watch, url = await _open(page, tmp_path)
+
+    async with page.expect_event("requestfailed") as refused:
+        ran = await page.evaluate(
+            """() => {
+              const script = document.createElement('script');
+              script.textContent = 'window.ran = true';
+              document.body.append(script);
+              const image = document.createElement('img');
+              image.src = 'http://127.0.0.1:9/beacon.png';
+              document.body.append(image);
+              return window.ran === true;
+            }"""
+        )
+
+    assert ran is False
+    request = await refused.value
+    assert (request.url, request.failure) == ("http://127.0.0.1:9/beacon.png", "csp")
+    assert watch.requests == [url, request.url]
+    assert any("Content Security Policy" in message for message in watch.messages)

@@ -80,6 +80,9 @@ class _Scale:
     tick_ms: float
 
     def x(self, t_ms: float) -> float:
+        if not math.isfinite(t_ms):
+            # "nan" in an SVG attribute is an error in the browser's console; put it at 0.
+            return GUTTER
         span = self.end_ms - self.start_ms
         return GUTTER + (t_ms - self.start_ms) / span * PLOT
 
@@ -97,7 +100,8 @@ def _scale(drill: DrillResult) -> _Scale:
         window = _window(drill, step)
         if window is not None:
             times.append(window[1])
-    start, end = min(times), max(times)
+    finite = [t for t in times if math.isfinite(t)]
+    start, end = min(finite), max(finite)
     end = max(end, start + 1.0)
     raw = (end - start) / 8
     magnitude = 10 ** math.floor(math.log10(raw))
@@ -393,7 +397,7 @@ def timeline_svg(drill: DrillResult, svg_id: str) -> str:
         x = scale.x(t)
         axis.append(
             f'<line class="grid" x1="{_n(x)}" y1="{AXIS_H}" x2="{_n(x)}" y2="{_n(bottom)}"/>'
-            f'<text class="tick-label" x="{_n(x)}" y="{AXIS_H - 8}">{_e(_n(t))}</text>'
+            f'<text class="tick-label" x="{_n(x)}" y="{AXIS_H - 8}">{t:.10g}</text>'
         )
     expectations = [s for s in drill.steps if is_expectation(s)]
     held = sum(1 for s in expectations if s.outcome is Outcome.PASSED)

@@ -8,7 +8,7 @@ from pathlib import Path
 from playwright.async_api import ConsoleMessage, Dialog, Page, Request, expect
 
 from drills._report import write_report
-from drills._results import Lane, RunResult, TimelineEvent
+from drills._results import Lane, Outcome, RunResult, TimelineEvent
 
 from .report_support import XSS, estop_drill, sample_run
 
@@ -238,3 +238,26 @@ async def test_the_page_forbids_itself_scripts_and_requests(page: Page, tmp_path
     assert (request.url, request.failure) == ("http://127.0.0.1:9/beacon.png", "csp")
     assert watch.requests == [url, request.url]
     assert any("Content Security Policy" in message for message in watch.messages)
+
+
+async def test_a_drill_that_never_started_still_has_its_section(page: Page, tmp_path: Path) -> None:
+    nothing = dataclasses.replace(
+        estop_drill(),
+        name="never-started",
+        duration_ms=0.0,
+        outcome=Outcome.ERROR,
+        steps=(),
+        timeline=(),
+        ledger=None,
+        message="the cell did not answer at http://127.0.0.1:8080 within 30 s",
+    )
+    watch, url = await _open(page, tmp_path, dataclasses.replace(sample_run(), drills=(nothing,)))
+
+    await expect(page.locator("#verdict")).to_have_text("FAILED · 0 of 1 drills passed")
+    timeline = page.locator("#drill-1 svg.timeline")
+    await expect(timeline).to_be_visible()
+    await expect(timeline.locator("g.mark.end.error > title")).to_contain_text("did not answer")
+    await expect(timeline.locator("text.none")).to_have_count(8)
+    await expect(page.locator("#drill-1 table.steps")).to_contain_text("No step ran.")
+    assert watch.messages == []
+    assert watch.requests == [url]

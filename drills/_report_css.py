@@ -23,7 +23,7 @@ h4 { font-size: 0.9rem; margin: 0 0 4px; color: var(--muted); }
 .verdict.failed { border-color: var(--bad); background: var(--bad-bg); color: var(--bad); }
 .notice { margin: 10px 0 0; padding: 8px 10px; border-left: 4px solid var(--grey-dark);
   background: #efefef; font-size: 0.9rem; }
-dl.facts { display: grid; grid-template-columns: repeat(auto-fill, minmax(260px, 1fr));
+dl.facts { display: grid; grid-template-columns: repeat(auto-fill, minmax(290px, 1fr));
   gap: 4px 18px; margin: 0; }
 dl.facts div { display: flex; gap: 8px; align-items: baseline; }
 dl.facts dt { color: var(--muted); font-size: 0.85rem; white-space: nowrap; }
@@ -50,6 +50,7 @@ h2 .outcome { vertical-align: middle; margin-left: 6px; }
 tr.failure td { background: #fbeeed; border-left: 4px solid var(--bad); }
 tr.failed td, tr.error td { background: #fbeeed; }
 tr.skipped td { color: var(--muted); }
+.differences { margin: 4px 0 8px; padding-left: 20px; font-size: 0.9rem; font-weight: 600; }
 .compare { display: grid; grid-template-columns: 1fr 1fr; gap: 12px; }
 .compare pre { margin: 0; padding: 6px 8px; background: #fff; border: 1px solid var(--line);
   white-space: pre-wrap; overflow-wrap: anywhere; font-size: 0.8rem; max-height: 24em;

@@ -13,6 +13,7 @@ from ._report_css import REPORT_CSS
 from ._report_svg import timeline_svg
 from ._report_text import (
     as_json_text,
+    differences,
     format_duration,
     format_ms,
     format_wall,
@@ -208,6 +209,9 @@ def _steps_table(drill: DrillResult, anchor: str) -> str:
 
 def _failure_row(step: StepResult, anchor: str) -> str:
     why = f'<p class="step-message">{_e(step.message)}</p>' if step.message else ""
+    differs = "".join(f"<li>{_e(line)}</li>" for line in differences(step))
+    if differs:
+        why += f'<ul class="differences">{differs}</ul>'
     return (
         f'<tr class="failure" id="{anchor}-step-{step.index}-failure"><td colspan="7">'
         f"<p><strong>Step {step.index}</strong> (line {step.line}) did not hold: "

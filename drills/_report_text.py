@@ -94,6 +94,23 @@ def as_json_text(value: object) -> str:
     return json.dumps(value, indent=2, ensure_ascii=False, sort_keys=True, default=str)
 
 
+def differences(step: StepResult) -> list[str]:
+    """Per key the file asked for, what was seen instead: `state: expected "Ended", observed
+    "Interrupted"`; empty when nothing comparable was observed."""
+    if not step.expected or step.observed is None:
+        return []
+    found = []
+    for key, wanted in step.expected.items():
+        seen = step.observed.get(key)
+        if seen != wanted:
+            found.append(f"{key}: expected {_compact(wanted)}, observed {_compact(seen)}")
+    return found
+
+
+def _compact(value: object) -> str:
+    return json.dumps(value, ensure_ascii=False, sort_keys=True, default=str)
+
+
 def first_bad_step(drill: DrillResult) -> StepResult | None:
     """The step that failed or errored first, if any."""
     for step in drill.steps:
@@ -108,6 +125,7 @@ def failure_text(step: StepResult) -> str:
         f"step {step.index} (line {step.line}): {step.summary}",
         f"expected: {as_json_text(step.expected)}",
         f"observed: {as_json_text(step.observed)}",
+        *differences(step),
     ]
     if step.message:
         parts.append(step.message)

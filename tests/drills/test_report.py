@@ -127,6 +127,7 @@ def test_junit_has_one_test_case_per_drill_with_its_verdict(tmp_path: Path) -> N
     assert failure.get("message", "").startswith("step 3: job j2 is Interrupted/Suspended")
     assert '"state": "Ended"' in (failure.text or "")
     assert '"substate": "Suspended"' in (failure.text or "")
+    assert 'state: expected "Ended", observed "Interrupted"' in (failure.text or "")
     error = errored.find("error")
     assert error is not None and errored.find("failure") is None
     assert "not seen Running within 10 s" in error.get("message", "")

@@ -135,6 +135,9 @@ async def test_the_failed_step_shows_expected_and_observed_side_by_side(
     await expect(failure).to_be_visible()
     await expect(failure).to_contain_text("Step 3 (line 16) did not hold")
     await expect(failure).to_contain_text("job j2 is Interrupted/Suspended, not Ended")
+    await expect(failure.locator(".differences li")).to_have_text(
+        ['state: expected "Ended", observed "Interrupted"']
+    )
     expected = failure.locator(".expected pre")
     observed = failure.locator(".observed pre")
     await expect(expected).to_have_text('{\n  "state": "Ended"\n}')

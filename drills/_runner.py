@@ -232,6 +232,8 @@ class _Runner:
             ledger=None,
             message=message,
         )
+        for skipped in result.steps:
+            self._progress.step(drill, skipped)
         self._progress.drill_end(result)
         return result
 
@@ -337,7 +339,9 @@ class DrillRun:
             cause: tuple[Step, float] | None = None
             for step in drill.steps:
                 if outcome is not Outcome.PASSED:
+                    # Reported like any step, so a watcher sees every step of the drill end.
                     steps.append(_skipped(step, record.t_ms()))
+                    self._progress.step(drill, steps[-1])
                     continue
                 if isinstance(step.does, Expect):
                     result = await self._expect(step, step.does, cause)

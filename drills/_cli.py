@@ -58,6 +58,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    # asyncua warns about every revised session and subscription value; that is no news here.
+    logging.getLogger("asyncua").setLevel(logging.INFO if args.verbose else logging.ERROR)
     try:
         if args.command == "run":
             return _run(args)

@@ -157,7 +157,9 @@ class ConsoleObserver:
             try:
                 await self._follow()
             except (httpx.HTTPError, ConsoleError, ValueError) as err:
-                if not self._lost:
+                if not self._connected.is_set():
+                    log.debug("console event stream not up yet: %r", err)
+                elif not self._lost:
                     log.warning("console event stream lost: %r", err)
                     self._recorder.note(Lane.SAFETY, "console stream lost", {"error": repr(err)})
                     self._recorder.set("status", None)

@@ -48,12 +48,19 @@ async def restore(
     loop = asyncio.get_running_loop()
     started = loop.time()
     deadline = started + timeout_s
-    try:
-        problem = await _restore(
-            cell, sessions, mock, recorder, list(job_ids), last_alarm_ns, deadline
-        )
-    except (ConsoleError, MockError) as err:
-        problem = str(err)
+    problem = ""
+    while True:
+        try:
+            problem = await _restore(
+                cell, sessions, mock, recorder, list(job_ids), last_alarm_ns, deadline
+            )
+            break
+        except (ConsoleError, MockError) as err:
+            # A service the drill killed answers 503 until the launcher has it back: again.
+            problem = str(err)
+            if loop.time() > deadline:
+                break
+            await asyncio.sleep(0.2)
     took_ms = round((loop.time() - started) * 1000, 1)
     if problem:
         log.warning("cell not restored: %s", problem)
@@ -91,6 +98,12 @@ async def _restore(
 ) -> str:
     # A deadline checked in the loop, not a cancellation: every call below has its own timeout.
     loop = asyncio.get_running_loop()
+    while not all(s.get("up") for s in cell.services().values()):
+        if loop.time() > deadline:
+            return "services not up: " + ", ".join(
+                name for name, s in cell.services().items() if not s.get("up")
+            )
+        await asyncio.sleep(0.1)
     await mock.request({"op": "clear", "all": True})
     while True:
         reset = await mock.request({"op": "inject", "kind": "safety-reset"})

@@ -151,7 +151,8 @@ class _Runner:
             yield link
 
     def _pki_dir(self) -> Path | None:
-        return None if self._options.report_dir is None else self._options.report_dir / "mes-pki"
+        # Never the report folder: the MES client's private key must not travel with a report.
+        return None
 
     async def run_shared(self, drills: list[Drill]) -> list[DrillResult]:
         """Drills one after the other on one cell; a cell that cannot be cleaned is replaced."""

@@ -222,3 +222,59 @@ expect.safety = { ok = true }
     window = (t0_ns + quiet.started_ms * 1e6, t0_ns + quiet.ended_ms * 1e6)
     executed = [e["wall_time_ns"] for e in mock.journal(since=before)]
     assert not [t for t in executed if window[0] <= t <= window[1]], executed
+
+
+async def test_a_mes_job_is_followed_over_opc_ua(shared_cell: RunningCell, tmp_path: Path) -> None:
+    drill = drill_file(
+        tmp_path,
+        "mes-job-interrupted",
+        """
+[[steps]]
+mes = { call = "StoreAndStart", job = { id = "M1", program = 1, runs = 50 } }
+
+[[steps]]
+expect.opcua_event = { job = "M1", state = "AllowedToStart" }
+
+[[steps]]
+expect.approval = { state = "pending" }
+
+[[steps]]
+approve = "op2"
+
+[[steps]]
+expect.opcua_event = { job = "M1", state = "Running" }
+within_ms = 5000
+
+[[steps]]
+inject = "estop"
+
+[[steps]]
+expect.opcua_event = { job = "M1", state = "Interrupted" }
+within_ms = 2000
+
+[[steps]]
+text = "a start the MES asks for now is not accepted: the job is not allowed to start"
+mes = { call = "Start", job = { id = "M1" } }
+""",
+    )
+    run, _ = await run_on(shared_cell, [drill])
+    [result] = run.drills
+    done, passed = Outcome.DONE, Outcome.PASSED
+    assert [s.outcome for s in result.steps][:7] == [
+        done,
+        passed,
+        passed,
+        done,
+        passed,
+        done,
+        passed,
+    ]
+    pending = step(result, 3)
+    assert pending.observed is not None and pending.observed["action"] == "run_program"
+    # A call the MES interface does not accept is the step's error, with its ReturnStatus.
+    refused = step(result, 8)
+    assert refused.outcome is Outcome.ERROR and "ReturnStatus" in refused.message
+    assert result.outcome is Outcome.ERROR
+    opcua = [e.label for e in result.timeline if e.lane is Lane.OPCUA]
+    assert opcua[0] == "MES connected" and opcua[-1] == "MES disconnected"
+    assert any(label.endswith(" Interrupted") for label in opcua)

@@ -32,7 +32,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the runner does")
     commands = parser.add_subparsers(dest="command", required=True)
     run = commands.add_parser("run", help="run drill files (or --all, the standard library)")
-    run.add_argument("paths", nargs="*", metavar="FILE|DIR", help="drill files or folders of them")
+    run.add_argument(
+        "paths",
+        nargs="*",
+        metavar="FILE|DIR|NAME",
+        help="drill files, folders of them, or names of drills in the library",
+    )
     run.add_argument("--all", action="store_true", help="run the standard library")
     run.add_argument("--cell", metavar="URL", help="a running simulated cell's console URL")
     run.add_argument(
@@ -85,6 +90,11 @@ def _load(paths: Sequence[Path]) -> list[Drill]:
     return list(load_drills(list(paths)))
 
 
+def _is_name(word: str) -> bool:
+    """Whether a command-line word can be a drill's name rather than a path."""
+    return "/" not in word and not word.endswith(".toml")
+
+
 def _library() -> list[Drill]:
     from drills._library import library
 
@@ -92,15 +102,28 @@ def _library() -> list[Drill]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    paths = [Path(p) for p in args.paths]
-    if not paths and not args.all:
+    if not args.paths and not args.all:
         print("cell drill run: give drill files or folders, or --all", file=sys.stderr)
         return EXIT_USAGE
+    # A word that is no file names a drill of the library (the console's page runs them so).
+    paths = [Path(p) for p in args.paths if Path(p).exists() or not _is_name(p)]
+    names = [p for p in args.paths if not Path(p).exists() and _is_name(p)]
     # Every file is checked before anything starts (DrillFileError: exit 2, nothing touched).
     drills = _load(paths) if paths else []
-    if args.all:
+    if names or args.all:
+        library = {d.name: d for d in _library()}
+        unknown = [n for n in names if n not in library]
+        if unknown:
+            for name in unknown:
+                print(
+                    f"cell drill run: {name}: no such file, and no drill of that name in the "
+                    "library (cell drill list)",
+                    file=sys.stderr,
+                )
+            return EXIT_USAGE
+        chosen = list(library) if args.all else names
         named = {d.name for d in drills}
-        drills += [d for d in _library() if d.name not in named]
+        drills += [library[n] for n in dict.fromkeys(chosen) if n not in named]
     if not drills:
         print("cell drill run: no drill files found", file=sys.stderr)
         return EXIT_USAGE

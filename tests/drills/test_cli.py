@@ -13,7 +13,6 @@ from pathlib import Path
 
 import pytest
 
-from drills._library import library_dir
 from tests.cell_flow import journal_index, mock_of
 from tests.conftest import ROOT, RunningCell
 
@@ -112,9 +111,9 @@ def test_malformed_files_exit_2_with_every_problem_and_start_nothing(tmp_path: P
 def test_a_run_without_cell_starts_a_fresh_one_and_stops_it(tmp_path: Path) -> None:
     report = tmp_path / "report"
     before = fresh_cell_traces()
-    drill = library_dir() / "light-curtain-mid-cycle.toml"
     started = time.monotonic()
-    done = drills("run", str(drill), "--report", str(report), "--progress", "json")
+    # A library drill by its name, as the console's drills page asks for one.
+    done = drills("run", "light-curtain-mid-cycle", "--report", str(report), "--progress", "json")
     took_s = time.monotonic() - started
     assert done.returncode == 0, done.stdout + done.stderr
     events = [json.loads(line) for line in done.stdout.splitlines()]

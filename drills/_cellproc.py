@@ -173,7 +173,7 @@ async def fresh_cell(
     ]
     process: asyncio.subprocess.Process | None = None
     try:
-        with log_path.open("ab") as log_file:
+        with log_path.open("wb") as log_file:
             process = await asyncio.create_subprocess_exec(
                 *command, stdout=log_file, stderr=asyncio.subprocess.STDOUT, cwd=ROOT
             )

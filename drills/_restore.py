@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from urllib.parse import quote
 
@@ -18,9 +18,6 @@ from drills._observe_mock import MockControl, MockError
 log = logging.getLogger(__name__)
 
 RESTORE_TIMEOUT_S = 30.0
-# alarms/_engine.py first_out_window_s: an alarm activated within this long of a cascade's
-# first activation is a follower, so a drill's first alarm is first-out only after a pause.
-FIRST_OUT_WINDOW_S = 2.0
 SUPERVISOR = "sup1"
 IDLE = 2
 _OPEN_STATES = ("NotAllowedToStart", "AllowedToStart", "Running", "Interrupted")
@@ -41,7 +38,6 @@ async def restore(
     mock: MockControl,
     recorder: Recorder,
     job_ids: Iterable[str],
-    last_alarm_ns: Callable[[], int | None] = lambda: None,
     timeout_s: float = RESTORE_TIMEOUT_S,
 ) -> Restored:
     """Undo what a drill left behind; `ok` False when the cell is not clean within the time."""
@@ -51,9 +47,7 @@ async def restore(
     problem = ""
     while True:
         try:
-            problem = await _restore(
-                cell, sessions, mock, recorder, list(job_ids), last_alarm_ns, deadline
-            )
+            problem = await _restore(cell, sessions, mock, recorder, list(job_ids), deadline)
             break
         except (ConsoleError, MockError) as err:
             # A service the drill killed answers 503 until the launcher has it back: again.
@@ -93,7 +87,6 @@ async def _restore(
     mock: MockControl,
     recorder: Recorder,
     jobs: list[str],
-    last_alarm_ns: Callable[[], int | None],
     deadline: float,
 ) -> str:
     # A deadline checked in the loop, not a cancellation: every call below has its own timeout.
@@ -127,11 +120,6 @@ async def _restore(
         if problems and loop.time() > deadline:
             return "not clean in time: " + "; ".join(problems)
         if not problems:
-            last = last_alarm_ns()
-            if last is not None:
-                wait_s = FIRST_OUT_WINDOW_S + 0.1 - (recorder.clock.monotonic_ns() - last) / 1e9
-                if wait_s > 0:
-                    await asyncio.sleep(wait_s)
             return ""
         if pending:
             await _reject_pending(sessions, jobs)

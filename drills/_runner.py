@@ -18,6 +18,7 @@ from drills._cellproc import CellHandle, CellStartError, attach, fresh_cell
 from drills._link import CellLink
 from drills._mesclient import MesError
 from drills._model import (
+    AlarmIs,
     ApprovalIs,
     Drill,
     Expect,
@@ -52,6 +53,9 @@ log = logging.getLogger(__name__)
 
 SETUP_RUNNING_S = 15.0
 ROBOT_RUNNING = 3
+# alarms/_engine.py first_out_window_s: activations this soon after a cascade's first are
+# followers, never first-out.
+FIRST_OUT_WINDOW_S = 2.0
 # How long past its window an undecided expectation is given before it fails.
 STUCK_MS = 5000
 
@@ -171,7 +175,6 @@ class _Runner:
                             link.mock,
                             link.recorder,
                             link.drill_jobs.values(),
-                            lambda: link.console.last_activation_ns,
                         )
                         if not restored.ok:
                             note = (
@@ -192,7 +195,6 @@ class _Runner:
                             link.mock,
                             link.recorder,
                             link.drill_jobs.values(),
-                            lambda: link.console.last_activation_ns,
                         )
             except (CellStartError, ConsoleError, OSError, TimeoutError, ValueError) as err:
                 log.error("cell: %s", err)
@@ -293,6 +295,15 @@ def _needs_mes(drill: Drill) -> bool:
     )
 
 
+def _needs_first_out(drill: Drill) -> bool:
+    return any(
+        isinstance(s.does, Expect)
+        and isinstance(s.does.what, AlarmIs)
+        and s.does.what.first_out is not None
+        for s in drill.steps
+    )
+
+
 def _needs(drill: Drill, kind: type) -> bool:
     return any(isinstance(s.does, Expect) and isinstance(s.does.what, kind) for s in drill.steps)
 
@@ -337,6 +348,8 @@ class DrillRun:
             except (SetupError, ActionError, MesError, ConsoleError) as err:
                 outcome, message = Outcome.ERROR, f"setup: {err}"
                 record.note(Lane.STEP, "setup failed", {"error": str(err)})
+            if outcome is Outcome.PASSED and _needs_first_out(drill):
+                await self._quiet_alarms()
             cause: tuple[Step, float] | None = None
             for step in drill.steps:
                 if outcome is not Outcome.PASSED:
@@ -383,6 +396,19 @@ class DrillRun:
             ledger=ledger,
             message=message,
         )
+
+    async def _quiet_alarms(self) -> None:
+        # The alarm service marks an activation within its first-out window of a cascade's
+        # first as a follower: a drill that checks first-out starts after that window has
+        # passed since the last activation (the setup's time counts towards it).
+        last = self._link.console.last_activation_ns
+        if last is None:
+            return
+        clock = self._link.recorder.clock
+        wait_s = FIRST_OUT_WINDOW_S + 0.1 - (clock.monotonic_ns() - last) / 1e9
+        if wait_s > 0:
+            self._record.note(Lane.STEP, f"waiting {wait_s:.1f} s for the alarm cascade window")
+            await asyncio.sleep(wait_s)
 
     async def _setup(self) -> None:
         drill, ctx = self._drill, self._ctx

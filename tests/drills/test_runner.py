@@ -278,3 +278,31 @@ mes = { call = "Start", job = { id = "M1" } }
     opcua = [e.label for e in result.timeline if e.lane is Lane.OPCUA]
     assert opcua[0] == "MES connected" and opcua[-1] == "MES disconnected"
     assert any(label.endswith(" Interrupted") for label in opcua)
+
+
+async def test_kill_sigkills_one_service_and_the_cell_is_restored_after(
+    shared_cell: RunningCell, tmp_path: Path
+) -> None:
+    drill = drill_file(
+        tmp_path,
+        "kill-alarms",
+        """
+[[steps]]
+kill = "alarms"
+
+[[steps]]
+expect.ledger = { action = "service.crash" }
+within_ms = 5000
+""",
+    )
+    before = shared_cell.run_info()["services"]["alarms"]  # type: ignore[index]
+    run, _ = await run_on(shared_cell, [drill])
+    [result] = run.drills
+    assert result.outcome is Outcome.PASSED, [(s.summary, s.message) for s in result.steps]
+    assert step(result, 1).message == (
+        f"SIGKILL to alarms (pid {before['pid']}, generation {before['generation']})"
+    )
+    # The run restored the cell after the drill: the launcher's new alarm service is up.
+    after = shared_cell.run_info()["services"]["alarms"]  # type: ignore[index]
+    assert after["up"] and after["pid"] != before["pid"]
+    assert after["generation"] == before["generation"] + 1

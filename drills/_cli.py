@@ -82,6 +82,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         return EXIT_FAILED
+    except Exception as err:  # never a traceback to the user; the log has it with -v
+        log.debug("unexpected error", exc_info=True)
+        print(f"cell drill: error: {err!r}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 def _load(paths: Sequence[Path]) -> list[Drill]:

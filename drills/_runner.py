@@ -31,6 +31,7 @@ from drills._model import (
 from drills._observe import DrillRecord
 from drills._observe_console import ConsoleError
 from drills._observe_judge import Verdict, judge_for, judge_throughout, judge_within
+from drills._observe_mock import MockError
 from drills._observe_polls import (
     approval_poller,
     job_poller,
@@ -56,6 +57,8 @@ ROBOT_RUNNING = 3
 # alarms/_engine.py first_out_window_s: activations this soon after a cascade's first are
 # followers, never first-out.
 FIRST_OUT_WINDOW_S = 2.0
+# What makes a cell unusable for the drills still to run (they become ERROR drills).
+_CELL_ERRORS = (CellStartError, ConsoleError, MockError, OSError, TimeoutError, ValueError)
 # How long past its window an undecided expectation is given before it fails.
 STUCK_MS = 5000
 
@@ -196,7 +199,14 @@ class _Runner:
                             link.recorder,
                             link.drill_jobs.values(),
                         )
-            except (CellStartError, ConsoleError, OSError, TimeoutError, ValueError) as err:
+            except (
+                CellStartError,
+                ConsoleError,
+                MockError,
+                OSError,
+                TimeoutError,
+                ValueError,
+            ) as err:
                 log.error("cell: %s", err)
                 for drill in remaining:
                     results.append(self._error(drill, f"no cell to run on: {err}"))
@@ -218,7 +228,7 @@ class _Runner:
             async with self._fresh() as link:
                 self._announce(link.cell, [drill])
                 return await self._drill(link, drill, "on a fresh cell of its own")
-        except (CellStartError, ConsoleError, OSError, TimeoutError, ValueError) as err:
+        except _CELL_ERRORS as err:
             return self._error(drill, f"no fresh cell: {err}")
 
     def _error(self, drill: Drill, message: str) -> DrillResult:

@@ -34,6 +34,8 @@ from drills._observe_mock import MockControl, MockError
 # How long `approve` waits for the drill's approval to be pending (asked a moment after the job).
 APPROVAL_WAIT_S = 5.0
 COMMENT = "fault drill"
+# Who frees the control seat when a drill's user may not take it over (a supervisor).
+SEAT_FREER = "sup1"
 
 
 class ActionError(Exception):
@@ -219,8 +221,17 @@ class seat:
         if taken.status_code == 200:
             return
         over = await self._sessions.call(self._user, "POST", "/api/seat/take-over")
-        if over.status_code != 200:
-            raise _refused(f"take the control seat as {self._user}", taken)
+        if over.status_code == 200:
+            return
+        # Held by someone else (the person who started the drill from the console, say) and
+        # this user may not take it over: a supervisor frees it, as one would at the cell.
+        freed = await self._sessions.call(SEAT_FREER, "POST", "/api/seat/take-over")
+        if freed.status_code == 200:
+            await self._sessions.call(SEAT_FREER, "POST", "/api/seat/release")
+            taken = await self._sessions.call(self._user, "POST", "/api/seat/take")
+            if taken.status_code == 200:
+                return
+        raise _refused(f"take the control seat as {self._user}", taken)
 
     async def __aexit__(self, *exc: object) -> None:
         with contextlib.suppress(ConsoleError):

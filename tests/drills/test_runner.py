@@ -17,7 +17,7 @@ from drills._model import Drill
 from drills._parse import load_drills
 from drills._results import DrillResult, Lane, Outcome, RunResult, StepResult
 from drills._runner import RunOptions, run_drills
-from tests.cell_flow import journal_index, mock_of
+from tests.cell_flow import journal_index, ledger, mock_of
 from tests.conftest import RunningCell
 
 pytestmark = pytest.mark.timeout(180)
@@ -306,3 +306,37 @@ within_ms = 5000
     after = shared_cell.run_info()["services"]["alarms"]  # type: ignore[index]
     assert after["up"] and after["pid"] != before["pid"]
     assert after["generation"] == before["generation"] + 1
+
+
+async def test_a_drill_runs_while_a_person_holds_the_control_seat(
+    shared_cell: RunningCell, tmp_path: Path
+) -> None:
+    drill = drill_file(
+        tmp_path,
+        "seat-held",
+        """
+[setup]
+job = { id = "J1", program = 1, runs = 50 }
+
+[[steps]]
+expect.job = { id = "J1", state = "Running" }
+""",
+    )
+    # The person who started the drill from the console holds the seat; op2 may not take it.
+    person = shared_cell.client("op1", "op1-sim")
+    try:
+        assert person.post("/api/seat/take").status_code == 200
+        run, _ = await run_on(shared_cell, [drill])
+    finally:
+        person.post("/api/seat/release")
+        person.close()
+    [result] = run.drills
+    assert result.outcome is Outcome.PASSED, result.message
+    # A supervisor freed the seat for the signature, and the ledger says so.
+    assert result.ledger is not None and result.ledger.first_seq is not None
+    taken_over = [
+        (r.person, r.action)
+        for r in ledger(shared_cell)
+        if r.seq >= result.ledger.first_seq and r.action.startswith("seat.take")
+    ]
+    assert ("sup1", "seat.take_over") in taken_over, taken_over

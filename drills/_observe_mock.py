@@ -105,15 +105,22 @@ def mode_name(number: int) -> str:
 
 
 def dropped_bits(before: int, after: int) -> list[str]:
-    """The SAFETY_STATUS bits that went from set to clear (and reset-required, which sets)."""
-    names = [
-        name
+    """What a change of SAFETY_STATUS did, in words: `ESTOP_OK off`, `reset required`."""
+    words = [
+        f"{name} off"
         for bit, name in SAFETY_BITS.items()
         if bit != 5 and before >> bit & 1 > after >> bit & 1
     ]
+    words += [
+        f"{name} on"
+        for bit, name in SAFETY_BITS.items()
+        if bit != 5 and after >> bit & 1 > before >> bit & 1
+    ]
     if after >> 5 & 1 and not before >> 5 & 1:
-        names.append("SAFETY_RESET_REQUIRED")
-    return names
+        words.append("reset required")
+    elif before >> 5 & 1 and not after >> 5 & 1:
+        words.append("reset done")
+    return words
 
 
 class MockObserver:

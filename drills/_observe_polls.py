@@ -123,8 +123,9 @@ async def job_poller(sessions: Sessions, recorder: Recorder, jobs: dict[str, str
     """Until cancelled: the drill's jobs read by id, each state change stamped with the time
     the job's own history gives it (the event stream carries jobs up to a second late)."""
     seen: dict[str, int] = {}  # cell job id -> history entries already on the timeline
+    last_state: dict[str, str] = {}
     while True:
-        for cell_id in list(jobs.values()):
+        for local, cell_id in list(jobs.items()):
             response = await _get_job(sessions, cell_id)
             if response is None:
                 continue
@@ -133,9 +134,12 @@ async def job_poller(sessions: Sessions, recorder: Recorder, jobs: dict[str, str
                 state = str(entry.get("state"))
                 if entry.get("substate"):
                     state += f"/{entry['substate']}"
+                if last_state.get(cell_id) == state:
+                    continue  # a history entry that only gives a reason (approval asked)
+                last_state[cell_id] = state
                 recorder.note(
                     Lane.JOB,
-                    f"{cell_id} {state}",
+                    f"{local} {state}",
                     {"id": cell_id, "reason": entry.get("reason"), "by": entry.get("by")},
                     _at_ns(recorder, entry.get("at")),
                 )

@@ -93,7 +93,8 @@ async def test_estop_mid_cycle_passes_with_reaction_times_and_a_timeline(
     assert "START OK" in lanes[Lane.COMMAND]
     assert "safety-stop" in lanes[Lane.ROBOT] and "running" in lanes[Lane.ROBOT]
     assert any(label.startswith("NOT OK: estop") for label in lanes[Lane.SAFETY])
-    assert any("ESTOP_OK" in label for label in lanes[Lane.SAFETY])
+    assert any("ESTOP_OK off" in label for label in lanes[Lane.SAFETY])
+    assert "J1 Interrupted/Suspended" in lanes[Lane.JOB]
     assert any(label.endswith("Interrupted/Suspended") for label in lanes[Lane.JOB])
     assert any(label.startswith("safety.estop") for label in lanes[Lane.ALARM])
     times = [e.t_ms for e in result.timeline]

@@ -156,6 +156,7 @@ class ConsoleObserver:
         while True:
             try:
                 await self._follow()
+                raise ConsoleError("the event stream ended")  # a restarted console, say
             except (httpx.HTTPError, ConsoleError, ValueError) as err:
                 if not self._connected.is_set():
                     log.debug("console event stream not up yet: %r", err)

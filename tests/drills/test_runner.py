@@ -13,7 +13,9 @@ from typing import Any
 import pytest
 
 from drills._library import library_dir
-from drills._model import Drill
+from drills._model import Drill, NoCommand, SafetyIs
+from drills._observe import Recorder
+from drills._observe_judge import Verdict, judge_for, judge_throughout, judge_within
 from drills._parse import load_drills
 from drills._results import DrillResult, Lane, Outcome, RunResult, StepResult
 from drills._runner import RunOptions, run_drills
@@ -341,3 +343,82 @@ expect.job = { id = "J1", state = "Running" }
         if r.seq >= result.ledger.first_seq and r.action.startswith("seat.take")
     ]
     assert ("sup1", "seat.take_over") in taken_over, taken_over
+
+
+# -- the timing rules on a record built by hand, with a clock the test moves ----------------
+
+
+class StepClock:
+    """A monotonic clock that stands still until the test moves it."""
+
+    def __init__(self) -> None:
+        self.now_ns = 1_000_000_000
+
+    def monotonic_ns(self) -> int:
+        return self.now_ns
+
+    def wall_ns(self) -> int:
+        return 1_800_000_000_000_000_000 + self.now_ns
+
+    def at_ms(self, t_ms: float) -> int:
+        return 1_000_000_000 + int(t_ms * 1e6)
+
+
+def safety_record(samples: list[tuple[float, bool]]) -> tuple[Any, StepClock]:
+    clock = StepClock()
+    recorder = Recorder(clock)
+    record = recorder.begin()
+    for t_ms, ok in samples:
+        record.add(
+            "status", {"safety": {"ok": ok, "reasons": [] if ok else ["estop"]}}, clock.at_ms(t_ms)
+        )
+    return record, clock
+
+
+def test_within_passes_at_the_first_look_that_holds_and_times_it_from_the_cause() -> None:
+    record, _ = safety_record([(0, True), (100, True), (130, False), (400, True)])
+    judge = judge_for(SafetyIs(ok=False), lambda local: local)
+    verdict = judge_within(judge, record, cause_ms=100, limit_ms=1000, now_ms=150)
+    assert verdict == Verdict(True, 130, {"ok": False, "reasons": ["estop"]})
+    # Looked at before it happened: not decided yet, the limit has not passed.
+    early = judge_within(judge, record, cause_ms=50, limit_ms=1000, now_ms=120)
+    assert early.passed is None
+    # The value at the cause's start counts (it was already so), at 0 ms.
+    held = judge_within(judge, record, cause_ms=200, limit_ms=100, now_ms=250)
+    assert held.passed is True and held.at_ms == 200
+
+
+def test_within_fails_once_the_limit_passed_with_the_last_value() -> None:
+    record, _ = safety_record([(0, True), (50, True)])
+    judge = judge_for(SafetyIs(ok=False), lambda local: local)
+    assert judge_within(judge, record, 10, 500, now_ms=509).passed is None
+    verdict = judge_within(judge, record, 10, 500, now_ms=510)
+    assert verdict == Verdict(False, 510, {"ok": True, "reasons": []})
+
+
+def test_for_ms_fails_at_the_first_look_that_does_not_hold() -> None:
+    record, _ = safety_record([(0, False), (300, True), (320, False)])
+    judge = judge_for(SafetyIs(ok=False), lambda local: local)
+    assert judge_throughout(judge, record, 100, 500, now_ms=250).passed is None
+    verdict = judge_throughout(judge, record, 100, 500, now_ms=700)
+    assert verdict == Verdict(False, 300, {"ok": True, "reasons": []})
+    assert judge_throughout(judge, record, 330, 300, now_ms=700).passed is True
+
+
+def test_no_command_counts_supervisor_entries_in_its_window_only() -> None:
+    clock = StepClock()
+    record = Recorder(clock).begin()
+    mock = {"SAFETY_STATUS": 0, "ROBOT_MODE": 2, "CMD_SEQ": 5, "STOP_CAUSE": 0}
+    record.add("mock", mock, clock.at_ms(0))
+    local = {"source": "local", "command_name": "START", "result": "OK"}
+    record.add("journal", local, clock.at_ms(200))  # a hand start at the panel
+    judge = judge_for(NoCommand(), lambda local_id: local_id)
+    assert judge_throughout(judge, record, 100, 500, now_ms=700).passed is True
+    supervisor = {"source": "supervisor", "command_name": "STOP", "result": "OK"}
+    record.add("journal", supervisor, clock.at_ms(400))
+    record.add("mock", {**mock, "CMD_SEQ": 6}, clock.at_ms(410))
+    # The entry is waited for a moment (it is read a little after it happened).
+    assert judge_throughout(judge, record, 100, 500, now_ms=420).passed is None
+    verdict = judge_throughout(judge, record, 100, 500, now_ms=700)
+    assert verdict.passed is False and verdict.at_ms == 400
+    assert verdict.observed == {"cmd_seq_before": 5, "cmd_seq": 6, "commands": ["STOP OK"]}

@@ -247,4 +247,6 @@ def _kill(cell: CellHandle, service: str) -> str:
         os.kill(pid, signal.SIGKILL)
     except ProcessLookupError as err:
         raise ActionError(f"{service} (pid {pid}) is not running") from err
+    except PermissionError as err:
+        raise ActionError(f"{service} (pid {pid}): not allowed to signal it ({err})") from err
     return f"SIGKILL to {service} (pid {pid}, generation {info.get('generation')})"

@@ -178,13 +178,17 @@ async def fresh_cell(
                 *command, stdout=log_file, stderr=asyncio.subprocess.STDOUT, cwd=ROOT
             )
         log.info("fresh cell starting (pid %d), log %s", process.pid, log_path)
+        started = asyncio.get_running_loop().time()
         await _wait_ready(process, log_path)
+        log.info("fresh cell ready in %.1f s", asyncio.get_running_loop().time() - started)
         yield CellHandle(
             url=f"http://127.0.0.1:{web_port}", state_dir=state_dir, fresh=True, log_path=log_path
         )
     finally:
         if process is not None:
+            stopping = asyncio.get_running_loop().time()
             await _stop(process)
+            log.info("fresh cell stopped in %.1f s", asyncio.get_running_loop().time() - stopping)
         shutil.rmtree(control_dir, ignore_errors=True)
         shutil.rmtree(state_root, ignore_errors=True)
 

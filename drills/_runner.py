@@ -179,6 +179,7 @@ class _Runner:
                             link.recorder,
                             link.drill_jobs.values(),
                         )
+                        log.info("cell restored in %.0f ms", restored.took_ms)
                         if not restored.ok:
                             note = (
                                 f"the cell could not be restored ({restored.problem}); "

@@ -56,12 +56,10 @@ async def run_drills(drills: Sequence[Drill], options: RunOptions, progress: Pro
     shared = [d for d in drills if not d.setup.fresh_cell]
     own = [d for d in drills if d.setup.fresh_cell]
     results: list[DrillResult] = []
-    try:
-        results += await runner.run_shared(shared)
-        for drill in own:
-            results.append(await runner.run_own(drill))
-    finally:
-        await runner.aclose()
+    # Every cell is opened and closed by the block that uses it: nothing to close here.
+    results += await runner.run_shared(shared)
+    for drill in own:
+        results.append(await runner.run_own(drill))
     return RunResult(
         started_at=started,
         finished_at=_now_iso(),
@@ -80,10 +78,6 @@ class _Runner:
         self._cells = 0
         self._started = False
         self.cell_info: dict[str, Any] | None = None
-        self._drills: list[Drill] = []
-
-    async def aclose(self) -> None:
-        """Nothing held between calls: every cell is closed by its own block."""
 
     def _announce(self, cell: CellHandle, drills: Sequence[Drill]) -> None:
         if self._started:

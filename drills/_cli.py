@@ -63,8 +63,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    # asyncua warns about every revised session and subscription value; that is no news here.
-    logging.getLogger("asyncua").setLevel(logging.INFO if args.verbose else logging.ERROR)
+    # asyncua logs every revised session value, and a lost connection (a drill killing the MES
+    # gateway) with tracebacks; the drill's own steps say what happened.
+    logging.getLogger("asyncua").setLevel(logging.INFO if args.verbose else logging.CRITICAL)
     try:
         if args.command == "run":
             return _run(args)

@@ -40,6 +40,10 @@ class _Events:
     def event_notification(self, event: Any) -> None:
         self._client.on_event(event)
 
+    def status_change_notification(self, status: Any) -> None:
+        # The subscription's own end (the server gone, say): the link's loss is the news.
+        self._client.on_status_change(status)
+
 
 class MesClient:
     """One OPC UA session as `mes` (Basic256Sha256 SignAndEncrypt, a certificate of its own)."""
@@ -124,12 +128,18 @@ class MesClient:
             # As a crashed MES would: the socket goes, the session is left to time out.
             with contextlib.suppress(Exception):
                 client.uaclient.protocol.transport.close()
+            # On a closed connection this sends nothing (the server keeps the session until
+            # it times out) but ends the client's publish loop, which would retry for ever.
             with contextlib.suppress(Exception):
-                await client.disconnect_socket()
+                await client.disconnect()
         else:
             with contextlib.suppress(Exception):
                 await client.disconnect()
         self._recorder.note(Lane.OPCUA, "MES disconnected", {"abrupt": abrupt})
+
+    def on_status_change(self, status: Any) -> None:
+        """The subscription's status changed (it ended): on the timeline."""
+        self._recorder.note(Lane.OPCUA, "MES subscription ended", {"status": str(status)})
 
     def on_event(self, event: Any) -> None:
         """A job status event: its job and top-level state, as an `opcua` entry."""

@@ -136,7 +136,7 @@ def _expect_words(expect: Expect) -> str:
         case _:
             body = ""
     timing = (
-        f"for {expect.limit_ms} ms"
+        f"throughout {expect.limit_ms} ms"
         if expect.holds is Holds.THROUGHOUT
         else f"within {expect.limit_ms} ms"
     )

@@ -18,11 +18,19 @@ class Grant:
     A `late` grant does not order the start: its holder starts before the issuer and gets the
     capability once the issuer is up (until then it reads as revoked, so the holder fails
     closed). It lets a service hold a capability of one that itself depends on it.
+
+    A `sim_only` grant exists only when the cell runs `--sim`: outside it the launcher leaves the
+    field unset, so the holder cannot even ask for it.
     """
 
     capability: str
     issuer: str
     late: bool = False
+    sim_only: bool = False
+
+    def in_force(self, sim: bool) -> bool:
+        """Whether the launcher hands this grant over in a cell that is (not) simulated."""
+        return sim or not self.sim_only
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,8 +50,8 @@ class ServiceSpec:
         return frozenset(g.issuer for g in self.holds if g.issuer != LAUNCHER and not g.late)
 
 
-def _g(capability: str, issuer: str, *, late: bool = False) -> Grant:
-    return Grant(capability, issuer, late)
+def _g(capability: str, issuer: str, *, late: bool = False, sim_only: bool = False) -> Grant:
+    return Grant(capability, issuer, late, sim_only)
 
 
 AUDIT = "cell.audit"
@@ -71,6 +79,12 @@ MINTED: dict[str, str] = {
     "alarmActions": "alarmActionsMinter",
     "stop": "stopMinter",
 }
+# What the launcher serves itself, to the holders of the table. `drillBench` runs the drill runner
+# (`python -m drills run`) as the launcher's child: the runner injects faults through the mock
+# PLC and may kill services, which no service may do, so the web console only gets to ask for a
+# run of library drills by name (DESIGN §10: no endpoint that runs scripts). `--sim` only.
+LAUNCHER_SERVES: tuple[str, ...] = ("drillBench",)
+
 AUTHORITY: tuple[ServiceSpec, ...] = (
     ServiceSpec(
         name=AUDIT,
@@ -177,6 +191,8 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("identity", APPROVAL),
             _g("userAdmin", APPROVAL),
             _g("auditWriter", AUDIT),
+            # The drills page: library drills by name, run by the launcher, in --sim only.
+            _g("drillBench", LAUNCHER, sim_only=True),
         ),
         serves=(),
         network="operator network (HTTP)",
@@ -238,7 +254,10 @@ def render_markdown() -> str:
     for spec in start_order():
         holds = (
             ", ".join(
-                f"`{g.capability}` ← {g.issuer}" + (" (late)" if g.late else "") for g in spec.holds
+                f"`{g.capability}` ← {g.issuer}"
+                + (" (late)" if g.late else "")
+                + (" (`--sim` only)" if g.sim_only else "")
+                for g in spec.holds
             )
             or "—"
         )

@@ -10,34 +10,35 @@ This module runs the processes (spawn, watch, restart with backoff, terminate, l
 connection each service talks to is `cell._launcher_host`, the wrapping and cutting of grants
 `cell._launcher_grants`, the launcher's own ledger entries `cell._launcher_ledger`, the events
 it raises for the alarm service `cell._launcher_events`, the mock PLC's command line
-`cell._launcher_mockplc`, the log pumps `cell._logpump` and `cell run` in the foreground (its
-signals and exit status) `cell._launcher_run`.
+`cell._launcher_mockplc`, the log pumps `cell._logpump`, the run file `cell._launcher_runfile`,
+the drill bench it serves itself in `--sim` `cell._launcher_drills` and `cell run` in the
+foreground (its signals and exit status) `cell._launcher_run`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
-import json
 import logging
 import os
 import shutil
-import signal
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from cell._authority import AUDIT, AUTHORITY, ServiceSpec, start_order
+from cell._authority import AUDIT, AUTHORITY, LAUNCHER, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
-from cell._config import Settings, default_mockplc_control
+from cell._childproc import die_with_parent, exited
+from cell._config import Settings
+from cell._launcher_drills import drill_host_for, own_server
 from cell._launcher_events import ALARMS, SupervisorEvents
 from cell._launcher_grants import GrantWrappers
 from cell._launcher_host import Instance, _Host
 from cell._launcher_ledger import LedgerQueue
-from cell._launcher_mockplc import mock_plc_argv, mock_plc_ports, port_open
+from cell._launcher_mockplc import MockPlcStartError, start_mock_plc
+from cell._launcher_runfile import remove_run_file, run_statistics, write_run_file
 from cell._launcher_sockets import close_slot, open_listener, serve_slot
 from cell._logpump import ChildLogs
 from cell._sandbox import ensure_state_folders, settings_for
@@ -71,13 +72,6 @@ BACKOFF_RESET_AFTER_S = 60.0
 
 class LaunchError(Exception):
     """The cell could not be brought up; the message says which part and why."""
-
-
-def _die_with_parent() -> None:
-    # Linux: the child gets SIGKILL when the launcher dies, even by SIGKILL, so nothing is left.
-    libc = ctypes.CDLL("libc.so.6", use_errno=True)
-    pr_set_pdeathsig = 1
-    libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
 
 
 class Launcher:
@@ -125,6 +119,9 @@ class Launcher:
             self._instances, self._up, self._ledger, stopping=lambda: self._stopping
         )
         self.ready_after_s = 0.0
+        # What the launcher serves itself (`cell._authority.LAUNCHER_SERVES`): the drill bench,
+        # in --sim only; outside it there is none to grant.
+        self._drills = drill_host_for(settings, python, self._ledger.record, self._logs.follow)
 
     # ----------------------------------------------------------------- lifecycle
 
@@ -156,7 +153,7 @@ class Launcher:
             # Every service's process is spawned at once, so each loads its code while those
             # before it start; it connects only once its socket exists (see `_start`).
             for spec in order:
-                await self._prestart(spec)
+                self._prestarted[spec.name] = await self._spawn_service(spec)
             if self._start_mock:
                 await self._start_mock_plc()
             for spec in order:
@@ -208,6 +205,9 @@ class Launcher:
         self._kill_now.set()
 
     async def _stop_gracefully(self) -> None:
+        if self._drills is not None:
+            # A drill going on ends first: it drives the cell that is about to go.
+            await self._drills.aclose(grace_s=1.0)
         for spec in reversed(self._order):
             instance = self._instances.get(spec.name)
             if instance is None:
@@ -229,7 +229,7 @@ class Launcher:
         """Wait a little for the processes to be reaped and their log pipes to end."""
         deadline = time.monotonic() + REAP_S
         for _name, process in self._children:
-            await _exited(process, max(0.0, deadline - time.monotonic()))
+            await exited(process, max(0.0, deadline - time.monotonic()))
         await self._logs.drain(max(0.0, deadline - time.monotonic()))
 
     def _release(self) -> None:
@@ -237,33 +237,16 @@ class Launcher:
             close_slot(instance)
         self._logs.close(REAP_S)
         shutil.rmtree(self._run_dir, ignore_errors=True)
-        with contextlib.suppress(FileNotFoundError):
-            (self._settings.state_path / "run.json").unlink()
+        remove_run_file(self._settings.state_path)
 
     def statistics(self) -> dict[str, object]:
         """What runs, with pids and restart counts, for diagnostics and tests."""
-        settings = self._settings
-        return {
-            "launcher_pid": os.getpid(),
-            # Where the cell answers, for its clients (the drill runner finds the mock here).
-            "sim": settings.sim,
-            "endpoints": {
-                "web": f"{'https' if settings.web_tls_cert else 'http'}://"
-                f"{settings.web_host}:{settings.web_port}",
-                "opcua": f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}",
-                "plc": {
-                    "protocol": settings.plc_protocol,
-                    "host": settings.plc_host,
-                    "port": settings.plc_port,
-                },
-                "mockplc_control": (settings.mockplc_control or default_mockplc_control())
-                if settings.sim
-                else None,
-            },
-            "run_dir": str(self._run_dir),
-            "ready_after_s": self.ready_after_s,
-            "mockplc_pid": self._mock.pid if self._mock else None,
-            "services": {
+        return run_statistics(
+            self._settings,
+            run_dir=self._run_dir,
+            ready_after_s=self.ready_after_s,
+            mockplc_pid=self._mock.pid if self._mock else None,
+            services={
                 name: {
                     "pid": inst.process.pid if inst.process else None,
                     "generation": inst.generation,
@@ -272,7 +255,8 @@ class Launcher:
                 }
                 for name, inst in self._instances.items()
             },
-        }
+            drills=self._drills.statistics() if self._drills is not None else None,
+        )
 
     async def wait_up(self, name: str, timeout_s: float = READY_TIMEOUT_S) -> None:
         """Wait until the named service is (again) up."""
@@ -282,6 +266,8 @@ class Launcher:
 
     # The service hosts (`_Host`) ask for grants here; the wrappers are kept by `self._grants`.
     async def _wrap_grant(self, holder: str, capability: str, wait: bool = False) -> Any:
+        if self._grants.issuer_of(holder, capability) == LAUNCHER:
+            return self._grants.wrap_own(holder, capability, own_server(capability, self._drills))
         return await self._grants.wrap(holder, capability, wait)
 
     def _not_yet(self, holder: str, capability: str, issuer: str) -> Any:
@@ -390,7 +376,7 @@ class Launcher:
             stdin=asyncio.subprocess.DEVNULL,
             stdout=asyncio.subprocess.DEVNULL,
             stderr=asyncio.subprocess.PIPE,
-            preexec_fn=_die_with_parent,
+            preexec_fn=die_with_parent,
         )
         self._follow(spec.name, process)
         return process
@@ -408,16 +394,13 @@ class Launcher:
             gid,
         )
         try:
-            process = await spawn_as_user(launch, spec.name, _die_with_parent)
+            process = await spawn_as_user(launch, spec.name, die_with_parent)
         except ServiceUsersError as err:
             raise LaunchError(str(err)) from err
         finally:
             launch.close()
         self._follow(spec.name, process)
         return process
-
-    async def _prestart(self, spec: ServiceSpec) -> None:
-        self._prestarted[spec.name] = await self._spawn_service(spec)
 
     async def _watch(self, instance: Instance) -> None:
         assert instance.process is not None
@@ -470,9 +453,9 @@ class Launcher:
         if process.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 process.terminate()
-            if not await _exited(process, max(0.0, grace_s)):
+            if not await exited(process, max(0.0, grace_s)):
                 self._kill(name, process)
-                await _exited(process, REAP_S)
+                await exited(process, REAP_S)
         return process.returncode if process.returncode is not None else -1
 
     def _kill(self, name: str, process: asyncio.subprocess.Process) -> None:
@@ -490,31 +473,14 @@ class Launcher:
         self._logs.follow(name, process.stderr)
 
     async def _start_mock_plc(self) -> None:
-        if port_open(self._settings.plc_host, self._settings.plc_port):
-            raise LaunchError(
-                f"cannot start the mock PLC: {self._settings.plc_host}:{self._settings.plc_port} "
-                "is already in use (another cell running? use --plc-port)"
-            )
-        ports = mock_plc_ports(self._settings)
-        self._mock = await asyncio.create_subprocess_exec(
-            *mock_plc_argv(self._settings, self._python),
-            stdin=asyncio.subprocess.DEVNULL,
-            stdout=asyncio.subprocess.DEVNULL,
-            stderr=asyncio.subprocess.PIPE,
-            preexec_fn=_die_with_parent,
-        )
-        self._follow("mockplc", self._mock)
-        deadline = time.monotonic() + 15.0
-        while time.monotonic() < deadline:
-            if self._mock.returncode is not None:
-                raise LaunchError(
-                    f"the mock PLC exited with code {self._mock.returncode} "
-                    f"(is port {self._settings.plc_port} already in use?)"
-                )
-            if all(port_open(self._settings.plc_host, port) for port in ports):
-                return
-            await asyncio.sleep(0.05)
-        raise LaunchError(f"the mock PLC did not open its ports {ports} within 15 s")
+        try:
+            await start_mock_plc(self._settings, self._python, self._adopt_mock)
+        except MockPlcStartError as err:
+            raise LaunchError(str(err)) from err
+
+    def _adopt_mock(self, process: asyncio.subprocess.Process) -> None:
+        self._mock = process
+        self._follow("mockplc", process)
 
     # ----------------------------------------------------------------- helpers
 
@@ -527,17 +493,4 @@ class Launcher:
         task.add_done_callback(self._tasks.discard)
 
     def _write_run_file(self) -> None:
-        path = self._settings.state_path / "run.json"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.statistics(), indent=2))
-        tmp.replace(path)
-
-
-async def _exited(process: asyncio.subprocess.Process, timeout_s: float) -> bool:
-    """Whether the process exited within `timeout_s` (its returncode is set once reaped)."""
-    deadline = time.monotonic() + timeout_s
-    while process.returncode is None:
-        if time.monotonic() >= deadline:
-            return False
-        await asyncio.sleep(0.02)
-    return True
+        write_run_file(self._settings.state_path, self.statistics())

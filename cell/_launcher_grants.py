@@ -5,6 +5,8 @@ A capability minted per holder (`cell._authority.MINTED`) is first minted for th
 issuer's minter, which only the launcher holds, so the issuer knows who relays each call. When
 a service dies or stops, every wrapper it held and every wrapper of what it served is cut,
 and the surviving holders are told at once, so they fail closed before their next call.
+What the launcher serves itself (the drill bench) is wrapped the same way, with the launcher as
+its issuer, and cut when its holder ends.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cell import _schema as schema
-from cell._authority import MINTED, ServiceSpec
+from cell._authority import LAUNCHER, MINTED, ServiceSpec
 from cell._launcher_host import Instance
 from cell._membrane import Revoker, revocable
 
@@ -65,6 +67,19 @@ class GrantWrappers:
         label = f"{capability} from {grant.issuer} to {holder}"
         wrapper, revoker = revocable(interface, target, label)
         self._wrappers.append(_Wrapper(revoker, grant.issuer, holder, capability))
+        return wrapper
+
+    def issuer_of(self, holder: str, capability: str) -> str:
+        """The issuer of one of `holder`'s grants, as the table says."""
+        spec = next(s for s in self._table if s.name == holder)
+        return next(g.issuer for g in spec.holds if g.capability == capability)
+
+    def wrap_own(self, holder: str, capability: str, server: Any) -> Any:
+        """A fresh wrapper for `holder` of a capability the launcher serves itself (`server`)."""
+        interface = schema.CAPABILITY_INTERFACES[capability]
+        target = interface._new_client(server)
+        wrapper, revoker = revocable(interface, target, f"{capability} from {LAUNCHER} to {holder}")
+        self._wrappers.append(_Wrapper(revoker, LAUNCHER, holder, capability))
         return wrapper
 
     def not_yet(self, holder: str, capability: str, issuer: str) -> Any:

@@ -52,10 +52,13 @@ class _Host(schema.host.ServiceHost.Server):  # type: ignore[misc]
 
     async def grants(self, _context: Any, **_: Any) -> None:
         """Hand over the row's capabilities, each freshly wrapped; a late grant whose issuer is
-        not up yet goes over as revoked, so its holder asks again once the issuer is up."""
+        not up yet goes over as revoked, so its holder asks again once the issuer is up. A
+        `--sim`-only grant is not handed over at all outside `--sim`."""
         caps = _context.results.init("caps")
         spec = self._instance.spec
         for grant in spec.holds:
+            if not grant.in_force(self._launcher._settings.sim):
+                continue
             if grant.late and not self._launcher._up[grant.issuer].is_set():
                 wrapped = self._launcher._not_yet(spec.name, grant.capability, grant.issuer)
             else:
@@ -64,7 +67,8 @@ class _Host(schema.host.ServiceHost.Server):  # type: ignore[misc]
 
     async def regrant(self, name: str, _context: Any, **_: Any) -> None:
         """A fresh wrapper for one granted capability, once its issuer is back."""
-        held = {g.capability for g in self._instance.spec.holds}
+        sim = self._launcher._settings.sim
+        held = {g.capability for g in self._instance.spec.holds if g.in_force(sim)}
         if name not in held:
             raise PermissionError(f"{self._instance.spec.name} holds no {name!r}")
         wrapped = await self._launcher._wrap_grant(self._instance.spec.name, str(name), wait=True)

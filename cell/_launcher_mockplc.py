@@ -6,9 +6,52 @@ services so that the PLC gateway finds it; the launcher waits until every port i
 
 from __future__ import annotations
 
+import asyncio
 import socket
+import time
+from collections.abc import Callable
 
+from cell._childproc import die_with_parent
 from cell._config import Settings, default_mockplc_control
+
+# How long the mock may take to open every port it serves.
+MOCK_START_S = 15.0
+
+
+class MockPlcStartError(Exception):
+    """The mock PLC could not be started; the message says why."""
+
+
+async def start_mock_plc(
+    settings: Settings, python: str, adopt: Callable[[asyncio.subprocess.Process], None]
+) -> None:
+    """Start the mock and wait until its ports are open; `adopt` takes the process at once, so
+    the launcher stops it even when the start fails."""
+    if port_open(settings.plc_host, settings.plc_port):
+        raise MockPlcStartError(
+            f"cannot start the mock PLC: {settings.plc_host}:{settings.plc_port} "
+            "is already in use (another cell running? use --plc-port)"
+        )
+    ports = mock_plc_ports(settings)
+    process = await asyncio.create_subprocess_exec(
+        *mock_plc_argv(settings, python),
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.PIPE,
+        preexec_fn=die_with_parent,
+    )
+    adopt(process)
+    deadline = time.monotonic() + MOCK_START_S
+    while time.monotonic() < deadline:
+        if process.returncode is not None:
+            raise MockPlcStartError(
+                f"the mock PLC exited with code {process.returncode} "
+                f"(is port {settings.plc_port} already in use?)"
+            )
+        if all(port_open(settings.plc_host, port) for port in ports):
+            return
+        await asyncio.sleep(0.05)
+    raise MockPlcStartError(f"the mock PLC did not open its ports {ports} within 15 s")
 
 
 def mock_plc_ports(settings: Settings) -> list[int]:

@@ -26,6 +26,7 @@ alarms = _load("alarms")
 audit = _load("audit")
 identity = _load("identity")
 drives = _load("drives")
+drills = _load("drills")
 
 # The interface behind each field of host.Capabilities; the authority table uses these names.
 CAPABILITY_INTERFACES: dict[str, Any] = {
@@ -53,4 +54,5 @@ CAPABILITY_INTERFACES: dict[str, Any] = {
     "alarmActionsMinter": alarms.AlarmActionsMinter,
     "stopMinter": cell.StopMinter,
     "certificateSessions": identity.CertificateSessions,
+    "drillBench": drills.DrillBench,
 }

@@ -9,6 +9,7 @@ using Alarms = import "/alarms.capnp";
 using Audit = import "/audit.capnp";
 using Identity = import "/identity.capnp";
 using Drives = import "/drives.capnp";
+using Drills = import "/drills.capnp";
 
 struct Capabilities {
   # A bundle of capabilities. In `grants` only the fields of the service's row in the authority
@@ -39,6 +40,8 @@ struct Capabilities {
   alarmActionsMinter @21 :Alarms.AlarmActionsMinter;
   stopMinter @22 :Cell.StopMinter;
   certificateSessions @23 :Identity.CertificateSessions;
+  drillBench @24 :Drills.DrillBench;
+  # Served by the launcher itself, in `--sim` only (see `cell._authority.LAUNCHER_SERVES`).
 }
 
 interface ServiceHost {

@@ -9,6 +9,8 @@ from cell._authority import (
     AUTHORITY,
     INTERPRETING_SERVICES,
     JOBS,
+    LAUNCHER,
+    LAUNCHER_SERVES,
     MES,
     MINTED,
     PHYSICAL_CAPABILITIES,
@@ -48,6 +50,7 @@ def test_only_the_plc_gateway_serves_safety_state_and_nothing_sets_it() -> None:
 
 def test_every_grant_names_a_service_that_serves_it() -> None:
     served = {(s.name, c) for s in AUTHORITY for c in s.serves}
+    served |= {(LAUNCHER, c) for c in LAUNCHER_SERVES}
     for spec in AUTHORITY:
         for grant in spec.holds:
             assert (grant.issuer, served_as(grant.capability)) in served, f"{spec.name}: {grant}"
@@ -76,6 +79,14 @@ def test_every_capability_name_is_a_field_of_the_host_bundle() -> None:
     for spec in AUTHORITY:
         assert {g.capability for g in spec.holds} <= fields
         assert set(spec.serves) <= fields
+    assert set(LAUNCHER_SERVES) <= fields
+
+
+def test_the_drill_bench_goes_to_the_console_alone_and_only_in_sim() -> None:
+    # The runner injects faults and kills services: the launcher runs it, the web may only ask.
+    grants = [(s.name, g) for s in AUTHORITY for g in s.holds if g.capability == "drillBench"]
+    assert [(name, g.issuer, g.sim_only) for name, g in grants] == [(WEB, LAUNCHER, True)]
+    assert not grants[0][1].in_force(sim=False) and grants[0][1].in_force(sim=True)
 
 
 def test_start_order_puts_issuers_first() -> None:

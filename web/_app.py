@@ -14,6 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
 from cell._clock import Clock, SystemClock
+from cell._drillcaps import DrillBench
 from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import CellStatus, SafetySnapshot
@@ -22,6 +23,7 @@ from web import (
     _approvals,
     _audit,
     _cellstop,
+    _drills,
     _events,
     _faultreset,
     _jobs,
@@ -105,14 +107,18 @@ def create_app(
     users: UserAdminPort | None = None,
     seat_idle_s: float = DEFAULT_IDLE_S,
     stop: StopPort | None = None,
+    drills: DrillBench | None = None,
 ) -> FastAPI:
     """Build the console app on read-only feeds and the services it relays people's requests to.
 
     `secret` keys the CSRF tokens (per install, at least 32 random bytes); `secure_cookies` marks
     the session cookie Secure, for when TLS terminates in front of the console; `seat_idle_s`
     is how long the control seat's holder may be idle before the seat is released; `stop` is the
-    console's own cell Stop (`POST /api/cell/stop`).
+    console's own cell Stop (`POST /api/cell/stop`); `drills` the launcher's drill bench, which
+    only a simulated cell grants: the drills page and its API exist only with it and `sim`.
     """
+    if not sim:
+        drills = None
     if heartbeat_s <= 0:
         raise ValueError(f"heartbeat_s must be positive, got {heartbeat_s}")
     if len(secret) < MIN_SECRET_BYTES:
@@ -177,6 +183,7 @@ def create_app(
         audit=audit,
         users=users,
         stop=stop,
+        drills=drills,
     )
     install_error_handlers(app, secure_cookies=secure_cookies, clock=clock)
     # Added first, so it runs inside SecurityHeaders and its 413 gets the headers too.
@@ -203,6 +210,10 @@ def create_app(
         _pages_users,
     ):
         app.include_router(module.router)
+    if drills is not None:
+        # Not registered at all outside --sim: 404 for everyone, absent from /openapi.json.
+        app.include_router(_drills.router)
+        app.include_router(_drills.pages)
     app.mount("/static", StaticFiles(directory=_HERE / "static"), name="static")
     _check_every_route_has_a_rule(app)
     return app

@@ -11,6 +11,7 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.templating import Jinja2Templates
 
 from cell._clock import Clock
+from cell._drillcaps import DrillBench
 from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import AuditEntryDraft, CellStatus, SafetySnapshot
@@ -66,6 +67,9 @@ class Console:
     # The console's own cell Stop; None where a console is built without it (its route answers
     # 503 naming the PLC gateway).
     stop: StopPort | None = None
+    # The launcher's drill bench, held in --sim only; None elsewhere, and then the drills page
+    # and its API do not exist (web/_drills.py).
+    drills: DrillBench | None = None
 
 
 def console_of(app: FastAPI) -> Console:

@@ -46,6 +46,9 @@ class SecurityHeaders:
             if message["type"] == "http.response.start":
                 headers = MutableHeaders(scope=message)
                 for name, value in _ALWAYS.items():
+                    # A response may bring a stricter or its own policy (the drill report's).
+                    if name == "Content-Security-Policy" and name in headers:
+                        continue
                     headers[name] = value
                 headers["Cache-Control"] = cache_control
             await send(message)

@@ -46,6 +46,8 @@ def page_context(caller: Caller, console: Console, page: str) -> dict[str, Any]:
         "heartbeat_s": console.heartbeat_s,
         "seat_idle_s": console.seat.idle_s,
         "sim": console.sim,
+        # The drills page exists in --sim only, for supervisors and admins (web/_drills.py).
+        "drills_page": console.drills is not None and bool(roles & SUPERVISORS),
         "labels": {
             **page_labels(),
             "action": {action.value: text for action, text in ACTION_TEXT.items()},

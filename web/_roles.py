@@ -1,7 +1,8 @@
 """Who may call which route: the console's whole authorisation policy, as one table of data.
 
 Deny by default: `create_app` refuses to build an app with a route that has no row here, and a
-request whose route has no row is refused anyway. `tests/web/routes.json` is a snapshot of it.
+request whose route has no row is refused anyway. `tests/web/routes.json` is a snapshot of it
+(of ROUTE_RULES; the drills page's SIM_ROUTE_RULES exist only in --sim).
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ _APPROVAL = "approval"
 _ALARMS = "alarms"
 _AUDIT = "audit"
 _PLC = "PLC gateway"
+_DRILLS = "drill bench"
 
 ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("GET", "/", READERS, page=True),
@@ -126,8 +128,23 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("GET", "/api/audit/export.json", READERS, backend=_AUDIT),
 )
 
-_BY_ROUTE = {(rule.method, rule.path): rule for rule in ROUTE_RULES}
-if len(_BY_ROUTE) != len(ROUTE_RULES):
+# Fault drills, --sim only: these routes exist only in a simulated console holding the
+# launcher's drill bench (web/_drills.py); outside --sim they are 404 whatever the role. Kept
+# apart from ROUTE_RULES, which every console has.
+SIM_ROUTE_RULES: tuple[RouteRule, ...] = (
+    RouteRule("GET", "/drills", SUPERVISORS, page=True),
+    RouteRule("GET", "/api/drills", SUPERVISORS, backend=_DRILLS),
+    RouteRule("GET", "/api/drills/current", SUPERVISORS, backend=_DRILLS),
+    RouteRule("POST", "/api/drills/runs", SUPERVISORS, backend=_DRILLS),
+    RouteRule("POST", "/api/drills/runs/{run_id}/cancel", SUPERVISORS, backend=_DRILLS),
+    RouteRule("GET", "/api/drills/runs/{run_id}/events", SUPERVISORS, backend=_DRILLS),
+    RouteRule("GET", "/api/drills/runs/{run_id}/report", SUPERVISORS, backend=_DRILLS),
+    RouteRule("GET", "/api/drills/runs/{run_id}/report.json", SUPERVISORS, backend=_DRILLS),
+    RouteRule("GET", "/api/drills/runs/{run_id}/junit.xml", SUPERVISORS, backend=_DRILLS),
+)
+
+_BY_ROUTE = {(rule.method, rule.path): rule for rule in (*ROUTE_RULES, *SIM_ROUTE_RULES)}
+if len(_BY_ROUTE) != len(ROUTE_RULES) + len(SIM_ROUTE_RULES):
     raise RuntimeError("ROUTE_RULES has two rows for the same method and path")
 
 

@@ -35,6 +35,14 @@ from cell._approvaltypes import (
 from cell._auditcaps import AuditReaderClient
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._caps import StopClient
+from cell._drillcaps import (
+    CurrentRun,
+    DrillBenchClient,
+    DrillInfo,
+    ProgressPage,
+    ReportFile,
+    StartAnswer,
+)
 from cell._freshgrant import FreshGrant
 from cell._jobcaps import JobOrdersClient
 from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
@@ -135,6 +143,37 @@ class _AuditReader:
         return await self._grant.client.verify()
 
 
+class _DrillBench:
+    """DrillBench over the current drillBench grant (the launcher's, in --sim only)."""
+
+    def __init__(self, grant: FreshGrant[DrillBenchClient]) -> None:
+        self._grant = grant
+
+    async def library(self) -> tuple[DrillInfo, ...]:
+        """Relay."""
+        return await self._grant.client.library()
+
+    async def start(self, names: tuple[str, ...]) -> StartAnswer:
+        """Relay."""
+        return await self._grant.client.start(names)
+
+    async def progress(self, run_id: str, since: int) -> ProgressPage:
+        """Relay."""
+        return await self._grant.client.progress(run_id, since)
+
+    async def report(self, run_id: str, file: str) -> ReportFile:
+        """Relay."""
+        return await self._grant.client.report(run_id, file)
+
+    async def cancel(self, run_id: str) -> bool:
+        """Relay."""
+        return await self._grant.client.cancel(run_id)
+
+    async def current(self) -> CurrentRun:
+        """Relay."""
+        return await self._grant.client.current()
+
+
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     """Start the HTTP console on the configured address; stop it on the way out."""
@@ -166,6 +205,12 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     grants = (identity, desk, orders, alarm_view, alarm_actions, audit_reader, user_admin, stop)
     for grant in grants:
         context.tasks.create_task(grant.keep_fresh())
+    # The launcher grants its drill bench in --sim only; without it the drills page does not exist.
+    drills = None
+    if settings.sim and "drillBench" in context.grants.names:
+        bench = FreshGrant(context, "drillBench", DrillBenchClient)
+        context.tasks.create_task(bench.keep_fresh())
+        drills = _DrillBench(bench)
     app = create_app(
         safety=safety,
         cell=status,
@@ -177,6 +222,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         audit=_AuditReader(audit_reader),
         users=_UserAdmin(user_admin),
         stop=StopRelay(stop),
+        drills=drills,
         secret=secret,
         clock=context.clock,
         # Secure whenever the browser speaks HTTPS: to this server, or to a proxy in front.

@@ -19,6 +19,7 @@ import pytest
 
 from cell import _schema as schema
 from cell._drillcaps import DrillBenchClient, DrillBenchServer, StartRefusal
+from cell._errors import CapabilityError
 from cell._launcher_drills import MAX_KEPT_LINES, DrillHost
 
 STANDIN = Path(__file__).with_name("drills_standin.py")
@@ -307,3 +308,39 @@ def _alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     return True
+
+
+@pytest.mark.parametrize("sim", [True, False], ids=["sim", "not-sim"])
+async def test_the_launcher_grants_the_bench_to_its_holder_in_sim_only(
+    tmp_path: Path, sim: bool
+) -> None:
+    # The launcher's own side of a service connection, for a row holding only the bench.
+    from cell._authority import LAUNCHER, Grant, ServiceSpec
+    from cell._config import Settings
+    from cell._launcher import Launcher
+    from cell._launcher_host import Instance, _Host
+
+    row = ServiceSpec(
+        name="web",
+        module="web",
+        holds=(Grant("drillBench", LAUNCHER, sim_only=True),),
+        serves=(),
+        network="none",
+        purpose="test",
+    )
+    launcher = Launcher(Settings(sim=sim, state_dir=str(tmp_path)), table=(row,))
+    async with capnp.kj_loop():
+        host = schema.host.ServiceHost._new_client(_Host(launcher, Instance(row, 1)))
+        caps = (await host.grants()).caps
+        if sim:
+            bench = DrillBenchClient(caps.drillBench)
+            assert (await bench.current()).run_id == ""
+            assert (await host.regrant("drillBench")).caps._has("drillBench")
+            # Cut when its holder ends, like every grant.
+            assert await launcher._grants.revoke_for("web", "web exited with code 1") == 2
+            with pytest.raises(CapabilityError, match="revoked"):
+                await bench.current()
+        else:
+            assert not caps._has("drillBench")
+            with pytest.raises(capnp.KjException, match="holds no 'drillBench'"):
+                await host.regrant("drillBench")

@@ -3,7 +3,8 @@
 The drill runner (`python -m drills run`) injects faults through the mock PLC's control socket
 and may kill services: authority no service holds. So the launcher runs it, as its own child,
 and the web console holds only `DrillBench` (`cell._drillcaps`): which drills of the library to
-run (names from `python -m drills list --json`, never a path or an argument), one run at a time,
+run (names from `python -m drills list --json`, never a path or an argument; the runner is
+handed the file it listed for each name), one run at a time,
 their progress lines (polled, bounded in memory) and the three files of their reports. A cancel
 or the launcher's stop ends the runner (SIGTERM, then SIGKILL after a grace).
 """
@@ -73,6 +74,8 @@ class _Run:
 
     run_id: str
     names: tuple[str, ...]
+    # The runner's own file for each name, as `list --json` gave it.
+    files: tuple[str, ...]
     report_dir: Path
     process: asyncio.subprocess.Process | None = None
     lines: collections.deque[str] = field(
@@ -118,6 +121,7 @@ class DrillHost:
         self._follow_stderr = follow_stderr
         self._cancel_grace_s = cancel_grace_s
         self._library: tuple[DrillInfo, ...] | None = None
+        self._files: dict[str, str] = {}
         self._runs: collections.OrderedDict[str, _Run] = collections.OrderedDict()
         self._latest: _Run | None = None
         self._starting = asyncio.Lock()
@@ -130,7 +134,9 @@ class DrillHost:
     async def library(self) -> tuple[DrillInfo, ...]:
         """The standard library, as the runner lists it (read once, then kept)."""
         if self._library is None:
-            self._library = await self._read_library()
+            listed = await self._read_library()
+            self._files = {drill.name: file for drill, file in listed}
+            self._library = tuple(drill for drill, _ in listed)
         return self._library
 
     async def start(self, names: tuple[str, ...]) -> StartAnswer:
@@ -161,7 +167,8 @@ class DrillHost:
                     "", StartRefusal.UNKNOWN_DRILL, f"not in the drill library: {shown}"
                 )
             run_id = _new_run_id()
-            run = _Run(run_id, names, self._reports / run_id)
+            files = tuple(self._files[name] for name in names)
+            run = _Run(run_id, names, files, self._reports / run_id)
             try:
                 await self._spawn(run)
             except OSError as err:
@@ -256,7 +263,7 @@ class DrillHost:
 
     # ----------------------------------------------------------------- the runner
 
-    async def _read_library(self) -> tuple[DrillInfo, ...]:
+    async def _read_library(self) -> tuple[tuple[DrillInfo, str], ...]:
         try:
             process = await asyncio.create_subprocess_exec(
                 *self._runner,
@@ -287,7 +294,8 @@ class DrillHost:
         try:
             listed = json.loads(out)
             drills = tuple(
-                DrillInfo(str(item["name"]), str(item.get("description", ""))) for item in listed
+                (DrillInfo(str(item["name"]), str(item.get("description", ""))), str(item["file"]))
+                for item in listed
             )
         except (ValueError, TypeError, KeyError) as err:
             raise LibraryError(f"the drill runner's library list is not readable: {err}") from err
@@ -306,9 +314,9 @@ class DrillHost:
             str(run.report_dir),
             "--progress",
             "json",
-            # Names after `--`: a name is never read as an option, whatever it looks like.
+            # The library's files for the names, after `--`: never read as an option.
             "--",
-            *run.names,
+            *run.files,
         ]
         run.process = await asyncio.create_subprocess_exec(
             *argv,

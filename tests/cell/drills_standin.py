@@ -1,9 +1,9 @@
 """A stand-in for `python -m drills` in the drill host's tests: the same command line, the same
 progress lines (drills/_results.py), report files, and drills that misbehave on purpose.
 
-`list --json` prints the library; `run ... -- NAMES` prints run-start, per drill drill-start,
+`list --json` prints the library; `run ... -- FILES` prints run-start, per drill drill-start,
 its steps and drill-end, then run-end, and writes index.html, report.json, junit.xml and the
-argv it got (argv.json) into --report. Drills: "e-stop mid-cycle" passes, "failing" fails,
+argv it got (argv.json) into --report. Drills: "estop-mid-cycle" passes, "failing" fails,
 "slow" waits for a signal (then ends its run as cancelled), "noisy" prints an oversized line,
 a line that is not JSON and thousands of steps.
 """
@@ -17,16 +17,18 @@ import sys
 import time
 from pathlib import Path
 
+FOLDER = "/opt/standin/drills/library"
 LIBRARY = [
     {
-        "name": "e-stop mid-cycle",
-        "file": "estop-mid-cycle.toml",
+        "name": "estop-mid-cycle",
+        "file": f"{FOLDER}/estop-mid-cycle.toml",
         "description": "An e-stop while a job runs: safety NOT OK, the job Interrupted.",
     },
-    {"name": "failing", "file": "failing.toml", "description": "An expectation that fails."},
-    {"name": "slow", "file": "slow.toml", "description": "Waits until it is stopped."},
-    {"name": "noisy", "file": "noisy.toml", "description": "Prints too much."},
+    {"name": "failing", "file": f"{FOLDER}/failing.toml", "description": "A step fails."},
+    {"name": "slow", "file": f"{FOLDER}/slow.toml", "description": "Waits until it is stopped."},
+    {"name": "noisy", "file": f"{FOLDER}/noisy.toml", "description": "Prints too much."},
 ]
+NAME_OF = {drill["file"]: drill["name"] for drill in LIBRARY}
 NOISY_STEPS = 6_000
 
 
@@ -61,9 +63,10 @@ def run(args: argparse.Namespace) -> int:
         cancelled = True
 
     signal.signal(signal.SIGTERM, on_term)
-    emit({"event": "run-start", "drills": args.names, "cell": {"url": args.cell}})
+    names = [NAME_OF[path] for path in args.paths]
+    emit({"event": "run-start", "drills": names, "cell": {"url": args.cell}})
     passed = True
-    for name in args.names:
+    for name in names:
         emit({"event": "drill-start", "drill": name, "steps": 2})
         outcome = "passed"
         if name == "slow":
@@ -102,7 +105,7 @@ def main() -> int:
     running.add_argument("--state-dir", required=True)
     running.add_argument("--report", required=True)
     running.add_argument("--progress", choices=["json"], required=True)
-    running.add_argument("names", nargs="+")
+    running.add_argument("paths", nargs="+")
     args = parser.parse_args()
     if args.command == "list":
         print(json.dumps(LIBRARY))

@@ -74,14 +74,14 @@ async def _all_lines(host: DrillHost, run_id: str, timeout_s: float = 20.0) -> l
 async def test_the_library_is_the_runners_list(host: DrillHost) -> None:
     drills = await host.library()
 
-    assert [d.name for d in drills] == ["e-stop mid-cycle", "failing", "slow", "noisy"]
+    assert [d.name for d in drills] == ["estop-mid-cycle", "failing", "slow", "noisy"]
     assert "e-stop" in drills[0].description
 
 
 async def test_a_run_relays_every_progress_line_and_serves_its_report(
     host: DrillHost, tmp_path: Path, recorded: list[tuple[str, str, dict[str, object]]]
 ) -> None:
-    answer = await host.start(("e-stop mid-cycle",))
+    answer = await host.start(("estop-mid-cycle",))
     assert answer.started, answer.detail
 
     lines = await _all_lines(host, answer.run_id)
@@ -112,7 +112,7 @@ async def test_a_run_relays_every_progress_line_and_serves_its_report(
         "--progress",
         "json",
         "--",
-        "e-stop mid-cycle",
+        "/opt/standin/drills/library/estop-mid-cycle.toml",
     ]
     index = await host.report(answer.run_id, "index.html")
     assert index.found and index.content.startswith(b"<!doctype html>")
@@ -122,21 +122,21 @@ async def test_a_run_relays_every_progress_line_and_serves_its_report(
         ("drill.run_start", "started"),
         ("drill.run_end", "passed"),
     ]
-    assert recorded[0][2] == {"run": answer.run_id, "drills": ["e-stop mid-cycle"]}
+    assert recorded[0][2] == {"run": answer.run_id, "drills": ["estop-mid-cycle"]}
 
 
 async def test_a_failed_drill_ends_the_run_with_exit_status_1(host: DrillHost) -> None:
-    answer = await host.start(("e-stop mid-cycle", "failing"))
+    answer = await host.start(("estop-mid-cycle", "failing"))
 
     lines = await _all_lines(host, answer.run_id)
 
     ends = [(line["drill"], line["outcome"]) for line in lines if line["event"] == "drill-end"]
-    assert ends == [("e-stop mid-cycle", "passed"), ("failing", "failed")]
+    assert ends == [("estop-mid-cycle", "passed"), ("failing", "failed")]
     assert (await host.progress(answer.run_id, 0)).exit_code == 1
 
 
 async def test_only_library_names_are_run(host: DrillHost, tmp_path: Path) -> None:
-    for names in (("../../bin/sh",), ("--cell=http://elsewhere",), ("e-stop mid-cycle", "x"), ()):
+    for names in (("../../bin/sh",), ("--cell=http://elsewhere",), ("estop-mid-cycle", "x"), ()):
         answer = await host.start(names)
         assert answer.refusal is StartRefusal.UNKNOWN_DRILL, names
         assert answer.run_id == ""
@@ -149,7 +149,7 @@ async def test_one_run_at_a_time_and_a_cancel_ends_it(host: DrillHost) -> None:
     slow = await host.start(("slow",))
     assert slow.started
 
-    second = await host.start(("e-stop mid-cycle",))
+    second = await host.start(("estop-mid-cycle",))
 
     assert second.refusal is StartRefusal.BUSY
     assert slow.run_id in second.detail
@@ -163,7 +163,7 @@ async def test_one_run_at_a_time_and_a_cancel_ends_it(host: DrillHost) -> None:
     assert not (await host.current()).running
     assert not await host.cancel(slow.run_id), "a finished run cannot be cancelled again"
     # Free again.
-    assert (await host.start(("e-stop mid-cycle",))).started
+    assert (await host.start(("estop-mid-cycle",))).started
 
 
 async def test_a_runner_that_ignores_sigterm_is_killed(tmp_path: Path) -> None:
@@ -171,7 +171,8 @@ async def test_a_runner_that_ignores_sigterm_is_killed(tmp_path: Path) -> None:
     script.write_text(
         "import json, signal, sys, time\n"
         "if sys.argv[1] == 'list':\n"
-        "    print(json.dumps([{'name': 'stubborn', 'description': ''}])); sys.exit(0)\n"
+        "    print(json.dumps([{'name': 'stubborn', 'file': 'x.toml', 'description': ''}]))\n"
+        "    sys.exit(0)\n"
         "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
         "print(json.dumps({'event': 'run-start', 'drills': ['stubborn']}), flush=True)\n"
         "time.sleep(600)\n"
@@ -184,6 +185,7 @@ async def test_a_runner_that_ignores_sigterm_is_killed(tmp_path: Path) -> None:
     )
     try:
         answer = await bench.start(("stubborn",))
+        assert answer.started, answer.detail
         await _until_lines(bench, answer.run_id, 1)
         pid = bench.statistics()["runner_pid"]
         assert isinstance(pid, int)
@@ -206,7 +208,7 @@ async def test_closing_the_host_ends_a_run_going_on(host: DrillHost) -> None:
     await host.aclose()
 
     assert not _alive(pid)
-    assert (await host.start(("e-stop mid-cycle",))).refusal is StartRefusal.UNAVAILABLE
+    assert (await host.start(("estop-mid-cycle",))).refusal is StartRefusal.UNAVAILABLE
     assert (await host.progress(answer.run_id, 0)).finished
 
 
@@ -232,7 +234,7 @@ async def test_progress_is_bounded_in_memory_and_keeps_only_progress_objects(
 
 
 async def test_only_the_three_report_files_of_a_run_folder(host: DrillHost, tmp_path: Path) -> None:
-    answer = await host.start(("e-stop mid-cycle",))
+    answer = await host.start(("estop-mid-cycle",))
     await _all_lines(host, answer.run_id)
     (tmp_path / "secret.txt").write_text("not for the console")
 
@@ -253,7 +255,7 @@ async def test_a_library_that_cannot_be_read_refuses_the_start(tmp_path: Path) -
     script.write_text("import sys\nprint('no drills here', file=sys.stderr)\nsys.exit(2)\n")
     bench = DrillHost(console_url=URL, state_dir=tmp_path, runner=(sys.executable, str(script)))
 
-    answer = await bench.start(("e-stop mid-cycle",))
+    answer = await bench.start(("estop-mid-cycle",))
 
     assert answer.refusal is StartRefusal.UNAVAILABLE
     assert "no drills here" in answer.detail
@@ -266,7 +268,7 @@ async def test_the_capability_carries_the_bench(host: DrillHost) -> None:
 
         drills = await client.library()
         refused = await client.start(("nope",))
-        answer = await client.start(("e-stop mid-cycle",))
+        answer = await client.start(("estop-mid-cycle",))
         since = 0
         events: list[str] = []
         while True:
@@ -280,7 +282,7 @@ async def test_the_capability_carries_the_bench(host: DrillHost) -> None:
         unknown = await client.progress("nope", 0)
         current = await client.current()
 
-    assert drills[0].name == "e-stop mid-cycle"
+    assert drills[0].name == "estop-mid-cycle"
     assert refused.refusal is StartRefusal.UNKNOWN_DRILL and "nope" in refused.detail
     assert events[0] == "run-start" and events[-1] == "run-end"
     assert report.found and b"report" in report.content

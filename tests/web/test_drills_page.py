@@ -1,4 +1,4 @@
-"""The drills page (issue 13): in `--sim`, a supervisor runs "e-stop mid-cycle", watches its steps
+"""The drills page (issue 13): in `--sim`, a supervisor runs "estop-mid-cycle", watches its steps
 arrive live and the drill pass, and opens the report; a viewer is refused the page and has no
 link to it; outside `--sim` the page and its API do not exist (404).
 
@@ -32,7 +32,7 @@ from web import create_app
 from web._drills import REPORT_CSP
 
 STANDIN = Path(__file__).resolve().parents[1] / "cell" / "drills_standin.py"
-ESTOP = "e-stop mid-cycle"
+ESTOP = "estop-mid-cycle"
 
 # Every route of the drills page; none may exist outside --sim.
 DRILL_ROUTES = (

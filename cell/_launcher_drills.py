@@ -6,7 +6,7 @@ and the web console holds only `DrillBench` (`cell._drillcaps`): which drills of
 run (names from `python -m drills list --json`, never a path or an argument; the runner is
 handed the file it listed for each name), one run at a time,
 their progress lines (polled, bounded in memory) and the three files of their reports. A cancel
-or the launcher's stop ends the runner (SIGTERM, then SIGKILL after a grace).
+or the launcher's stop ends the runner (SIGINT, then SIGKILL after a grace).
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ MAX_KEPT_RUNS = 8
 MAX_NAMES = 64
 # A report file larger than this is not sent over the capability (an HTML timeline is ~100 KB).
 MAX_REPORT_BYTES = 8 * 1024 * 1024
-# After SIGTERM the runner may put the cell back (clear its faults) before SIGKILL.
+# After SIGINT the runner may put the cell back (clear its faults) before SIGKILL. SIGINT, not
+# SIGTERM: Python turns it into KeyboardInterrupt, so the runner's clean-up code runs.
 CANCEL_GRACE_S = 5.0
 # Run ids: UTC time and a random suffix; the only form `report` accepts, so never a path.
 RUN_ID = re.compile(r"^[0-9]{8}T[0-9]{6}Z-[0-9a-f]{6}$")
@@ -224,7 +225,7 @@ class DrillHost:
         return ReportFile(True, content)
 
     async def cancel(self, run_id: str) -> bool:
-        """End the run: SIGTERM, SIGKILL after the grace. False when it is not running."""
+        """End the run: SIGINT, SIGKILL after the grace. False when it is not running."""
         run = self._runs.get(run_id)
         if run is None or run.finished or run.process is None:
             return False
@@ -240,7 +241,7 @@ class DrillHost:
         return CurrentRun(run.run_id, not run.finished, run.names)
 
     async def aclose(self, grace_s: float | None = None) -> None:
-        """End a run that is going on (SIGTERM, SIGKILL after `grace_s`) and stop reading;
+        """End a run that is going on (SIGINT, SIGKILL after `grace_s`) and stop reading;
         idempotent."""
         self._closed = True
         if self._latest is not None and not self._latest.finished:
@@ -402,7 +403,7 @@ class DrillHost:
         if process is None:
             return
         grace_s = self._cancel_grace_s if grace_s is None else grace_s
-        for signum, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 2.0)):
+        for signum, wait_s in ((signal.SIGINT, grace_s), (signal.SIGKILL, 2.0)):
             if process.returncode is not None:
                 break
             with contextlib.suppress(ProcessLookupError):

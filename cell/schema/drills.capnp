@@ -55,7 +55,8 @@ interface DrillBench {
   # One file of a run's report: `file` is `index.html`, `report.json` or `junit.xml`, nothing
   # else. `found` false (with `detail`) when the run or the file does not exist (yet).
   cancel @4 (runId :Text) -> (cancelled :Bool);
-  # Stop the run (SIGTERM, then SIGKILL after a grace); false when it is not running.
+  # Stop the run (SIGINT, so the runner can put the cell back, then SIGKILL after a grace);
+  # false when it is not running.
   current @5 () -> (runId :Text, running :Bool, names :List(Text));
   # The latest run (empty `runId` when there was none since the cell started), so a page
   # opened during a run can follow it.

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         nonlocal cancelled
         cancelled = True
 
-    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
     names = [NAME_OF[path] for path in args.paths]
     emit({"event": "run-start", "drills": names, "cell": {"url": args.cell}})
     passed = True

@@ -166,14 +166,14 @@ async def test_one_run_at_a_time_and_a_cancel_ends_it(host: DrillHost) -> None:
     assert (await host.start(("estop-mid-cycle",))).started
 
 
-async def test_a_runner_that_ignores_sigterm_is_killed(tmp_path: Path) -> None:
+async def test_a_runner_that_ignores_sigint_is_killed(tmp_path: Path) -> None:
     script = tmp_path / "stubborn.py"
     script.write_text(
         "import json, signal, sys, time\n"
         "if sys.argv[1] == 'list':\n"
         "    print(json.dumps([{'name': 'stubborn', 'file': 'x.toml', 'description': ''}]))\n"
         "    sys.exit(0)\n"
-        "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+        "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
         "print(json.dumps({'event': 'run-start', 'drills': ['stubborn']}), flush=True)\n"
         "time.sleep(600)\n"
     )

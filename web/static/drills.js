@@ -24,6 +24,7 @@
   let source = null; // the EventSource of the run followed
   let runId = null;
   let running = false;
+  let stopping = false; // this page asked for the run to stop
   const drillItems = new Map(); // drill name -> {item, state, steps}
 
   function setRunning(value) {
@@ -85,7 +86,8 @@
     links.hidden = true;
     delete byId("run-state").dataset.abnormal;
     runSection.hidden = false;
-    byId("run-title").textContent = `Run ${id}`;
+    byId("run-title").textContent = id;
+    stopping = false;
     show("run-state", `Starting ${names.length === 1 ? names[0] : `${names.length} drills`}…`);
     setRunning(true);
     source = new EventSource(`/api/drills/runs/${encodeURIComponent(id)}/events`);
@@ -179,7 +181,12 @@
     }
     if (byId("run-state").dataset.abnormal === undefined) {
       // No run-end line: the runner was stopped or failed before it could say.
-      show("run-state", `The run ended without a verdict (exit status ${end.exit_code}).`);
+      show(
+        "run-state",
+        stopping
+          ? "The run was stopped before its end: no verdict."
+          : `The run ended without a verdict (exit status ${end.exit_code}).`,
+      );
       byId("run-state").dataset.abnormal = "true";
     }
     const base = `/api/drills/runs/${encodeURIComponent(runId)}`;
@@ -202,6 +209,7 @@
       return;
     }
     cancel.disabled = true;
+    stopping = true;
     const answer = await call("POST", `/api/drills/runs/${encodeURIComponent(runId)}/cancel`);
     cancel.disabled = false;
     if (!answer.ok) {

@@ -13,8 +13,11 @@ import asyncio
 import json
 import re
 import secrets
+import shutil
+import subprocess
 import sys
-from collections.abc import AsyncIterator
+import tempfile
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 
 import httpx
@@ -26,7 +29,7 @@ from cell import Settings
 from cell._clock import SystemClock
 from cell._launcher_drills import DrillHost
 from cell._types import AuditEntryDraft
-from tests.conftest import RunningCell, start_cell
+from tests.conftest import ROOT, RunningCell, free_port, start_cell, wait_for
 from tests.web.web_support import Feeds, Services, log_in
 from web import create_app
 from web._drills import REPORT_CSP
@@ -147,6 +150,97 @@ async def test_without_sim_and_bench_the_drills_routes_do_not_exist(
     assert not [path for path in schema["paths"] if "drill" in path]
     assert 'href="/drills"' not in overview
     assert not (Path(bench._state_dir) / "drill-reports").exists()
+
+
+@pytest.fixture
+def real_cell_outside_sim(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+    """`cell run --config FILE` without --sim: a mock PLC started apart, as a real PLC would be,
+    and the MES server's certificate made first; (console URL, state folder)."""
+    state = tmp_path / "state"
+    web_port, opcua_port, plc_port = free_port(), free_port(), free_port()
+    config = tmp_path / "cell.toml"
+    config.write_text(
+        f'state_dir = "{state}"\n[web]\nhost = "127.0.0.1"\nport = {web_port}\n'
+        f'[opcua]\nhost = "127.0.0.1"\nport = {opcua_port}\n'
+        f'[plc]\nprotocol = "modbus"\nhost = "127.0.0.1"\nport = {plc_port}\n'
+    )
+    control = Path(tempfile.mkdtemp(prefix="cell-test-", dir="/tmp"))
+    python = [sys.executable, "-m"]
+    with (tmp_path / "mock.log").open("w") as mock_log:
+        mock = subprocess.Popen(
+            [
+                *python,
+                "mockplc",
+                "serve",
+                "--address",
+                "127.0.0.1",
+                "--port",
+                str(plc_port),
+                "--control",
+                str(control / "control.sock"),
+            ],
+            stdout=mock_log,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+        )
+    log = tmp_path / "cell-run.log"
+    cell: subprocess.Popen[bytes] | None = None
+    try:
+        subprocess.run(
+            [*python, "cell", "certs", "init", "--state-dir", str(state)],
+            check=True,
+            capture_output=True,
+            cwd=ROOT,
+            timeout=60,
+        )
+        with log.open("w") as out:
+            cell = subprocess.Popen(
+                [*python, "cell", "run", "--config", str(config)],
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                cwd=ROOT,
+            )
+        wait_for(
+            lambda: "cell ready" in log.read_text() or cell.poll() is not None,  # type: ignore[union-attr]
+            timeout_s=60,
+            what="cell ready",
+        )
+        assert cell.poll() is None, log.read_text()[-4000:]
+        yield f"http://127.0.0.1:{web_port}", state
+    finally:
+        for process in (cell, mock):
+            if process is not None and process.poll() is None:
+                process.terminate()
+                try:
+                    process.wait(timeout=12)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+        shutil.rmtree(control, ignore_errors=True)
+
+
+def test_a_real_cell_outside_sim_has_no_drills_page_and_grants_no_bench(
+    real_cell_outside_sim: tuple[str, Path],
+) -> None:
+    base_url, state = real_cell_outside_sim
+    with httpx.Client(base_url=base_url, timeout=10.0) as client:
+        answers = {(m, p): client.request(m, p).status_code for m, p in DRILL_ROUTES}
+        # The console is up and guards its real routes: they answer, and refuse.
+        status = client.get("/api/status").status_code
+        login = client.get("/login").status_code
+        schema = client.get("/openapi.json").json()
+
+    assert answers == dict.fromkeys(answers, 404)
+    assert (status, login) == (401, 200)
+    assert not [path for path in schema["paths"] if "drill" in path]
+    # The launcher did not even hand the console the capability.
+    ready = [
+        json.loads(line)
+        for line in (state / "logs" / "web.jsonl").read_text().splitlines()
+        if '"service ready"' in line
+    ]
+    assert ready and all("drillBench" not in entry["holds"] for entry in ready)
+    assert "identity" in ready[-1]["holds"]
 
 
 # ----------------------------------------------------------------- in --sim, over HTTP

@@ -222,8 +222,11 @@ async def _relay(
 
 @router.get(
     "/runs/{run_id}/report",
-    response_class=HTMLResponse,
-    responses={**_REPORT_RESPONSES, 200: {"content": {"text/html": {}}, "description": "HTML"}},
+    response_class=Response,
+    responses={
+        **_REPORT_RESPONSES,
+        200: {"content": {"text/html": {}}, "description": "The report as a page."},
+    },
 )
 async def run_report(run_id: RunId, caller: CallerDep, console: ConsoleDep) -> Response:
     """The run's HTML report (timeline, steps, verdict), as the runner wrote it."""
@@ -237,7 +240,11 @@ async def run_report(run_id: RunId, caller: CallerDep, console: ConsoleDep) -> R
 
 @router.get(
     "/runs/{run_id}/report.json",
-    responses={**_REPORT_RESPONSES, 200: {"content": {"application/json": {}}}},
+    response_class=Response,
+    responses={
+        **_REPORT_RESPONSES,
+        200: {"content": {"application/json": {}}, "description": "report.json, to save."},
+    },
 )
 async def run_report_json(run_id: RunId, caller: CallerDep, console: ConsoleDep) -> Response:
     """The run's report as JSON, as a download."""
@@ -247,7 +254,11 @@ async def run_report_json(run_id: RunId, caller: CallerDep, console: ConsoleDep)
 
 @router.get(
     "/runs/{run_id}/junit.xml",
-    responses={**_REPORT_RESPONSES, 200: {"content": {"application/xml": {}}}},
+    response_class=Response,
+    responses={
+        **_REPORT_RESPONSES,
+        200: {"content": {"application/xml": {}}, "description": "junit.xml, to save."},
+    },
 )
 async def run_report_junit(run_id: RunId, caller: CallerDep, console: ConsoleDep) -> Response:
     """The run's verdicts as JUnit XML (for a CI), as a download."""

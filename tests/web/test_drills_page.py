@@ -353,13 +353,35 @@ async def test_a_supervisor_runs_estop_mid_cycle_and_a_viewer_cannot(
     row = page.locator("#drill-rows tr", has=page.get_by_role("rowheader", name=ESTOP, exact=True))
     await expect(row).to_have_count(1)
 
+    # Note when each step appears and when the drill's verdict does.
+    await page.evaluate(
+        """() => {
+          window.seen = [];
+          new MutationObserver((changes) => {
+            for (const change of changes) {
+              if (change.target.classList && change.target.classList.contains("drill-state")) {
+                window.seen.push({what: "verdict", t: performance.now()});
+              }
+              for (const node of change.addedNodes) {
+                if (node.classList && node.classList.contains("drill-step")) {
+                  window.seen.push({what: "step", t: performance.now()});
+                }
+              }
+            }
+          }).observe(document.getElementById("run-drills"), {childList: true, subtree: true});
+        }"""
+    )
+
     await row.get_by_role("button", name=f"Run {ESTOP}").click()
 
     drill = page.locator(f'.run-drill[data-drill="{ESTOP}"]')
-    # Steps appear while the drill runs, each with its outcome, before the drill's verdict.
-    await expect(drill.locator(".drill-step").first).to_be_visible(timeout=30_000)
-    assert await drill.locator(".drill-state").text_content() == "running…"
     await expect(drill.locator(".drill-state")).to_have_text(re.compile("^PASSED"), timeout=120_000)
+    # Live: the steps came one by one while the drill ran, not in one burst at its end.
+    seen = await page.evaluate("window.seen")
+    steps_t = [event["t"] for event in seen if event["what"] == "step"]
+    verdict_t = next(event["t"] for event in seen if event["what"] == "verdict")
+    assert len(steps_t) >= 2 and max(steps_t) <= verdict_t, seen
+    assert verdict_t - min(steps_t) > 300, f"every step came at the end: {seen}"
     steps = drill.locator(".drill-step")
     assert await steps.count() >= 2
     texts = await steps.all_text_contents()

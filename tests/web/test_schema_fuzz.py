@@ -25,7 +25,7 @@ from schemathesis.checks import (
 
 from cell._approvaltypes import Role
 from tests.conftest import RunningCell
-from web._roles import ROUTE_RULES, RouteRule
+from web._roles import ROUTE_RULES, SIM_ROUTE_RULES, RouteRule
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -58,9 +58,12 @@ NOT_FUZZED = {
     # Server-Sent Events: the stream never ends, so a call would only wait for its timeout.
     ("GET", "/api/events"),
 }
-# Pages answer HTML and are not in the schema; every other route is, with its row here.
+# Pages answer HTML and are not in the schema; every other route is, with its row here. The
+# console under test is simulated, so the drills page's routes are there too.
 FUZZED = [
-    rule for rule in ROUTE_RULES if not rule.page and (rule.method, rule.path) not in NOT_FUZZED
+    rule
+    for rule in (*ROUTE_RULES, *SIM_ROUTE_RULES)
+    if not rule.page and (rule.method, rule.path) not in NOT_FUZZED
 ]
 
 

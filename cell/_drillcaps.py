@@ -20,6 +20,10 @@ REPORT_FILES = ("index.html", "report.json", "junit.xml")
 PROGRESS_PAGE_LINES = 500
 
 
+class LibraryUnavailable(Exception):
+    """The drill runner could not list its library; the message says why."""
+
+
 @dataclass(frozen=True, slots=True)
 class DrillInfo:
     """One drill of the standard library."""
@@ -85,7 +89,7 @@ class DrillBench(Protocol):
     """What the drill bench does, on either side of the capability."""
 
     async def library(self) -> tuple[DrillInfo, ...]:
-        """The standard library."""
+        """The standard library; raises LibraryUnavailable when it cannot be read."""
         ...
 
     async def start(self, names: tuple[str, ...]) -> StartAnswer:
@@ -116,8 +120,12 @@ class DrillBenchServer(schema.drills.DrillBench.Server):  # type: ignore[misc]
         self._bench = bench
 
     async def library(self, _context: Any, **_: Any) -> None:
-        """The library, as names and descriptions."""
-        drills = await self._bench.library()
+        """The library, as names and descriptions, or why it cannot be read."""
+        try:
+            drills = await self._bench.library()
+        except LibraryUnavailable as err:
+            _context.results.problem = str(err)
+            return
         out = _context.results.init("drills", len(drills))
         for i, drill in enumerate(drills):
             out[i].name = drill.name
@@ -174,6 +182,8 @@ class DrillBenchClient:
     async def library(self) -> tuple[DrillInfo, ...]:
         """The standard library."""
         response = await self._cap.library()
+        if response.problem:
+            raise LibraryUnavailable(str(response.problem))
         return tuple(DrillInfo(str(d.name), str(d.description)) for d in response.drills)
 
     @rpc_call

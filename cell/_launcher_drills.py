@@ -34,6 +34,7 @@ from cell._drillcaps import (
     CurrentRun,
     DrillBenchServer,
     DrillInfo,
+    LibraryUnavailable,
     ProgressPage,
     ReportFile,
     StartAnswer,
@@ -63,10 +64,6 @@ RUN_ID = re.compile(r"^[0-9]{8}T[0-9]{6}Z-[0-9a-f]{6}$")
 
 Record = Callable[[str, str, dict[str, object]], Awaitable[None]]
 FollowStderr = Callable[[str, asyncio.StreamReader], None]
-
-
-class LibraryError(Exception):
-    """The runner could not list the library; the message says why."""
 
 
 @dataclass
@@ -159,7 +156,7 @@ class DrillHost:
                 )
             try:
                 known = {drill.name for drill in await self.library()}
-            except LibraryError as err:
+            except LibraryUnavailable as err:
                 return StartAnswer("", StartRefusal.UNAVAILABLE, str(err))
             unknown = [name for name in names if name not in known]
             if unknown:
@@ -276,19 +273,19 @@ class DrillHost:
                 preexec_fn=die_with_parent,
             )
         except OSError as err:
-            raise LibraryError(f"the drill runner could not start: {err}") from err
+            raise LibraryUnavailable(f"the drill runner could not start: {err}") from err
         try:
             out, err_text = await asyncio.wait_for(process.communicate(), LIBRARY_TIMEOUT_S)
         except TimeoutError as err:
             with contextlib.suppress(ProcessLookupError):
                 process.kill()
             await process.wait()
-            raise LibraryError(
+            raise LibraryUnavailable(
                 f"the drill runner did not list its library within {LIBRARY_TIMEOUT_S:g} s"
             ) from err
         if process.returncode != 0:
             last = err_text.decode(errors="replace").strip().splitlines()[-1:] or [""]
-            raise LibraryError(
+            raise LibraryUnavailable(
                 f"the drill runner could not list its library (exit {process.returncode}): "
                 f"{last[0][:300]}"
             )
@@ -299,7 +296,8 @@ class DrillHost:
                 for item in listed
             )
         except (ValueError, TypeError, KeyError) as err:
-            raise LibraryError(f"the drill runner's library list is not readable: {err}") from err
+            problem = f"the drill runner's library list is not readable: {err}"
+            raise LibraryUnavailable(problem) from err
         return drills
 
     async def _spawn(self, run: _Run) -> None:

@@ -18,7 +18,7 @@ from fastapi import APIRouter, Header, Request
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from cell._drillcaps import DrillBench, StartRefusal
+from cell._drillcaps import DrillBench, LibraryUnavailable, StartRefusal
 from cell._errors import CapabilityError
 from cell._types import AuditEntryDraft
 from web._auth import CallerDep
@@ -116,7 +116,10 @@ async def drills_page(request: Request, caller: CallerDep, console: ConsoleDep) 
 @router.get("", response_model=list[DrillOut])
 async def drill_library(caller: CallerDep, console: ConsoleDep) -> list[DrillOut]:
     """The standard drill library, in the runner's order."""
-    drills = await _bench(console).library()
+    try:
+        drills = await _bench(console).library()
+    except LibraryUnavailable as err:
+        raise ApiError(503, f"the drill library cannot be read: {err}") from err
     return [DrillOut(name=d.name, description=d.description) for d in drills]
 
 

@@ -43,8 +43,9 @@ interface DrillBench {
   # this simulated cell, one run at a time, and to read their progress and reports. It grants no
   # fault injection of its own choosing, no program, path or argument to run, no file outside a
   # run's three report files, and nothing at all outside `--sim` (it is never granted there).
-  library @0 () -> (drills :List(DrillInfo));
-  # The standard library, in the runner's order.
+  library @0 () -> (drills :List(DrillInfo), problem :Text);
+  # The standard library, in the runner's order; `problem` says why it could not be read (the
+  # runner failed or is missing), empty when it was.
   start @1 (names :List(Text)) -> (runId :Text, refusal :StartRefusal, detail :Text);
   # Start one run of the named drills, in the given order. Only names from `library` are taken;
   # `runId` is set when `refusal` is `none`, `detail` says why not otherwise.

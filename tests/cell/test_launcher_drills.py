@@ -18,7 +18,7 @@ import capnp
 import pytest
 
 from cell import _schema as schema
-from cell._drillcaps import DrillBenchClient, DrillBenchServer, StartRefusal
+from cell._drillcaps import DrillBenchClient, DrillBenchServer, LibraryUnavailable, StartRefusal
 from cell._errors import CapabilityError
 from cell._launcher_drills import MAX_KEPT_LINES, DrillHost
 
@@ -346,3 +346,12 @@ async def test_the_launcher_grants_the_bench_to_its_holder_in_sim_only(
             assert not caps._has("drillBench")
             with pytest.raises(capnp.KjException, match="holds no 'drillBench'"):
                 await host.regrant("drillBench")
+
+
+async def test_a_library_that_cannot_be_read_says_why_over_the_capability(tmp_path: Path) -> None:
+    bench = DrillHost(console_url=URL, state_dir=tmp_path, runner=(sys.executable, "-c", "1/0"))
+    async with capnp.kj_loop():
+        client = DrillBenchClient(schema.drills.DrillBench._new_client(DrillBenchServer(bench)))
+        with pytest.raises(LibraryUnavailable, match="ZeroDivisionError"):
+            await client.library()
+    await bench.aclose()

@@ -151,7 +151,8 @@
         const outcome = element("span", outcomeText[line.outcome] || line.outcome, "step-outcome");
         markOutcome(outcome, line.outcome);
         item.append(outcome, element("span", stepText(line), "step-text"));
-        if (line.message) {
+        // A passed step's message repeats its reaction; a failure's says what was seen instead.
+        if (line.message && !["passed", "done"].includes(line.outcome)) {
           item.append(element("p", line.message, "step-message"));
         }
         entry.steps.append(item);

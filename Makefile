@@ -109,6 +109,7 @@ bench: setup
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md
+	$(BIN)/cell drill reference --write docs/drills.md
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache .cell-sim

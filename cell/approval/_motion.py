@@ -116,12 +116,18 @@ class MotionGuard:
                     retry_s = self._policy.retry_first_s
                     self._suspicion = ""
                 else:
-                    if kind != kind_seen:
-                        if not kind_seen:
-                            self._episodes += 1
-                        kind_seen, since_ns = kind, now_ns
+                    if not kind_seen:
+                        # A new episode. A status that flips between moving and unreadable (a
+                        # PLC refusing every other read) is one episode: restarting the settle
+                        # time at each flip would never let the stop go out.
+                        self._episodes += 1
+                        since_ns = now_ns
                         next_stop_ns = since_ns + round(self._policy.settle_s * 1e9)
                         stops_this_episode = 0
+                    elif kind != kind_seen and kind == "unknown":
+                        # Moving, then unreadable: one stop for the unreadable spell as well.
+                        stops_this_episode = 0
+                    kind_seen = kind
                     self._suspicion = why
                     once_only = kind == "unknown" and stops_this_episode > 0
                     if not once_only and now_ns >= next_stop_ns:

@@ -119,3 +119,22 @@ async def test_a_lost_link_is_not_a_reason_to_stop(approvals: ApprovalService, c
     await cell.clock.advance(2)
     await settle()
     assert cell.port.kinds == []
+
+
+async def test_a_status_flipping_between_moving_and_unreadable_is_still_stopped(
+    approvals: ApprovalService, cell: Cell
+) -> None:
+    # A PLC refusing every other read (an exception storm): the robot reads running, then
+    # unreadable, then running again, every 0.1 s. That is one episode, not a new one per flip.
+    await _running_by_hand(cell)
+    running = cell.status.latest
+    unreadable = dataclasses.replace(CellStatus.unknown(), link_up=True)
+    for flip in range(4):
+        await cell.clock.advance(0.1)
+        seen = unreadable if flip % 2 == 0 else running
+        revision = cell.status.latest.revision + 1
+        await cell.status.publish(dataclasses.replace(seen, revision=revision))
+        await settle()
+        if flip < 2:
+            assert cell.port.kinds == [], "a moment for a lease's own stop first"
+    assert cell.port.kinds == [CommandKind.STOP], "stopped once the settle time was up"

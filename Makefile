@@ -89,12 +89,14 @@ typecheck: setup
 contracts: setup
 	$(BIN)/lint-imports
 
-# The slowest tests are listed at the end, so a run that grows too long says where. The one test
-# that mostly waits (a job in 30 s cycles held for a minute: 150 s of sleeping on a cell of its
-# own) runs beside the rest, in a pytest of its own with its own temporary folder; both must pass.
-WAIT_TESTS := tests/cell/approval/test_lease_lifetime_live.py
+# The slowest tests are listed at the end, so a run that grows too long says where. Two tests
+# that run long on a cell of their own run beside the rest, in a pytest of their own with its own
+# temporary folder; both pytests must pass. The lease test mostly waits (a job in 30 s cycles held
+# for a minute: 150 s of sleeping); the drill library (`cell drill run --all`, about 2 minutes)
+# leaves its report in build/drill-report/.
+WAIT_TESTS := tests/cell/approval/test_lease_lifetime_live.py tests/drills/test_library.py
 pytest: setup
-	@tmp=$$(mktemp -d); 	$(BIN)/pytest -q -p no:cacheprovider --basetemp="$$tmp/pytest" $(WAIT_TESTS) 		> "$$tmp/beside.log" 2>&1 & beside=$$!; 	$(BIN)/pytest -q --durations=25 --ignore=$(WAIT_TESTS); rest=$$?; 	wait $$beside; waited=$$?; 	echo "--- $(WAIT_TESTS), run beside the rest:"; cat "$$tmp/beside.log"; rm -rf "$$tmp"; 	test $$rest = 0 && test $$waited = 0
+	@tmp=$$(mktemp -d); 	$(BIN)/pytest -q -p no:cacheprovider --basetemp="$$tmp/pytest" $(WAIT_TESTS) 		> "$$tmp/beside.log" 2>&1 & beside=$$!; 	$(BIN)/pytest -q --durations=25 $(addprefix --ignore=,$(WAIT_TESTS)); rest=$$?; 	wait $$beside; waited=$$?; 	echo "--- $(WAIT_TESTS), run beside the rest:"; cat "$$tmp/beside.log"; rm -rf "$$tmp"; 	test $$rest = 0 && test $$waited = 0
 
 test: lint typecheck contracts pytest
 

@@ -104,6 +104,7 @@ class CommandExecutor:
             self._checks,
             self._ledger,
             self._stop_marks,
+            clock,
             on_stop_undelivered,
         )
         # Held for a whole handshake: one moving command in flight at a time.

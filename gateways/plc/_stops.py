@@ -4,7 +4,10 @@ A stop skips every frame check (what they would have said is recorded), does not
 command in flight (it pre-empts it through the `_StopMarks`), is written at once on the link's
 stop lane by the PLC handshake (gateways/plc/_handshake.py), and is recorded after it is written,
 so neither a slow PLC, a slow command nor a slow ledger can delay it. Stops racing each other are
-one stop. A stop that cannot be written (no link) is logged and shown in the cell status.
+one stop. A stop the PLC refuses with a Modbus exception (nothing of it was applied) is written
+again at once and then with a short back-off, for about 2.7 s, while the link is up: a PLC that
+refuses every other request (an exception storm) still gets the stop. A stop that cannot be
+written (no link, or refused all that time) is logged and shown in the cell status.
 """
 
 from __future__ import annotations
@@ -15,13 +18,17 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from cell import Actor, AuditEntryDraft, CommandFrame, CommandOutcome
+from cell import Actor, AuditEntryDraft, Clock, CommandFrame, CommandOutcome
 from gateways.plc._commandrecords import _frame_parameters, _Receipt, _Verdict, _verdict_parameters
 from gateways.plc._framechecks import _FrameChecks
 from gateways.plc._link import PlcLink
 from gateways.plc._poller import PlcView
 
 _log = logging.getLogger(__name__)
+
+# The waits before each new write of a stop the PLC refused (2.67 s in all, ten writes): a PLC
+# refusing half its requests lets one of ten through but for one time in a thousand.
+STOP_RETRY_DELAYS_S = (0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.5, 0.5, 0.5)
 
 
 @dataclass(slots=True)
@@ -74,9 +81,11 @@ class _StopPath:
         checks: _FrameChecks,
         ledger: Callable[[AuditEntryDraft], Awaitable[_Receipt]],
         marks: _StopMarks,
+        clock: Clock,
         on_stop_undelivered: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self._writer = writer
+        self._clock = clock
         self._link = link
         self._view = view
         self._checks = checks
@@ -146,12 +155,36 @@ class _StopPath:
                 "its own panel.",
             )
         else:
-            verdict = await self._writer.write_stop(job)
+            verdict = await self._write_until_taken(job)
         if job.sending_record is not None:
             await job.sending_record
         if not job.written:
             _log.error("a stop could not be written to the PLC: %s", verdict.detail)
             await self._on_stop_undelivered()
+        return verdict
+
+    async def _write_until_taken(self, job: _StopInFlight) -> _Verdict:
+        """Write the stop; write it again while the PLC refuses it and the link stays up."""
+        verdict = await self._writer.write_stop(job)
+        sent_records: list[asyncio.Future[_Receipt]] = []
+        refusals = 0
+        for delay_s in STOP_RETRY_DELAYS_S:
+            if job.written or verdict.outcome is not CommandOutcome.REFUSED_BY_PLC:
+                break
+            if not self._link.is_up:
+                break
+            refusals += 1
+            if refusals == 1:
+                _log.warning("the PLC refused the stop (%s); writing it again", verdict.detail)
+            if job.sending_record is not None:
+                # Each write has its own "sending" entry; all are awaited once it is over.
+                sent_records.append(job.sending_record)
+            await self._clock.sleep(delay_s)
+            verdict = await self._writer.write_stop(job)
+        if refusals and job.written:
+            _log.warning("the stop was written after the PLC refused it %d times", refusals)
+        for record in sent_records:
+            await record
         return verdict
 
 

@@ -22,6 +22,7 @@ from cell import (
 )
 from gateways.plc import CommandExecutor, PlcExceptionResponse, next_cmd_seq
 from gateways.plc._registers import CMD_ACK_SEQ, CMD_SEQ, ROBOT_MODE
+from gateways.plc._stops import STOP_RETRY_DELAYS_S
 from tests.gateways.plc.plc_fakes import FakePlc, ViewBox, fresh_view, ok_snapshot, ready_status
 
 T = TypeVar("T")
@@ -336,9 +337,45 @@ async def test_modbus_exception_on_the_write(rig: Rig) -> None:
 
 async def test_modbus_exception_before_the_write(rig: Rig) -> None:
     rig.plc.fail = PlcExceptionResponse("x", function_code=0x83, exception_code=4)
-    result = await rig.executor.stop(APPROVER, "operator")
+    started_ns = rig.clock.monotonic_ns()
+    result = await rig.drive(rig.executor.stop(APPROVER, "operator"))
     assert result.outcome is CommandOutcome.REFUSED_BY_PLC
     assert result.modbus_exception_code == 4
+    # Tried again for the whole back-off (2.67 s), then given up and reported.
+    waited_s = (rig.clock.monotonic_ns() - started_ns) / SECOND
+    assert sum(STOP_RETRY_DELAYS_S) <= waited_s <= sum(STOP_RETRY_DELAYS_S) + 0.1
+    assert rig.plc.command_writes == []
+
+
+async def test_a_stop_the_plc_refuses_is_written_again_until_it_takes_it(
+    rig: Rig, caplog: pytest.LogCaptureFixture
+) -> None:
+    rig.plc.write_exception_code = 6  # server device busy: nothing of the write applied
+    stopping = asyncio.ensure_future(rig.executor.stop(APPROVER, "operator"))
+    for _ in range(400):  # three refused writes, then the PLC answers again
+        await asyncio.sleep(0)
+        if rig.plc.urgent_writes >= 3:
+            break
+        await rig.clock.advance(0.005)
+    assert rig.plc.urgent_writes == 3 and rig.plc.command_writes == []
+    rig.plc.write_exception_code = 0
+    result = await rig.drive(stopping)
+    assert result.accepted, result.detail
+    assert len(rig.plc.command_writes) == 1  # one stop reached the PLC
+    assert rig.plc.command_writes[0][1][0] == 2  # CMD STOP
+    assert [e.result for e in rig.ledger.entries] == ["sending"] * 4 + ["accepted"]
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("writing it again" in m for m in messages)
+    assert any("written after the PLC refused it 3 times" in m for m in messages)
+
+
+async def test_a_refused_command_other_than_stop_is_not_written_again(rig: Rig) -> None:
+    rig.plc.write_exception_code = 6
+    result = await rig.drive(rig.executor.execute(CommandKind.HOLD, rig.frame()))
+    assert result.outcome is CommandOutcome.REFUSED_BY_PLC
+    rig.plc.write_exception_code = 0
+    await rig.clock.advance(5)
+    assert rig.plc.command_writes == []
 
 
 async def test_no_audit_record_no_command(rig: Rig) -> None:

@@ -163,7 +163,8 @@ def test_a_failed_expectation_exits_1_showing_expected_and_observed(
     path = tmp_path / "cannot.toml"
     path.write_text(CANNOT_HOLD)
     url, state = shared_cell.base_url, shared_cell.settings.state_dir
-    done = drills("run", str(path), "--cell", url, "--state-dir", state)
+    report = tmp_path / "report"
+    done = drills("run", str(path), "--cell", url, "--state-dir", state, "--report", str(report))
     assert done.returncode == 1, done.stdout + done.stderr
     lines = done.stdout.splitlines()
     [failed] = [line for line in lines if "  2/3  " in line]
@@ -171,8 +172,17 @@ def test_a_failed_expectation_exits_1_showing_expected_and_observed(
     assert 'FAILED: expected {"id": "J1", "state": "Ended"}' in failed
     assert '"state": "Interrupted", "substate": "Suspended"' in failed
     assert any(line.startswith("ended-while-estop  3/3") and "SKIPPED" in line for line in lines)
-    assert lines[-1] == "1 drill(s): 0 passed, 1 failed, 0 errors"
+    assert lines[-1] == f"1 drill(s): 0 passed, 1 failed, 0 errors; report in {report}"
     assert "Traceback" not in done.stderr
+    # The report an auditor opens shows the same: the failed step, expected and observed.
+    page = (report / "index.html").read_text()
+    expected = page.split('<div class="expected">', 1)[1].split("</div>", 1)[0]
+    observed = page.split('<div class="observed">', 1)[1].split("</div>", 1)[0]
+    assert "Ended" in expected and "Suspended" not in expected
+    assert "Interrupted" in observed and "Suspended" in observed
+    assert "expect job id=J1 state=Ended within 600 ms" in page
+    junit = (report / "junit.xml").read_text()
+    assert '<failure message="step 2' in junit
 
 
 def test_a_cell_that_is_not_simulated_is_refused_untouched(

@@ -30,7 +30,7 @@ from typing import Any
 
 from cell._authority import AUDIT, AUTHORITY, LAUNCHER, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
-from cell._childproc import die_with_parent, exited
+from cell._childproc import die_with_parent, exited, watch_children_on_the_loop
 from cell._config import Settings
 from cell._launcher_drills import drill_host_for, own_server
 from cell._launcher_events import ALARMS, SupervisorEvents
@@ -127,6 +127,7 @@ class Launcher:
 
     async def __aenter__(self) -> Launcher:
         started = time.monotonic()
+        watch_children_on_the_loop()
         self._ledger.note_unclean_stop(self._settings.state_path)
         self._settings.log_dir.mkdir(parents=True, exist_ok=True)
         self._users = self._service_users()

@@ -110,6 +110,7 @@ class _Runner:
             try:
                 async with self._shared_link() as link:
                     self._announce(link.cell, drills)
+                    ran_here = 0
                     while remaining:
                         drill = remaining[0]
                         restored = await restore(
@@ -120,6 +121,17 @@ class _Runner:
                             link.drill_jobs.values(),
                         )
                         log.info("cell restored in %.0f ms", restored.took_ms)
+                        if not restored.ok and ran_here == 0 and link.cell.fresh:
+                            # A cell just started that cannot be made clean: another would
+                            # fare no better, so this drill cannot run (and the run goes on).
+                            remaining.pop(0)
+                            results.append(
+                                self._error(
+                                    drill,
+                                    f"a fresh cell could not be made clean ({restored.problem})",
+                                )
+                            )
+                            continue
                         if not restored.ok:
                             note = (
                                 f"the cell could not be restored ({restored.problem}); "
@@ -129,6 +141,7 @@ class _Runner:
                             self._attached = None
                             break
                         remaining.pop(0)
+                        ran_here += 1
                         results.append(await self._drill(link, drill, note))
                         note = ""
                     if not link.cell.fresh:

@@ -27,8 +27,13 @@ import pytest
 from playwright.async_api import Browser, Page, ViewportSize, async_playwright
 
 from cell import Settings
+from cell._childproc import watch_children_on_the_loop
 
 ROOT = Path(__file__).resolve().parent.parent
+
+# Tests run launchers and child processes in this very process: no watcher thread per child,
+# whose garbage collection could finalize Cap'n Proto objects off their loop (cell/_childproc.py).
+watch_children_on_the_loop()
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [

@@ -89,14 +89,17 @@ typecheck: setup
 contracts: setup
 	$(BIN)/lint-imports
 
-# The slowest tests are listed at the end, so a run that grows too long says where. Two tests
-# that run long on a cell of their own run beside the rest, in a pytest of their own with its own
-# temporary folder; both pytests must pass. The lease test mostly waits (a job in 30 s cycles held
-# for a minute: 150 s of sleeping); the drill library (`cell drill run --all`, about 2 minutes)
-# leaves its report in build/drill-report/.
-WAIT_TESTS := tests/cell/approval/test_lease_lifetime_live.py tests/drills/test_library.py
+# The slowest tests are listed at the end, so a run that grows too long says where. The tests
+# that run long on cells of their own run beside the rest, in a pytest of their own with its own
+# temporary folder, so the two cores stay busy; both pytests must pass. The lease test mostly
+# waits (a job in 30 s cycles held for a minute: 150 s of sleeping); the drill library (`cell
+# drill run --all`, about 2 minutes) leaves its report in build/drill-report/; the crash loop,
+# the alarm end-to-end tests, the PLC fuzzer and the abandoned MES clients take 4 to 5 minutes.
+WAIT_TESTS := tests/cell/approval/test_lease_lifetime_live.py tests/drills/test_library.py \
+	tests/cell/test_crash_loop.py tests/alarms/test_end_to_end.py \
+	tests/gateways/plc/test_fuzz_plc.py tests/gateways/mes/test_abandoned_clients.py
 pytest: setup
-	@tmp=$$(mktemp -d); 	$(BIN)/pytest -q -p no:cacheprovider --basetemp="$$tmp/pytest" $(WAIT_TESTS) 		> "$$tmp/beside.log" 2>&1 & beside=$$!; 	$(BIN)/pytest -q --durations=25 $(addprefix --ignore=,$(WAIT_TESTS)); rest=$$?; 	wait $$beside; waited=$$?; 	echo "--- $(WAIT_TESTS), run beside the rest:"; cat "$$tmp/beside.log"; rm -rf "$$tmp"; 	test $$rest = 0 && test $$waited = 0
+	@tmp=$$(mktemp -d); 	$(BIN)/pytest -q -p no:cacheprovider --durations=10 --basetemp="$$tmp/pytest" $(WAIT_TESTS) 		> "$$tmp/beside.log" 2>&1 & beside=$$!; 	$(BIN)/pytest -q --durations=25 $(addprefix --ignore=,$(WAIT_TESTS)); rest=$$?; 	wait $$beside; waited=$$?; 	echo "--- $(WAIT_TESTS), run beside the rest:"; cat "$$tmp/beside.log"; rm -rf "$$tmp"; 	test $$rest = 0 && test $$waited = 0
 
 test: lint typecheck contracts pytest
 

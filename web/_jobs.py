@@ -9,6 +9,7 @@ from typing import Annotated
 from urllib.parse import quote
 
 from fastapi import APIRouter, Query, Response
+from starlette.convertors import PathConvertor, register_url_convertor
 
 from cell._jobtypes import JobState, Refusal, Transition, TransitionResult
 from web._auth import CallerDep
@@ -32,6 +33,21 @@ from web._jobmodels import (
     job_summary_out,
 )
 from web._seatroutes import SeatDep
+
+
+class _JobIdConvertor(PathConvertor):
+    """A job id in the path: any characters, slashes and line breaks too.
+
+    Starlette's `path` matches `.*`, which stops at a line break: a percent-encoded newline in
+    an id made the route not match at all, and the answer was the router's bare 404 instead of
+    the route's own (an id's own check refuses control characters with the documented answer).
+    """
+
+    regex = "(?s:.*)"
+
+
+# Starlette keeps its convertors in one table of its own; routes name this one as `job_id`.
+register_url_convertor("job_id", _JobIdConvertor())
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"], responses=COMMON_RESPONSES)
 
@@ -116,10 +132,12 @@ async def create_job(
     )
 
 
-# `:path`, because an ISA-95 JobOrderID may hold a slash ("2026/12/001" from an MES); a client
-# sends it percent-encoded, which the server decodes before routing. The control routes end in
-# a fixed segment, so a slash in the id never makes them ambiguous.
-@router.get("/{job_id:path}", response_model=JobOut, responses={404: answer("No such job order.")})
+# `:job_id` (any character), because an ISA-95 JobOrderID may hold a slash ("2026/12/001" from
+# an MES); a client sends it percent-encoded, which the server decodes before routing. The
+# control routes end in a fixed segment, so a slash in the id never makes them ambiguous.
+@router.get(
+    "/{job_id:job_id}", response_model=JobOut, responses={404: answer("No such job order.")}
+)
 async def read_job(job_id: str, console: ConsoleDep) -> JobOut:
     """One job order with its results and its history."""
     job = await console.jobs.get(job_id)
@@ -158,7 +176,7 @@ def _add_control_route(segment: str, transition: Transition, summary: str) -> No
         )
 
     router.add_api_route(
-        f"/{{job_id:path}}/{segment}",
+        f"/{{job_id:job_id}}/{segment}",
         control_job,
         methods=["POST"],
         response_model=TransitionOut,

@@ -160,6 +160,19 @@ async def test_an_unknown_job_is_404(viewer: LoggedIn) -> None:
     assert response.json() == {"error": "no job order 'nope'"}
 
 
+async def test_an_id_with_a_line_break_reaches_its_route_and_gets_its_documented_answer(
+    operator: LoggedIn, services: Services
+) -> None:
+    # Starlette's `path` stops at a line break: the router used to answer a bare "Not Found".
+    read = await operator.get("/api/jobs/J1%0A")
+    assert read.status_code == 404
+    assert read.json() == {"error": "no job order 'J1\\n'"}
+    paused = await operator.post("/api/jobs/J1%0Ax/pause")
+    (control,) = services.jobs.called("control")
+    assert control.args[1] == "J1\nx"
+    assert paused.status_code == 404 and paused.json()["refusal"] == "unknown_job_order_id"
+
+
 @pytest.mark.parametrize(
     ("refusal", "status"),
     [

@@ -56,12 +56,12 @@ def _status_where(cell: RunningCell, condition: Callable[[dict[str, Any]], bool]
 
 def test_status_page_follows_an_injected_estop_and_the_reset(running_cell: RunningCell) -> None:
     wait_for(lambda: running_cell.status()["safety"]["ok"], 10, what="safety ok at start")
-    started = time.monotonic()
     assert running_cell.mockplc("inject", "estop").returncode == 0
+    # How fast is measured where load cannot fake it: the e-stop drill's reaction time (limit
+    # 1 s) and bench/. Timed here, it included the CLI's own start-up and failed under load.
     status = wait_for(
         lambda: _status_where(running_cell, lambda s: not s["safety"]["ok"]), 5, what="unsafe"
     )
-    assert time.monotonic() - started < 1.0 + 0.5  # 1 s, plus the CLI's own start-up
     assert "estop" in status["safety"]["reasons"]
     assert status["safety"]["stop_cause"] == "estop"
 

@@ -50,14 +50,19 @@ from gateways.plc._registers import REGISTER_MAP, STATUS_BLOCK, U16_MASK
 
 _log = logging.getLogger(__name__)
 # asyncua's client logs with a traceback a publish answer it cannot decode and a session it
-# cannot close on a broken connection, then carries on; from the PLC that is a malformed answer
-# or a dead link, the link's business (it breaks and reconnects, logging that once), so those
-# lines are kept without the traceback.
+# cannot close on a broken connection, and its reconnect supervisor an iteration a hostile answer
+# broke, then carries on; from the PLC that is a malformed answer or a dead link, the link's
+# business (it breaks and reconnects, logging that once), so those lines are kept without the
+# traceback.
 _ASYNCUA_CLIENT_LOGS = (
     logging.getLogger("asyncua.client.ua_session.UaSession"),
     logging.getLogger("asyncua.client.client"),
 )
-_EXPECTED_FROM_A_BAD_LINK = ("Error parsing", "close_session raised during disconnect")
+_EXPECTED_FROM_A_BAD_LINK = (
+    "Error parsing",
+    "close_session raised during disconnect",
+    "Connection supervisor iteration crashed",
+)
 
 
 class _LinkErrorsInOneLine(logging.Filter):

@@ -89,7 +89,25 @@ from cell._caps import (
     stop_minter,
 )
 from cell._clock import Clock, FakeClock, SystemClock
-from cell._config import ConfigError, ProgramSpec, Settings, load_settings
+from cell._config import ConfigError, ProgramSpec, Settings, drive_nodes, load_settings
+from cell._drivecaps import (
+    DriveCommandClient,
+    DriveCommandHandler,
+    DriveCommandServer,
+    DriveStatusClient,
+    DriveStatusServer,
+)
+from cell._drivemirror import mirror_drives
+from cell._drivetypes import (
+    DRIVE_PUSH_PERIOD_S,
+    Cia402State,
+    DriveAction,
+    DriveBoard,
+    DriveEmcy,
+    DriveSnapshot,
+    NmtState,
+    cia402_state,
+)
 from cell._errors import CapabilityError, CapabilityRevoked, RemoteFailure, ServiceUnavailable
 from cell._feed import Feed
 from cell._identifiers import identifier_problem
@@ -134,6 +152,7 @@ from cell._types import (
 )
 
 __all__ = [
+    "DRIVE_PUSH_PERIOD_S",
     "FORGED_ACTION",
     "JOB_ORDER_LIMITS",
     "ActionRefusal",
@@ -181,6 +200,7 @@ __all__ = [
     "CellStatus",
     "CellStatusClient",
     "CellStatusServer",
+    "Cia402State",
     "Clock",
     "CommandFrame",
     "CommandHandler",
@@ -191,6 +211,15 @@ __all__ = [
     "CycleLeaseClient",
     "CycleLeaseServer",
     "Decision",
+    "DriveAction",
+    "DriveBoard",
+    "DriveCommandClient",
+    "DriveCommandHandler",
+    "DriveCommandServer",
+    "DriveEmcy",
+    "DriveSnapshot",
+    "DriveStatusClient",
+    "DriveStatusServer",
     "Exports",
     "FakeClock",
     "Feed",
@@ -221,6 +250,7 @@ __all__ = [
     "LeaseOffer",
     "LeaseState",
     "LoginResult",
+    "NmtState",
     "PendingApprovals",
     "ProgramSpec",
     "Refusal",
@@ -253,10 +283,13 @@ __all__ = [
     "UserInfo",
     "UserListing",
     "alarm_actions_minter",
+    "cia402_state",
+    "drive_nodes",
     "identifier_problem",
     "job_orders_minter",
     "journal_csv",
     "load_settings",
+    "mirror_drives",
     "mirror_safety",
     "mirror_status",
     "run_service",

@@ -26,7 +26,7 @@ from cell._alarmtypes import (
 )
 from cell._approvaltypes import Role, Session
 from cell._binding import HolderBinding, Recorder, minter_server
-from cell._caps import FeedSubscription, SubscriptionServer, TaskSpawner, _push_feed
+from cell._caps import FeedSubscription, SubscriptionServer, TaskSpawner, push_feed
 from cell._errors import rpc_call
 from cell._feed import Feed
 from cell._types import Actor
@@ -251,7 +251,7 @@ class AlarmViewServer(schema.alarms.AlarmView.Server):  # type: ignore[misc]
             _alarms_to_wire(alarms, request, "alarms")
             await request.send()
 
-        task = self._tasks.create_task(_push_feed(self._alarms, push))
+        task = self._tasks.create_task(push_feed(self._alarms, push))
         _context.results.subscription = SubscriptionServer(task)
 
 

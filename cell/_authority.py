@@ -56,6 +56,7 @@ def _g(capability: str, issuer: str, *, late: bool = False, sim_only: bool = Fal
 
 AUDIT = "cell.audit"
 PLC = "gateways.plc"
+CANOPEN = "gateways.canopen"
 APPROVAL = "cell.approval"
 JOBS = "jobs"
 ALARMS = "alarms"
@@ -103,12 +104,24 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
         purpose="the only connection to the PLC",
     ),
     ServiceSpec(
+        name=CANOPEN,
+        module="gateways.canopen",
+        # Every drive command is checked against the safety state and the cell's motion at
+        # execution, as the PLC gateway checks its own.
+        holds=(_g("safetyState", PLC), _g("cellStatus", PLC), _g("auditWriter", AUDIT)),
+        serves=("driveStatus", "driveCommand"),
+        network="CAN only",
+        purpose="the only connection to the CAN bus (CiA 402 drives)",
+    ),
+    ServiceSpec(
         name=APPROVAL,
         module="cell.approval",
         holds=(
             _g("cellCommand", PLC),
+            _g("driveCommand", CANOPEN),
             _g("safetyState", PLC),
             _g("cellStatus", PLC),
+            _g("driveStatus", CANOPEN),
             # Latched alarms hold the cell (DESIGN §7). Late: alarms holds identity from here.
             _g("alarmView", ALARMS, late=True),
             _g("auditWriter", AUDIT),
@@ -130,6 +143,8 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("approvalRequests", APPROVAL),
             _g("cellStatus", PLC),
             _g("safetyState", PLC),
+            # A drive that faults during a cycle stops it and suspends the job.
+            _g("driveStatus", CANOPEN),
             _g("stop", PLC),
             # The person behind a job call comes from their identity session, which jobs
             # resolves itself (DESIGN §2); the caller's name for them is not believed.
@@ -146,6 +161,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
         holds=(
             _g("safetyState", PLC),
             _g("cellStatus", PLC),
+            _g("driveStatus", CANOPEN),
             _g("identity", APPROVAL),
             _g("auditWriter", AUDIT),
         ),
@@ -161,6 +177,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("jobResults", JOBS),
             _g("cellStatus", PLC),
             _g("safetyState", PLC),
+            _g("driveStatus", CANOPEN),
             _g("alarmView", ALARMS),
             # An OPC UA Acknowledge, relayed with the caller's identity session (alarms checks it).
             _g("alarmActions", ALARMS),
@@ -184,6 +201,7 @@ AUTHORITY: tuple[ServiceSpec, ...] = (
             _g("jobOrders", JOBS),
             _g("cellStatus", PLC),
             _g("safetyState", PLC),
+            _g("driveStatus", CANOPEN),
             _g("alarmView", ALARMS),
             _g("alarmActions", ALARMS),
             _g("stop", PLC),

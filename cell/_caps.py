@@ -50,7 +50,8 @@ class SubscriptionServer(schema.common.Subscription.Server):  # type: ignore[mis
         self._task.cancel()
 
 
-async def _push_feed(feed: Feed[Any], push: Callable[[Any], Awaitable[None]]) -> None:
+async def push_feed(feed: Feed[Any], push: Callable[[Any], Awaitable[None]]) -> None:
+    """Push every value of `feed` through `push` until cancelled or the subscriber is gone."""
     try:
         async for value in feed.follow():
             await push(value)
@@ -80,7 +81,7 @@ class SafetyStateServer(schema.safety.SafetyState.Server):  # type: ignore[misc]
         async def push(snapshot: SafetySnapshot) -> None:
             await sink.push(wire.safety_to_wire(snapshot))
 
-        task = self._tasks.create_task(_push_feed(self._feed, push))
+        task = self._tasks.create_task(push_feed(self._feed, push))
         _context.results.subscription = SubscriptionServer(task)
 
 
@@ -101,7 +102,7 @@ class CellStatusServer(schema.cell.CellStatus.Server):  # type: ignore[misc]
         async def push(status: CellStatus) -> None:
             await sink.push(wire.status_to_wire(status))
 
-        task = self._tasks.create_task(_push_feed(self._feed, push))
+        task = self._tasks.create_task(push_feed(self._feed, push))
         _context.results.subscription = SubscriptionServer(task)
 
 

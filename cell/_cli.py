@@ -27,6 +27,11 @@ _RUN_FLAGS = {
     ),
     "mockplc_control": ("--mockplc-control", str, "control socket of the mock PLC (sim)"),
     "mockplc_opcua_port": ("--mockplc-opcua-port", int, "mock PLC OPC UA port (sim default 4841)"),
+    "mockplc_can_port": (
+        "--mockplc-can-port",
+        int,
+        "mock PLC socketcand CAN port (sim default 29536)",
+    ),
 }
 
 

@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import Any
 
 from cell._certs import CertificateError, PlcCertificateStore, read_private_text
+from cell._config_canopen import check_canopen, drive_nodes
+from cell._configerror import ConfigError
 from cell._webtls import WebTlsError, WebTlsUnreadable, check_web_tls_files, is_loopback_host
 
-
-class ConfigError(Exception):
-    """The configuration cannot be used; the message says which key and why."""
+__all__ = ["ConfigError", "drive_nodes"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,8 +98,29 @@ class Settings:
     # Basic256Sha256 "sign_and_encrypt" with its own certificate.
     mockplc_opcua_security: str = "none"
     mockplc_opcua_port: int = 4841
+    # `[mockplc] can_port` (sim): the mock's socketcand-protocol CAN endpoint (socketcand's own
+    # port), on which its simulated CiA 402 drives sit; the CANopen gateway connects to it.
+    mockplc_can_port: int = 29536
     mockplc_control: str = ""
     mockplc_seed: int = 1
+    # `[canopen] interface`: "socketcand" (a socketcand-protocol server over TCP at
+    # `canopen_host`:`canopen_port`; in --sim the mock's, at `mockplc_can_port`) or "socketcan"
+    # (a Linux CAN interface named `canopen_channel`, on the edge PC itself).
+    canopen_interface: str = "socketcand"
+    # `[canopen] channel`: the socketcan interface, or the bus name a socketcand server opens.
+    canopen_channel: str = "can0"
+    canopen_host: str = "127.0.0.1"
+    canopen_port: int = 29536
+    # `[canopen] nodes`: the CiA 402 drives on the bus, "name=node_id" comma-separated.
+    canopen_nodes: str = "conveyor=2,gripper=3"
+    # `[canopen] heartbeat_timeout_ms`: a drive whose heartbeat is older is lost (CiA 301
+    # consumer heartbeat time; the drives produce every 100 ms).
+    canopen_heartbeat_timeout_ms: int = 300
+    # `[canopen] data_age_limit_ms`: a consumer's copy of the drive state older than this reads
+    # as unknown (the gateway re-sends it every 100 ms), as safety snapshots are aged.
+    canopen_data_age_limit_ms: int = 500
+    # `[canopen] sdo_timeout_s`: one SDO request's answer time (canopen retries once).
+    canopen_sdo_timeout_s: float = 0.3
     # `[programs]`: the robot programs the cell may run, by number, with names and cycle times.
     programs: tuple[ProgramSpec, ...] = SIM_PROGRAMS
     approval_expiry_s: int = 600
@@ -169,10 +190,21 @@ _TOML_SECTIONS = {
         "opcua_policy": "plc_opcua_policy",
         "opcua_user_file": "plc_opcua_user_file",
     },
+    "canopen": {
+        "interface": "canopen_interface",
+        "channel": "canopen_channel",
+        "host": "canopen_host",
+        "port": "canopen_port",
+        "nodes": "canopen_nodes",
+        "heartbeat_timeout_ms": "canopen_heartbeat_timeout_ms",
+        "data_age_limit_ms": "canopen_data_age_limit_ms",
+        "sdo_timeout_s": "canopen_sdo_timeout_s",
+    },
     "security": {"allow_unconfined": "security_allow_unconfined"},
     "sim": {"jobs_submit_delay_s": "sim_jobs_submit_delay_s"},
     "mockplc": {
         "opcua_port": "mockplc_opcua_port",
+        "can_port": "mockplc_can_port",
         "control": "mockplc_control",
         "opcua_security": "mockplc_opcua_security",
     },
@@ -375,7 +407,14 @@ def _certificate_users(section: dict[str, Any]) -> str:
 
 
 def _check(settings: Settings) -> None:
-    for name in ("web_port", "opcua_port", "plc_port", "mockplc_opcua_port"):
+    for name in (
+        "web_port",
+        "opcua_port",
+        "plc_port",
+        "mockplc_opcua_port",
+        "mockplc_can_port",
+        "canopen_port",
+    ):
         port = getattr(settings, name)
         if not 0 < port < 65536:
             raise ConfigError(f"{name}: {port} is not a TCP port")
@@ -406,6 +445,7 @@ def _check(settings: Settings) -> None:
         )
     if not 5 <= settings.poll_period_ms <= 1000:
         raise ConfigError(f"poll_period_ms: {settings.poll_period_ms} outside 5..1000")
+    check_canopen(settings)
 
 
 def _check_web_tls(settings: Settings) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cell._authority import ALARMS, APPROVAL, AUDIT, JOBS, MES, PLC, WEB, splice_section
+from cell._authority import ALARMS, APPROVAL, AUDIT, CANOPEN, JOBS, MES, PLC, WEB, splice_section
 
 
 @dataclass(frozen=True, slots=True)
@@ -27,7 +27,8 @@ class OsRow:
     state: tuple[str, ...]
     # Settings fields naming the TCP ports it may bind (on any address: Landlock sees ports).
     bind: tuple[str, ...] = ()
-    # "plc": the PLC's TCP port (Modbus, or the OPC UA endpoint's), the only outbound TCP.
+    # "plc": the PLC's TCP port (Modbus, or the OPC UA endpoint's); "can": the socketcand
+    # server's port (none for a socketcan interface). The only outbound TCP there is.
     connect: tuple[str, ...] = ()
     # Settings fields naming files outside the state folder it may read (config-given paths).
     read_files: tuple[str, ...] = ()
@@ -39,6 +40,8 @@ OS_GRANTS: dict[str, OsRow] = {
     PLC: OsRow(
         "cell-plc", ("opcua/plc-pki",), connect=("plc",), read_files=("plc_opcua_user_file",)
     ),
+    # The CAN bus and nothing else: a socketcand server's port, or a socketcan interface.
+    CANOPEN: OsRow("cell-canopen", ("canopen",), connect=("can",)),
     APPROVAL: OsRow("cell-approval", ("approval",)),
     JOBS: OsRow("cell-jobs", ("jobs",)),
     ALARMS: OsRow("cell-alarms", ("alarms",)),
@@ -64,7 +67,8 @@ def render_markdown() -> str:
     for name, row in OS_GRANTS.items():
         writes = ", ".join(f"`{s}/`" for s in row.state) or "—"
         binds = ", ".join(f"`{b}`" for b in row.bind) or "none"
-        connects = ", ".join("the PLC's port" if c == "plc" else c for c in row.connect) or "none"
+        named = {"plc": "the PLC's port", "can": "the CAN socketcand port"}
+        connects = ", ".join(named.get(c, c) for c in row.connect) or "none"
         reads = ", ".join(f"`{f}`" for f in row.read_files) or "—"
         lines.append(f"| `{name}` | `{row.user}` | {writes} | {binds} | {connects} | {reads} |")
     return "\n".join(lines) + "\n"

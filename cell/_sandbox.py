@@ -127,6 +127,14 @@ def plc_port(settings: Settings) -> int:
     return settings.mockplc_opcua_port
 
 
+def can_port(settings: Settings) -> int:
+    """The TCP port of the CAN link: the socketcand server's (in --sim the mock's); 0 for a
+    socketcan interface, which is no TCP at all."""
+    if settings.canopen_interface != "socketcand":
+        return 0
+    return settings.mockplc_can_port if settings.sim else settings.canopen_port
+
+
 def code_paths(module: str = "", state_dir: str = "") -> list[Path]:
     """The project's package folders (and the running module's own), the NodeSets, Python and
     the import path's folders, but never the working folder or a folder above the state."""
@@ -165,7 +173,8 @@ def service_grants(name: str, settings: Settings, module: str = "") -> ServiceGr
     row = os_row(name)
     state = Path(os.path.abspath(settings.state_dir))
     binds = tuple(sorted({int(getattr(settings, key)) for key in row.bind}))
-    connects = tuple(sorted({plc_port(settings) for peer in row.connect if peer == "plc"}))
+    peers = {"plc": plc_port(settings), "can": can_port(settings)}
+    connects = tuple(sorted({port for peer in row.connect if (port := peers[peer])}))
     extra = [Path(str(getattr(settings, key, ""))) for key in row.read_files]
     reads = code_paths(module or name, settings.state_dir) + [
         Path(os.path.abspath(p)) for p in extra if str(p) not in ("", ".")
@@ -182,10 +191,9 @@ def service_grants(name: str, settings: Settings, module: str = "") -> ServiceGr
 
 def settings_for(name: str, settings: Settings) -> Settings:
     """The settings one service is given: the PLC's address and credentials only to the PLC
-    gateway; the mock PLC's to nobody (the launcher runs it)."""
-    if name == "gateways.plc":
-        return dataclasses.replace(settings, mockplc_control="")
-    return dataclasses.replace(
+    gateway, the CAN bus's only to the CANopen gateway; the mock PLC's to nobody (the launcher
+    runs it)."""
+    plc_hidden = dataclasses.replace(
         settings,
         plc_host="",
         plc_port=0,
@@ -198,6 +206,18 @@ def settings_for(name: str, settings: Settings) -> Settings:
         mockplc_opcua_port=0,
         mockplc_opcua_security="",
     )
+    if name == "gateways.canopen":
+        return plc_hidden
+    can_hidden = dataclasses.replace(
+        settings if name == "gateways.plc" else plc_hidden,
+        canopen_host="",
+        canopen_port=0,
+        canopen_channel="",
+        mockplc_can_port=0,
+    )
+    if name == "gateways.plc":
+        return dataclasses.replace(can_hidden, mockplc_control="")
+    return can_hidden
 
 
 def ensure_state_folders(settings: Settings) -> list[Path]:

@@ -14,6 +14,7 @@ from typing import Any
 import pytest
 
 from cell import Settings
+from cell._authority import AUTHORITY
 from cell.audit import ledger_paths, search, verify
 from tests.conftest import ROOT, RunningCell, start_cell, wait_for
 
@@ -109,8 +110,9 @@ def test_a_signal_stops_everything_within_five_seconds(
     paths = ledger_paths(running_cell.settings.state_dir)
     assert verify(paths.db, paths.key).ok
     actions = [r.action for r in search(paths.db, limit=1000)]
-    assert actions.count("service.start") == 7
-    assert actions.count("service.stop") == 6  # every service but the ledger, which closes last
+    assert actions.count("service.start") == len(AUTHORITY)
+    # Every service but the ledger, which closes last.
+    assert actions.count("service.stop") == len(AUTHORITY) - 1
     assert actions[-1] == "launcher.stop"
 
 

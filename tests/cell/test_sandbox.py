@@ -20,6 +20,7 @@ from typing import Any
 
 import pytest
 
+from cell._authority import AUTHORITY
 from cell._config import Settings
 from cell._sandbox import UnconfinedRefused, confine, settings_for
 from tests.cell_flow import ledger, service_pid
@@ -149,7 +150,7 @@ def _status(pid: int) -> dict[str, str]:
 
 def test_every_live_service_has_no_new_privileges_and_a_seccomp_filter(cell: RunningCell) -> None:
     services: dict[str, Any] = cell.run_info()["services"]  # type: ignore[assignment]
-    assert len(services) == 7
+    assert sorted(services) == sorted(spec.name for spec in AUTHORITY)
     for name, info in services.items():
         status = _status(int(info["pid"]))
         assert status["NoNewPrivs"] == "1", name

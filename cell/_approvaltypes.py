@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 from cell._types import Actor, RobotMode, SafetySnapshot
 
@@ -46,6 +47,18 @@ class ApprovalAction(enum.Enum):
     RESUME_AFTER_TRIP = "resume_after_trip"
     FAULT_RESET = "fault_reset"
     DRIVE_ENABLE = "drive_enable"
+    DRIVE_DISABLE = "drive_disable"
+    DRIVE_FAULT_RESET = "drive_fault_reset"
+
+    @property
+    def drive_action(self) -> bool:
+        """True for the actions that command one drive (its name in the parameters)."""
+        return self in _DRIVE_ACTIONS
+
+
+_DRIVE_ACTIONS = frozenset(
+    {ApprovalAction.DRIVE_ENABLE, ApprovalAction.DRIVE_DISABLE, ApprovalAction.DRIVE_FAULT_RESET}
+)
 
 
 class ApprovalState(enum.Enum):
@@ -77,6 +90,13 @@ class ApprovalRequest:
     runs: int
     requester: Actor
     via: str  # "web", "mes" or "cli"
+    # What the action needs besides the program: {"drive": NAME} for the drive actions.
+    parameters: Mapping[str, str] = field(default_factory=dict)
+
+    @property
+    def drive(self) -> str:
+        """The drive a drive action commands ("" for the other actions)."""
+        return self.parameters.get("drive", "")
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,6 +17,7 @@ from cell import _schema as schema
 from cell import _wire as wire
 from cell._binding import HolderBinding, Recorder, minter_server
 from cell._caps import FeedSubscription, SubscriptionServer, TaskSpawner
+from cell._drivetypes import DriveAction
 from cell._errors import rpc_call
 from cell._feed import Feed
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
@@ -36,6 +37,10 @@ from cell._jobwire import (
 from cell._types import Actor
 
 log = logging.getLogger(__name__)
+
+# A drive's name as `[canopen] nodes` gives it; longer is refused before it is looked up.
+MAX_DRIVE_NAME = 64
+_DRIVE_ACTIONS = {action.value: action for action in DriveAction}
 
 
 # -- server side ----------------------------------------------------------------------------
@@ -76,6 +81,12 @@ class JobOrdersHandler(Protocol):
 
     async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
         """Ask for a robot fault reset behind approval; the result and the approval id."""
+        ...
+
+    async def request_drive_action(
+        self, actor: Actor, action: DriveAction, drive: str
+    ) -> tuple[TransitionResult, str]:
+        """Ask for a drive command behind approval; the result and the approval id."""
         ...
 
 
@@ -203,6 +214,25 @@ class JobOrdersServer(schema.jobs.JobOrders.Server):  # type: ignore[misc]
             result, approval_id = await self._handler.request_fault_reset(who)
         else:
             result = who
+        result_to_wire(result, _context.results.init("result"))
+        _context.results.approvalId = approval_id
+
+    async def requestDriveAction(
+        self, actor: Any, action: str, drive: str, _context: Any, **_: Any
+    ) -> None:
+        """Ask for a drive command behind approval."""
+        who = await self._bound(actor, "requestDriveAction")
+        approval_id = ""
+        kind = _DRIVE_ACTIONS.get(str(action))
+        if not isinstance(who, Actor):
+            result = who
+        elif kind is None:
+            shown = ", ".join(a.value for a in DriveAction)
+            result = invalid(
+                f"unknown drive action {str(action)[:40]!r} (one of {shown})", "action"
+            )
+        else:
+            result, approval_id = await self._handler.request_drive_action(who, kind, str(drive))
         result_to_wire(result, _context.results.init("result"))
         _context.results.approvalId = approval_id
 
@@ -351,6 +381,28 @@ class JobOrdersClient:
             return problem, ""
         request = self._cap.requestFaultReset_request()
         wire.actor_to_wire(actor, request.actor)
+        response = await request.send()
+        return result_from_wire(response.result), str(response.approvalId)
+
+    @rpc_call
+    async def request_drive_action(
+        self, actor: Actor, action: DriveAction, drive: str
+    ) -> tuple[TransitionResult, str]:
+        """Ask for a drive command (enable, disable, fault reset of the drive named `drive`)
+        behind approval; the result and the approval id ("" when refused)."""
+        problem = actor_problem(actor)
+        if problem is not None:
+            return problem, ""
+        if not isinstance(action, DriveAction):
+            return invalid("action must be a DriveAction", "action"), ""
+        if not isinstance(drive, str) or not 0 < len(drive) <= MAX_DRIVE_NAME:
+            return invalid(
+                f"drive must be a drive's name, 1..{MAX_DRIVE_NAME} characters", "drive"
+            ), ""
+        request = self._cap.requestDriveAction_request()
+        wire.actor_to_wire(actor, request.actor)
+        request.action = action.value
+        request.drive = drive
         response = await request.send()
         return result_from_wire(response.result), str(response.approvalId)
 

@@ -11,8 +11,10 @@ from __future__ import annotations
 from collections.abc import AsyncIterator, Iterable
 
 from cell import Actor, Clock, ProgramSpec
+from cell._drivetypes import DriveAction
 from cell._jobtypes import JobOrder, JobStatus, Refusal, Transition, TransitionResult
 from jobs._book import JobBook
+from jobs._driveasks import DriveActionAsker
 from jobs._faultreset import FaultResetAsker
 from jobs._model import known_programs, validate_actor, validate_order, validate_reason
 from jobs._sequencer import Sequencer
@@ -20,6 +22,10 @@ from jobs._sequencer import Sequencer
 _SUBMIT_ONLY = {Transition.STORE, Transition.STORE_AND_START}
 _NO_FAULT_RESETS = TransitionResult(
     Refusal.UNABLE_TO_ACCEPT, "this jobs service was built without fault resets"
+)
+
+_NO_DRIVE_ACTIONS = TransitionResult(
+    Refusal.UNABLE_TO_ACCEPT, "this jobs service was built without drive commands"
 )
 
 
@@ -33,6 +39,7 @@ class JobOrderControl:
         programs: Iterable[ProgramSpec],
         clock: Clock,
         fault_resets: FaultResetAsker | None = None,
+        drive_actions: DriveActionAsker | None = None,
         submit_delay_s: float = 0.0,
     ) -> None:
         self._book = book
@@ -40,6 +47,7 @@ class JobOrderControl:
         self._submit_delay_s = submit_delay_s
         self._sequencer = sequencer
         self._fault_resets = fault_resets
+        self._drive_actions = drive_actions
         # The cell's programs from its settings, number to name; a refusal names them.
         self._programs = {spec.number: spec.name for spec in programs}
         self._clock = clock
@@ -117,6 +125,15 @@ class JobOrderControl:
         if not problem.ok or self._fault_resets is None:
             return problem if not problem.ok else _NO_FAULT_RESETS, ""
         return await self._fault_resets.ask(actor)
+
+    async def request_drive_action(
+        self, actor: Actor, action: DriveAction, drive: str
+    ) -> tuple[TransitionResult, str]:
+        """Ask for a drive command behind approval; the result and the approval id."""
+        problem = validate_actor(actor)
+        if not problem.ok or self._drive_actions is None:
+            return problem if not problem.ok else _NO_DRIVE_ACTIONS, ""
+        return await self._drive_actions.ask(actor, action, drive)
 
     async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
         """The cell was stopped from outside (the console's cell Stop): the job it ran says so."""

@@ -23,6 +23,7 @@ from cell import (
     SafetySnapshot,
     ServiceContext,
     StopClient,
+    drive_nodes,
     mirror_safety,
     mirror_status,
     unknown_safety,
@@ -33,6 +34,7 @@ from cell._jobcaps import JobResultsServer, job_orders_minter
 from jobs._book import JobBook
 from jobs._callers import CallerResolver, GrantedSessionCheck
 from jobs._control import JobOrderControl
+from jobs._driveasks import DriveActionAsker
 from jobs._faultreset import FaultResetAsker
 from jobs._sequencer import Sequencer
 from jobs._store import JobStore
@@ -127,6 +129,9 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
                 context.settings.programs,
                 context.clock,
                 fault_resets=FaultResetAsker(approvals),
+                drive_actions=DriveActionAsker(
+                    approvals, tuple(name for name, _ in drive_nodes(context.settings))
+                ),
                 submit_delay_s=context.settings.sim_jobs_submit_delay_s
                 if context.settings.sim
                 else 0.0,

@@ -43,6 +43,10 @@ def request_to_wire(request: ApprovalRequest, msg: Any) -> None:
     msg.runs = request.runs
     wire.actor_to_wire(request.requester, msg.requester)
     msg.via = request.via
+    params = msg.init("parameters", len(request.parameters))
+    for slot, (key, value) in zip(params, sorted(request.parameters.items()), strict=True):
+        slot.key = key
+        slot.value = value
 
 
 def request_from_wire(msg: Any) -> ApprovalRequest:
@@ -54,6 +58,7 @@ def request_from_wire(msg: Any) -> ApprovalRequest:
         runs=int(msg.runs),
         requester=wire.actor_from_wire(msg.requester),
         via=str(msg.via),
+        parameters={str(p.key): str(p.value) for p in msg.parameters},
     )
 
 

@@ -40,8 +40,12 @@ POLICIES: Mapping[ApprovalAction, ActionPolicy] = {
     ),
     # A robot fault reset (never a safety reset): executed by this service once signed.
     ApprovalAction.FAULT_RESET: ActionPolicy(ApprovalAction.FAULT_RESET, executable=True),
-    # DriveCommand is not granted yet: asking is refused.
+    # Not executed by this service yet: asking is refused.
     ApprovalAction.DRIVE_ENABLE: ActionPolicy(ApprovalAction.DRIVE_ENABLE, executable=False),
+    ApprovalAction.DRIVE_DISABLE: ActionPolicy(ApprovalAction.DRIVE_DISABLE, executable=False),
+    ApprovalAction.DRIVE_FAULT_RESET: ActionPolicy(
+        ApprovalAction.DRIVE_FAULT_RESET, executable=False
+    ),
 }
 
 

@@ -84,12 +84,15 @@ _MIGRATIONS: tuple[tuple[str, ...], ...] = (
         "CREATE TABLE counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL)",
         "INSERT INTO counters (name, value) VALUES ('frame_seq', 0)",
     ),
+    # The drive actions name their drive: {"drive": NAME}.
+    ("ALTER TABLE approvals ADD COLUMN parameters_json TEXT NOT NULL DEFAULT '{}'",),
 )
 
 _COLUMNS = (
     "approval_id, action, job_order_id, program, runs, requester_service, requester_person, "
     "requester_terminal, via, state, requested_at_ns, expires_at_ns, safety_then_json, "
-    "robot_mode_then, decided_by, decided_at_ns, decided_terminal, meaning, comment, reason"
+    "robot_mode_then, decided_by, decided_at_ns, decided_terminal, meaning, comment, reason, "
+    "parameters_json"
 )
 # The fields a transition may set besides the state.
 _DECISION_FIELDS = frozenset(
@@ -134,6 +137,13 @@ def safety_from_json(text: str) -> SafetySnapshot:
     )
 
 
+def _parameters_from_json(text: str) -> dict[str, str]:
+    values = json.loads(text or "{}")
+    if not isinstance(values, dict):
+        return {}
+    return {str(key): str(value) for key, value in values.items()}
+
+
 def _record_from_row(row: tuple[Any, ...]) -> ApprovalRecord:
     return ApprovalRecord(
         approval_id=row[0],
@@ -144,6 +154,7 @@ def _record_from_row(row: tuple[Any, ...]) -> ApprovalRecord:
             runs=row[4],
             requester=Actor(service=row[5], person=row[6], terminal=row[7]),
             via=row[8],
+            parameters=_parameters_from_json(row[20]),
         ),
         state=ApprovalState(row[9]),
         requested_at_ns=row[10],
@@ -175,7 +186,7 @@ class ApprovalStore:
         request = record.request
         self._conn.execute(
             f"INSERT INTO approvals ({_COLUMNS}) VALUES "
-            "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (
                 record.approval_id,
                 request.action.value,
@@ -197,6 +208,7 @@ class ApprovalStore:
                 record.meaning,
                 record.comment,
                 record.reason,
+                json.dumps(dict(request.parameters), sort_keys=True),
             ),
         )
 

@@ -13,9 +13,19 @@ enum ApprovalAction {
   resumeAfterTrip @1;
   # Select and start again after a safety trip aborted the program (the same commands).
   faultReset @2;
-  # Not executable by this version: asking is refused.
+  # Reset the robot controller's fault (FAULT_RESET), never a safety stop.
   driveEnable @3;
-  # Not executable by this version: asking is refused.
+  # Bring one drive (parameter `drive`) to CiA 402 Operation enabled.
+  driveDisable @4;
+  # Take one drive (parameter `drive`) out of Operation enabled.
+  driveFaultReset @5;
+  # Reset one drive's 402 fault or lost heartbeat (parameter `drive`).
+}
+
+struct RequestParameter {
+  # One thing an action needs besides the program, e.g. key `drive`, value `conveyor`.
+  key @0 :Text;
+  value @1 :Text;
 }
 
 enum ApprovalState {
@@ -44,6 +54,8 @@ struct ApprovalRequest {
   # `person` must be a known user whose role may ask.
   via @5 :Text;
   # `web`, `mes` or `cli`.
+  parameters @6 :List(RequestParameter);
+  # `drive` = the drive's name for the drive actions; empty for the others.
 }
 
 struct ApprovalRecord {

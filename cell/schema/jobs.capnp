@@ -167,6 +167,12 @@ interface JobOrders {
   # Ask for a robot fault reset (FAULT_RESET: the robot controller's fault only, never a safety
   # reset) on the actor's behalf. Only asks: the approval service executes it once a second
   # person has signed. `approvalId` names the request when it was accepted.
+  requestDriveAction @8 (actor :Common.Actor, action :Text, drive :Text)
+      -> (result :TransitionResult, approvalId :Text);
+  # Ask for a drive command (`action`: enable, disable or fault_reset) on one drive of the cell
+  # (`drive`: its name in `[canopen] nodes`) on the actor's behalf. Only asks: the approval
+  # service executes it once a person has signed. An unknown action or drive is refused
+  # (invalidRequest, naming the field). `approvalId` names the request when it was accepted.
 }
 
 interface JobResults {

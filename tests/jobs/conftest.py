@@ -28,17 +28,21 @@ from cell import (
     SafetySnapshot,
     Settings,
     StopCause,
+    drive_nodes,
 )
 from cell._approvalcaps import AskResult, LeaseGrant
 from cell._approvaltypes import ApprovalRecord, ApprovalRequest, ApprovalState, LeaseState
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from jobs import JobBook, JobOrderControl, JobStore, Sequencer
+from jobs._driveasks import DriveActionAsker
 
 ACCEPTED = CommandResult(CommandOutcome.ACCEPTED, "")
 OPERATOR = Actor(service="web", person="olga", terminal="console-1")
 MES = Actor(service="gateways.mes", person="mes-line-3", terminal="opc-session-7")
 # The sim cell's programs, 1 pick-and-place .. 6 long-weld.
 PROGRAMS = Settings().programs
+# The sim cell's drives (`[canopen] nodes`).
+DRIVES = tuple(name for name, _ in drive_nodes(Settings()))
 
 
 async def settle(rounds: int = 60) -> None:
@@ -322,7 +326,13 @@ class Harness:
             self.ledger,
         )
         await self.sequencer.__aenter__()
-        self.control = JobOrderControl(self.book, self.sequencer, PROGRAMS, self.clock)
+        self.control = JobOrderControl(
+            self.book,
+            self.sequencer,
+            PROGRAMS,
+            self.clock,
+            drive_actions=DriveActionAsker(self.approvals, DRIVES),
+        )
         await settle()
         return self
 

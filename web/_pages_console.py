@@ -25,7 +25,9 @@ ACTION_TEXT: dict[ApprovalAction, str] = {
     ApprovalAction.RUN_PROGRAM: "Run a program",
     ApprovalAction.RESUME_AFTER_TRIP: "Resume after a safety trip",
     ApprovalAction.FAULT_RESET: "Reset a robot fault",
-    ApprovalAction.DRIVE_ENABLE: "Enable the drives",
+    ApprovalAction.DRIVE_ENABLE: "Enable a drive",
+    ApprovalAction.DRIVE_DISABLE: "Disable a drive",
+    ApprovalAction.DRIVE_FAULT_RESET: "Reset a drive's fault",
 }
 
 # Report by exception: only these job states get the abnormal marker.

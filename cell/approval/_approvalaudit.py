@@ -49,6 +49,8 @@ class ApprovalAudit:
                 "requester_service": request.requester.service,
                 "requester_terminal": request.requester.terminal,
             }
+            if request.action.drive_action:
+                parameters["drive"] = request.drive
         if record is not None:
             parameters["state"] = record.state.value
             parameters["safety_ok_then"] = record.safety_then.ok

@@ -40,13 +40,26 @@ POLICIES: Mapping[ApprovalAction, ActionPolicy] = {
     ),
     # A robot fault reset (never a safety reset): executed by this service once signed.
     ApprovalAction.FAULT_RESET: ActionPolicy(ApprovalAction.FAULT_RESET, executable=True),
-    # Not executed by this service yet: asking is refused.
-    ApprovalAction.DRIVE_ENABLE: ActionPolicy(ApprovalAction.DRIVE_ENABLE, executable=False),
-    ApprovalAction.DRIVE_DISABLE: ActionPolicy(ApprovalAction.DRIVE_DISABLE, executable=False),
+    # Drive commands through gateways.canopen, executed by this service once signed. Enabling a
+    # drive and resetting its fault get four eyes, as the robot fault reset; switching a drive
+    # off must not wait on a second person, yet it is still a signed, recorded request.
+    ApprovalAction.DRIVE_ENABLE: ActionPolicy(ApprovalAction.DRIVE_ENABLE, executable=True),
+    ApprovalAction.DRIVE_DISABLE: ActionPolicy(
+        ApprovalAction.DRIVE_DISABLE, executable=True, four_eyes=False
+    ),
     ApprovalAction.DRIVE_FAULT_RESET: ActionPolicy(
-        ApprovalAction.DRIVE_FAULT_RESET, executable=False
+        ApprovalAction.DRIVE_FAULT_RESET, executable=True
     ),
 }
+# Actions executed by this service at signing (no lease): their request names no program.
+SIGNED_COMMANDS = frozenset(
+    {
+        ApprovalAction.FAULT_RESET,
+        ApprovalAction.DRIVE_ENABLE,
+        ApprovalAction.DRIVE_DISABLE,
+        ApprovalAction.DRIVE_FAULT_RESET,
+    }
+)
 
 
 def check_request(
@@ -55,14 +68,30 @@ def check_request(
     policies: Mapping[ApprovalAction, ActionPolicy],
     programs: frozenset[int],
     roles_of: Callable[[str], frozenset[Role] | None],
+    drives: frozenset[str] = frozenset(),
 ) -> str:
-    """Why a request cannot be accepted, or "" (`roles_of` gives an enabled user's roles now)."""
+    """Why a request cannot be accepted, or "" (`roles_of` gives an enabled user's roles now;
+    `drives` are the cell's drives by name)."""
     policy = policies.get(request.action)
     if policy is None or not policy.executable:
         return f"{request.action.value} cannot be approved and executed by this version"
-    if request.action is ApprovalAction.FAULT_RESET:
+    if request.action.drive_action:
+        if set(request.parameters) != {"drive"}:
+            return f"{request.action.value} names its drive and nothing else (parameter drive)"
+        if request.drive not in drives:
+            known = ", ".join(sorted(drives)) or "none configured"
+            shown = request.drive[:MAX_TEXT]
+            return f"{shown!r} is not one of the cell's drives ({known})"
+    elif request.parameters:
+        return f"{request.action.value} takes no parameters"
+    if request.action in SIGNED_COMMANDS:
         if request.program or request.runs != 1:
-            return "a fault reset names no program and runs once (program 0, runs 1)"
+            words = (
+                "a fault reset"
+                if request.action is ApprovalAction.FAULT_RESET
+                else "a drive command"
+            )
+            return f"{words} names no program and runs once (program 0, runs 1)"
     elif request.program not in programs:
         known = ", ".join(str(p) for p in sorted(programs))
         return f"program {request.program} is not one of this cell's programs ({known})"

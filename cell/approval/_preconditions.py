@@ -25,16 +25,17 @@ def positively_stopped(safety: SafetySnapshot, status: CellStatus, since_ns: int
     )
 
 
-def alarm_precondition(alarms: ActiveAlarms | None) -> str:
+def alarm_precondition(alarms: ActiveAlarms | None, forgiven: frozenset[str] = frozenset()) -> str:
     """Why the alarms forbid setting the cell moving now, or "" when they do not.
 
     A latched alarm holds the cell until a person resets it (DESIGN §7, §8), whatever the PLC
     says: an e-stop released and reset at the cell still needs its alarm reset in the console,
     as the record that someone looked. Unknown (the alarms service not reachable) holds too.
+    The alarms keyed in `forgiven` do not hold (a drive's own alarms, for its fault reset).
     """
     if alarms is None:
         return "the alarm state is unknown (the alarms service cannot be reached)"
-    latched = [alarm for alarm in alarms if alarm.latched]
+    latched = [alarm for alarm in alarms if alarm.latched and alarm.key not in forgiven]
     if not latched:
         return ""
     named = "; ".join(f"{alarm.text} ({alarm.key})" for alarm in latched)

@@ -1,8 +1,10 @@
 """What a restart of the approval service does with the requests it finds.
 
 A request still pending waits on (or expires, when its time is up); whatever was approved or
-executing turns `failed`, so an approval cannot execute twice across a crash. When a lease was
-running, its cycle may still run with nobody left to stop it: the service sends a STOP first.
+executing turns `failed`, so an approval cannot execute twice across a crash (a drive command
+that was executing is never sent again; whether it reached the drive, the drive board shows).
+When a lease was running, its cycle may still run with nobody left to stop it: the service sends
+a STOP first.
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ async def recover(
         )
         if failed is None:
             continue
-        if record.state is ApprovalState.EXECUTING:
+        # A drive command runs no cycle: failing it is all (it is never sent again).
+        if record.state is ApprovalState.EXECUTING and not record.request.action.drive_action:
             interrupted_running.append(record.approval_id)
         await audit.entry_quietly(
             "approval.abandoned",

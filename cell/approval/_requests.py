@@ -11,7 +11,8 @@ turns whatever was approved or executing into `failed`.
 
 `ApprovalService` wires the parts: the policy of each action (`_approvalpolicy`), the state
 machine and expiry (`_approvalstates`), the signatures (`_signing`), fault resets
-(`_faultreset`), what a restart does (`_recovery`) and the ledger entries (`_approvalaudit`).
+(`_faultreset`), drive commands (`_drivecommands`, checked by `_drivechecks`), what a restart
+does (`_recovery`) and the ledger entries (`_approvalaudit`).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from cell._approvaltypes import (
     Signature,
 )
 from cell._clock import Clock
+from cell._drivetypes import DriveBoard
 from cell._feed import Feed
 from cell._runtime import ServiceTasks
 from cell._types import CellStatus, SafetySnapshot
@@ -42,6 +44,7 @@ from cell.approval._accounts import normalize_user_name
 from cell.approval._approvalaudit import ApprovalAudit
 from cell.approval._approvalpolicy import POLICIES, ActionPolicy, check_request
 from cell.approval._approvalstates import ApprovalStates
+from cell.approval._drivecommands import DriveCommands, DrivePort
 from cell.approval._faultreset import FaultReset
 from cell.approval._frames import CommandPort, FrameIssuer
 from cell.approval._identity import LEDGER_DOWN, IdentityService, Recorder
@@ -101,6 +104,8 @@ class ApprovalService:
         timings: Mapping[int, ProgramTiming] | None = None,
         guard_policy: GuardPolicy | None = None,
         frames: FrameIssuer | None = None,
+        drives: Feed[DriveBoard] | None = None,
+        drive_port: DrivePort | None = None,
     ) -> None:
         self._store = store
         self._identity = identity
@@ -127,6 +132,25 @@ class ApprovalService:
         self._group: asyncio.TaskGroup | None = None
         self._tasks: ServiceTasks | None = None
         self._leases: LeaseRegistry | None = None
+        # The drive board as gateways.canopen shows it (None: the cell has no drives); its drives
+        # are the ones the settings name, whatever the gateway says.
+        self._drives = drives
+        self._drive_names = (
+            frozenset(d.name for d in drives.latest.drives) if drives else frozenset()
+        )
+        self._drive_commands = DriveCommands(
+            store=store,
+            execution=self._states,
+            port=drive_port,
+            frames=self._frames,
+            safety=safety,
+            status=status,
+            alarms=alarms,
+            drives=drives,
+            cycle_running=lambda: self._leases is not None and self._leases.covers_motion(),
+            audit=self._audit,
+            policy=self._lease_policy,
+        )
         self._fault_reset = FaultReset(
             store=store,
             execution=self._states,
@@ -150,6 +174,7 @@ class ApprovalService:
             audit=self._audit,
             mint=self._mint,
             fault_reset=self._fault_reset,
+            drive_commands=self._drive_commands,
         )
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -234,9 +259,8 @@ class ApprovalService:
             policies=self._policies,
             programs=self._programs,
             roles_of=self._identity.requester_roles,
-        ) or request_precondition(
-            request.action, self._safety.latest, self._status.latest, self._alarms.latest
-        )
+            drives=self._drive_names,
+        ) or self._request_precondition(request)
         if why_not:
             self._states.counts["refused"] += 1
             await self._audit.entry_quietly(
@@ -265,6 +289,15 @@ class ApprovalService:
         await self._states.notify()
         ticket = _Ticket(self, record.approval_id)
         return AskOutcome(True, "waiting for approval", record.approval_id, ticket)
+
+    def _request_precondition(self, request: ApprovalRequest) -> str:
+        """Why the cell cannot take the request now, or "" (checked again at signing and at
+        execution)."""
+        if request.action.drive_action:
+            return self._drive_commands.precondition(request)
+        return request_precondition(
+            request.action, self._safety.latest, self._status.latest, self._alarms.latest
+        )
 
     async def ticket(self, approval_id: str) -> _Ticket | None:
         """A ticket for an existing request."""

@@ -1,7 +1,8 @@
 """The `cell.approval` process: identity, requests, signatures and leases behind capabilities.
 
-It holds CellCommand, SafetyState, CellStatus and its AuditWriter from the launcher and serves
-ApprovalRequests (to jobs), ApprovalDesk, Identity and UserAdmin (to web). The logic lives in
+It holds CellCommand, SafetyState, CellStatus, DriveCommand, DriveStatus and its AuditWriter
+from the launcher and serves ApprovalRequests (to jobs), ApprovalDesk, Identity and UserAdmin
+(to web). The logic lives in
 plain classes (`IdentityService`, `UserAdminService`, `ApprovalService`); this module only wires
 them to the grants and the databases under `<state_dir>/approval/`.
 """
@@ -24,7 +25,10 @@ from cell._approvalcaps import (
 from cell._authority import relayed_by
 from cell._caps import CellCommandClient
 from cell._clock import Clock
-from cell._config import ProgramSpec
+from cell._config import ProgramSpec, drive_nodes
+from cell._drivecaps import DriveCommandClient
+from cell._drivemirror import mirror_drives
+from cell._drivetypes import DriveAction, DriveBoard
 from cell._errors import CapabilityError, CapabilityRevoked
 from cell._feed import Feed
 from cell._mirror import mirror_alarms, mirror_safety, mirror_status, unknown_safety
@@ -86,6 +90,31 @@ class _GrantedCommandPort:
             return await self._client.execute(kind, frame, program)
 
 
+class _GrantedDrivePort:
+    """DriveCommand through the grant, re-granted once when the CANopen gateway was restarted."""
+
+    def __init__(self, grants: Grants, clock: Clock) -> None:
+        self._grants = grants
+        self._clock = clock
+        self._client = DriveCommandClient(grants.raw("driveCommand"))
+
+    async def execute(self, action: DriveAction, frame: CommandFrame, name: str) -> CommandResult:
+        """Send one drive command; raises CapabilityError when the gateway cannot be reached."""
+        try:
+            return await self._client.execute(action, frame, name)
+        except CapabilityRevoked:
+            # Refused by the launcher's wrapper before it reached the gateway: sending it once
+            # more through a fresh grant cannot command the drive twice. It goes as it was
+            # decided, so a deadline that passes meanwhile gets it rejected as late.
+            remaining_s = max(0.1, (frame.deadline_ns - self._clock.monotonic_ns()) / 1e9)
+            try:
+                cap = await asyncio.wait_for(self._grants.regrant("driveCommand"), remaining_s)
+            except TimeoutError as err:
+                raise CapabilityError("the CANopen gateway is not back yet") from err
+            self._client = DriveCommandClient(cap)
+            return await self._client.execute(action, frame, name)
+
+
 def program_timings(programs: Iterable[ProgramSpec]) -> dict[int, ProgramTiming]:
     """What a lease needs to know of each configured program: its cycle time and how it stops."""
     return {
@@ -141,6 +170,12 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
     # The alarm list: unknown (None) until the alarms service, which starts after this one, is up.
     alarms: Feed[ActiveAlarms | None] = Feed(None)
     context.tasks.create_task(mirror_alarms(context.grants, alarms, clock))
+    drives: Feed[DriveBoard] = Feed(
+        DriveBoard.unknown(drive_nodes(settings), "", "nothing heard from gateways.canopen yet")
+    )
+    context.tasks.create_task(
+        mirror_drives(context.grants, drives, clock, settings.canopen_data_age_limit_ms)
+    )
     record = context.recorder()
     hasher = sim_hasher() if settings.sim else default_hasher()
     identity_store = IdentityStore(
@@ -168,6 +203,8 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             programs=tuple(spec.number for spec in settings.programs),
             expiry_s=settings.approval_expiry_s,
             timings=program_timings(settings.programs),
+            drives=drives,
+            drive_port=_GrantedDrivePort(context.grants, clock),
         ) as approvals:
             log.info(
                 "approval service up",

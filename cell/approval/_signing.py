@@ -18,6 +18,7 @@ from cell._alarmcaps import ActiveAlarms
 from cell._approvaltypes import (
     ApprovalAction,
     ApprovalRecord,
+    ApprovalRequest,
     ApprovalState,
     Decision,
     Signature,
@@ -32,9 +33,12 @@ from cell.approval._approvalpolicy import (
     MAX_TEXT,
     REVOKE_ROLES,
     SIGN_ROLES,
+    SIGNED_COMMANDS,
     ActionPolicy,
 )
 from cell.approval._approvalstates import ApprovalStates, clock_text
+from cell.approval._drivechecks import DRIVE_COMMAND
+from cell.approval._drivecommands import DriveCommands
 from cell.approval._faultreset import FaultReset
 from cell.approval._identity import LEDGER_DOWN, IdentityService
 from cell.approval._leases import CycleLease
@@ -62,6 +66,7 @@ class Signing:
         audit: ApprovalAudit,
         mint: Callable[[ApprovalRecord, str, str], CycleLease],
         fault_reset: FaultReset,
+        drive_commands: DriveCommands,
     ) -> None:
         self._store = store
         self._identity = identity
@@ -75,6 +80,7 @@ class Signing:
         # Mints the lease of an approval (approver, terminal); called holding the states' lock.
         self._mint = mint
         self._fault_reset = fault_reset
+        self._drive_commands = drive_commands
 
     async def sign(self, approval_id: str, signature: Signature) -> Decision:
         """Verify a signature and decide the request, or say why not (and ledger the refusal)."""
@@ -152,7 +158,7 @@ class Signing:
                         f"four-eyes: {person} asked for this, so another person must approve it",
                         record,
                     )
-                why_not = self._precondition(record.request.action)
+                why_not = self._precondition(record.request)
                 if why_not:
                     return await refuse(
                         "precondition",
@@ -197,25 +203,32 @@ class Signing:
                 decided_terminal=terminal,
             )
             assert stored is not None  # the lock is held and the state was pending
-            reset = False
+            command = False
             if stored.state is ApprovalState.APPROVED:
-                reset = stored.request.action is ApprovalAction.FAULT_RESET
-                if not reset:
+                command = stored.request.action in SIGNED_COMMANDS
+                if not command:
                     self._mint(stored, person, terminal)
                 self._states.counts["approved"] += 1
             else:
                 self._states.counts["rejected"] += 1
         await self._states.notify()
-        if reset:
+        if command and stored.request.action is ApprovalAction.FAULT_RESET:
             outcome = await self._fault_reset.execute(stored, person, terminal)
             settled = self._store.get(approval_id) or stored
             return Decision(True, f"{stored.state.value}; fault reset {outcome}", settled)
+        if command:
+            outcome = await self._drive_commands.execute(stored, person, terminal)
+            settled = self._store.get(approval_id) or stored
+            words = f"drive {stored.request.drive} {DRIVE_COMMAND[stored.request.action].value}"
+            return Decision(True, f"{stored.state.value}; {words} {outcome}", settled)
         return Decision(True, stored.state.value, stored)
 
-    def _precondition(self, action: ApprovalAction) -> str:
-        """Why the cell is not ready for `action` now (at signing), or ""."""
+    def _precondition(self, request: ApprovalRequest) -> str:
+        """Why the cell is not ready for the request's action now (at signing), or ""."""
+        if request.action.drive_action:
+            return self._drive_commands.precondition(request)
         safety, status, alarms = self._safety.latest, self._status.latest, self._alarms.latest
-        return signing_precondition(action, safety, status, alarms)
+        return signing_precondition(request.action, safety, status, alarms)
 
     async def revoke_lease(
         self, lease_id: str, lease: CycleLease | None, signature: Signature

@@ -34,6 +34,7 @@ from cell import (
     StopCause,
 )
 from cell._alarmcaps import ActiveAlarms
+from cell._drivetypes import Cia402State, DriveAction, DriveBoard, DriveSnapshot, NmtState
 from cell.approval import (
     POLICIES,
     ActionPolicy,
@@ -190,6 +191,54 @@ class FakePort:
         return result
 
 
+def healthy_drive(name: str, node_id: int, **changes: object) -> DriveSnapshot:
+    """A drive the gateway hears: present, heartbeat fresh, operational, switched on."""
+    drive = DriveSnapshot(
+        name=name,
+        node_id=node_id,
+        present=True,
+        nmt=NmtState.OPERATIONAL,
+        state=Cia402State.SWITCHED_ON,
+        statusword=0x0023,
+        heartbeat_fresh=True,
+        heartbeat_age_ms=40,
+    )
+    return dataclasses.replace(drive, **changes)  # type: ignore[arg-type]
+
+
+def drive_board(revision: int = 1, **drives: DriveSnapshot) -> DriveBoard:
+    """The sim cell's board (conveyor 2, gripper 3), both healthy unless given."""
+    conveyor = drives.get("conveyor", healthy_drive("conveyor", 2))
+    gripper = drives.get("gripper", healthy_drive("gripper", 3))
+    return DriveBoard(
+        revision=revision,
+        drives=(conveyor, gripper),
+        bus_up=True,
+        source="test",
+        checked_at_mono_ns=1,
+    )
+
+
+class FakeDrivePort:
+    """Stands in for gateways.canopen's DriveCommand: logs every command, answers as told."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[DriveAction, CommandFrame, str]] = []
+        self.answer = CommandResult(CommandOutcome.ACCEPTED, "done")
+        self.raises: Exception | None = None
+
+    async def execute(self, action: DriveAction, frame: CommandFrame, name: str) -> CommandResult:
+        self.calls.append((action, frame, name))
+        if self.raises is not None:
+            raise self.raises
+        return self.answer
+
+    @property
+    def sent(self) -> list[tuple[DriveAction, str]]:
+        """The commands sent, in order: (action, drive)."""
+        return [(action, name) for action, _, name in self.calls]
+
+
 @dataclasses.dataclass
 class Cell:
     """The outside world of one approval service under test."""
@@ -202,6 +251,9 @@ class Cell:
     tmp_path: Path
     # The alarm list the approval service sees; None: the alarms service cannot be reached.
     alarms: Feed[ActiveAlarms | None] = dataclasses.field(default_factory=lambda: Feed(()))
+    # The drive board; the service is given it only when a test opens it with `drives=True`.
+    drives: Feed[DriveBoard] = dataclasses.field(default_factory=lambda: Feed(drive_board()))
+    drive_port: FakeDrivePort = dataclasses.field(default_factory=FakeDrivePort)
 
     async def trip(self) -> None:
         """Someone presses the e-stop: safety not ok; the PLC aborts the program."""
@@ -277,8 +329,10 @@ def open_approvals(
     policies: Mapping[ApprovalAction, ActionPolicy] = POLICIES,
     timings: Mapping[int, ProgramTiming] | None = None,
     programs: tuple[int, ...] = PROGRAMS,
+    drives: bool = False,
 ) -> ApprovalService:
-    """An approval service over the cell's fakes and the approvals database in its folder."""
+    """An approval service over the cell's fakes and the approvals database in its folder;
+    with `drives`, it sees the cell's drive board and commands its drives."""
     return ApprovalService(
         store=ApprovalStore(cell.tmp_path / "approvals.sqlite3"),
         identity=identity,
@@ -293,6 +347,8 @@ def open_approvals(
         lease_policy=LeasePolicy(),
         timings=timings,
         alarms=cell.alarms,
+        drives=cell.drives if drives else None,
+        drive_port=cell.drive_port if drives else None,
     )
 
 

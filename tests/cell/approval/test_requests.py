@@ -96,9 +96,10 @@ async def test_an_operator_may_ask_while_the_door_is_open(
             "a fault reset names no program and runs once (program 0, runs 1)",
         ),
         (
-            run_request(action=ApprovalAction.DRIVE_ENABLE),
-            "drive_enable cannot be approved and executed by this version",
+            run_request(action=ApprovalAction.DRIVE_ENABLE, program=0, runs=1),
+            "drive_enable names its drive and nothing else (parameter drive)",
         ),
+        (run_request(parameters={"drive": "conveyor"}), "run_program takes no parameters"),
         (run_request(job_order_id="x" * 500), "at most 128 characters"),
     ],
 )

@@ -2,19 +2,22 @@
 the cycles its run has done.
 
 A lease dies on a safety trip (an unknown or stale safety state included), a mode change, a
-robot fault, the robot stopping by itself, its N cycles done, expiry, or a lost keep-alive. The
-lifetime comes from the program's cycle time and does not run while the cycle is held (the expiry
-moves on by the time held); the keep-alive deadline starts once the holder has the lease. Cycles
-are counted from the PLC's 16-bit cycle counter, which it resets at START, in readings taken after
-the START only.
+drive problem (the drive state unknown included: fail closed), a robot fault, the robot
+stopping by itself, its N cycles done, expiry, or a lost keep-alive. The lifetime comes from
+the program's cycle time and does not run while the cycle is held (the expiry moves on by the
+time held); the keep-alive deadline starts once the holder has the lease. Cycles are counted
+from the PLC's 16-bit cycle counter, which it resets at START, in readings taken after the
+START only.
 """
 
 from __future__ import annotations
 
 from cell._clock import Clock
+from cell._drivetypes import DriveBoard
 from cell._feed import Feed
 from cell._types import CellMode, CellStatus, CommandKind, SafetySnapshot
 from cell.approval._leaseterms import LeaseEnd
+from cell.approval._preconditions import drive_problems
 
 _U16 = 0xFFFF
 _U16_HALF = 0x8000
@@ -141,6 +144,7 @@ class LeaseConditions:
         cycles_allowed: int,
         cycles: CycleCounter,
         lifetime: LeaseLifetime,
+        drives: Feed[DriveBoard] | None = None,
     ) -> None:
         self._clock = clock
         self._safety = safety
@@ -149,6 +153,7 @@ class LeaseConditions:
         self._cycles_allowed = cycles_allowed
         self._cycles = cycles
         self._lifetime = lifetime
+        self._drives = drives
         self._seen_running = False
 
     def verdict(self, *, run_accepted: bool, commanding: bool) -> tuple[LeaseEnd, str] | None:
@@ -166,6 +171,10 @@ class LeaseConditions:
         mode_then = self._mode_at_approval
         if safety.mode is not CellMode.AUTO or safety.mode is not mode_then:
             return LeaseEnd.MODE_CHANGE, f"mode changed ({mode_then.value} to {safety.mode.value})"
+        if self._drives is not None:
+            problems = drive_problems(self._drives.latest)
+            if problems:
+                return LeaseEnd.DRIVE_PROBLEM, "drive problem: " + "; ".join(problems)
         if run_accepted:
             self._cycles.count(status)
             if self._cycles.done >= self._cycles_allowed:

@@ -4,7 +4,8 @@ A lease is minted when a request is approved and is bound to it: program P, at m
 one `run`, a lifetime from the program's cycle time (N x cycle x margin + an allowance, time
 held not counted), and a keep-alive its holder must send at least every second. It dies on a
 safety trip (an unknown or stale safety state included), a mode change, expiry, revocation,
-3 s without keep-alive, a robot fault, or when the N cycles are done (the service counts
+3 s without keep-alive, a robot fault, a drive problem (a drive missing, silent, faulted, not
+operational, or the drive state unknown), or when the N cycles are done (the service counts
 CellStatus.cycle_count itself and stops the cycle). A dead lease refuses every command.
 
 This module holds the lease itself: what its holder sees, its commands and how it ends. What it
@@ -22,6 +23,7 @@ from typing import Any
 from cell._alarmcaps import ActiveAlarms
 from cell._approvaltypes import LeaseInfo, LeaseState
 from cell._clock import Clock
+from cell._drivetypes import DriveBoard
 from cell._feed import Feed
 from cell._types import (
     CellStatus,
@@ -67,6 +69,7 @@ class CycleLease:
         policy: LeasePolicy,
         timing: ProgramTiming | None = None,
         alarms: Feed[ActiveAlarms | None] | None = None,
+        drives: Feed[DriveBoard] | None = None,
     ) -> None:
         self._grant = grant
         self._clock = clock
@@ -80,6 +83,7 @@ class CycleLease:
         self.cycles_allowed = request.runs
         self._timing = timing or ProgramTiming()
         self._alarms = alarms
+        self._drives = drives
         lifetime_ns = round(policy.lifetime_s(request.runs, self._timing.cycle_s) * 1e9)
         self._lifetime = LeaseLifetime(clock, lifetime_ns, policy.keepalive_timeout_s)
         self._stop_note = ""
@@ -109,6 +113,7 @@ class CycleLease:
             cycles_allowed=self.cycles_allowed,
             cycles=self._cycles,
             lifetime=self._lifetime,
+            drives=drives,
         )
         self._stop = StopDecision(
             self.lease_id,
@@ -193,7 +198,8 @@ class CycleLease:
 
     def _precondition(self) -> str:
         alarms = self._alarms.latest if self._alarms is not None else ()
-        return cell_precondition(self._safety.latest, self._status.latest, alarms)
+        drives = self._drives.latest if self._drives is not None else None
+        return cell_precondition(self._safety.latest, self._status.latest, alarms, drives)
 
     async def run(self) -> CommandResult:
         """Select the approved program and start it; at most once per lease."""
@@ -381,9 +387,11 @@ class CycleLease:
     # -- the watcher -----------------------------------------------------------------------
 
     async def watch(self) -> None:
-        """Watch safety, mode, cycles and time until the lease dies; then wind it down."""
+        """Watch safety, mode, drives, cycles and time until the lease dies; then wind it
+        down."""
         safety_updates = aiter(self._safety.follow())
         status_updates = aiter(self._status.follow())
+        drive_updates = aiter(self._drives.follow()) if self._drives is not None else None
         waits: dict[str, asyncio.Future[Any]] = {}
         try:
             while self.alive:
@@ -398,6 +406,8 @@ class CycleLease:
                     waits["safety"] = asyncio.ensure_future(anext(safety_updates))
                 if "status" not in waits:
                     waits["status"] = asyncio.ensure_future(anext(status_updates))
+                if "drives" not in waits and drive_updates is not None:
+                    waits["drives"] = asyncio.ensure_future(anext(drive_updates))
                 if "ended" not in waits:
                     waits["ended"] = asyncio.ensure_future(self._ended.wait())
                 timer = asyncio.ensure_future(

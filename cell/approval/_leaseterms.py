@@ -50,6 +50,7 @@ class LeaseEnd(enum.Enum):
     KEEPALIVE_LOST = "keepalive_lost"
     CYCLE_LIMIT = "cycle_limit"
     ROBOT_FAULT = "robot_fault"
+    DRIVE_PROBLEM = "drive_problem"
     STOPPED_OUTSIDE = "stopped_outside"
     FINISHED = "finished"
     COMMAND_FAILED = "command_failed"

@@ -1,5 +1,5 @@
 """Whether the cell may be set moving, or its robot fault reset, now: pure judgements on the
-latest safety snapshot, cell status and active alarms.
+latest safety snapshot, cell status, active alarms and drive board.
 
 Each answers "" when the cell may, or a sentence naming the first condition that is not met. The
 same checks run when a request is asked for, when it is signed and when its lease runs, so a
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from cell._alarmcaps import ActiveAlarms
 from cell._approvaltypes import ApprovalAction
+from cell._drivetypes import DriveBoard
 from cell._types import CellMode, CellStatus, SafetySnapshot
 
 
@@ -42,11 +43,37 @@ def alarm_precondition(alarms: ActiveAlarms | None, forgiven: frozenset[str] = f
     return f"a latched alarm is not reset: {named}; reset it on the Alarms page first"
 
 
+def drive_problems(board: DriveBoard) -> tuple[str, ...]:
+    """Why the drives hold the cell, one sentence each; empty when every drive is healthy.
+
+    A board the service cannot trust (the gateway silent, the bus down) holds it too: its
+    drives read as unknown, and the reason says so rather than call each one missing. A drive
+    that is healthy but disabled holds nothing: the PLC coordinates the conveyor.
+    """
+    if not board.bus_up:
+        why = board.detail or "no drive state from gateways.canopen"
+        return (f"the drive state is unknown ({why})",)
+    return board.problems()
+
+
+def drives_precondition(board: DriveBoard | None) -> str:
+    """Why the drives forbid setting the cell moving now, or "" (None: the cell has none)."""
+    if board is None:
+        return ""
+    problems = drive_problems(board)
+    if not problems:
+        return ""
+    return "the drives hold the cell: " + "; ".join(problems)
+
+
 def cell_precondition(
-    safety: SafetySnapshot, status: CellStatus, alarms: ActiveAlarms | None = ()
+    safety: SafetySnapshot,
+    status: CellStatus,
+    alarms: ActiveAlarms | None = (),
+    drives: DriveBoard | None = None,
 ) -> str:
     """Why the cell may not be set moving now (at request, signing and run), or "" when it
-    may."""
+    may (`drives` None: the cell has no drives)."""
     if not safety.ok:
         reasons = "; ".join(reason.text for reason in safety.reasons) or "unknown"
         return f"safety is not ok ({reasons})"
@@ -58,7 +85,7 @@ def cell_precondition(
         return "remote commands are not enabled at the robot (CMD_ENABLED)"
     if status.faulted:
         return f"the robot is faulted (code {status.robot_fault_code})"
-    return alarm_precondition(alarms)
+    return drives_precondition(drives) or alarm_precondition(alarms)
 
 
 def fault_reset_precondition(
@@ -88,13 +115,14 @@ def request_precondition(
     safety: SafetySnapshot,
     status: CellStatus,
     alarms: ActiveAlarms | None,
+    drives: DriveBoard | None = None,
 ) -> str:
     """Why the cell cannot take a request for `action` now, or "" (checked again at
     signing and at execution). A run is asked for only once safety is ok (the jobs
-    service waits for that), so only the alarms are checked here for one."""
+    service waits for that), so only the drives and the alarms are checked here for one."""
     if action is ApprovalAction.FAULT_RESET:
         return fault_reset_precondition(safety, status, alarms)
-    return alarm_precondition(alarms)
+    return drives_precondition(drives) or alarm_precondition(alarms)
 
 
 def signing_precondition(
@@ -102,8 +130,9 @@ def signing_precondition(
     safety: SafetySnapshot,
     status: CellStatus,
     alarms: ActiveAlarms | None,
+    drives: DriveBoard | None = None,
 ) -> str:
     """Why the cell is not ready for `action` now (at signing), or ""."""
     if action is not ApprovalAction.FAULT_RESET:
-        return cell_precondition(safety, status, alarms)
+        return cell_precondition(safety, status, alarms, drives)
     return fault_reset_precondition(safety, status, alarms)

@@ -175,6 +175,7 @@ class ApprovalService:
             mint=self._mint,
             fault_reset=self._fault_reset,
             drive_commands=self._drive_commands,
+            drives=drives,
         )
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -296,7 +297,11 @@ class ApprovalService:
         if request.action.drive_action:
             return self._drive_commands.precondition(request)
         return request_precondition(
-            request.action, self._safety.latest, self._status.latest, self._alarms.latest
+            request.action,
+            self._safety.latest,
+            self._status.latest,
+            self._alarms.latest,
+            self._drives.latest if self._drives is not None else None,
         )
 
     async def ticket(self, approval_id: str) -> _Ticket | None:
@@ -405,6 +410,7 @@ class ApprovalService:
             policy=self._lease_policy,
             timing=self._timings.get(record.request.program),
             alarms=self._alarms,
+            drives=self._drives,
         )
         self._registry.add(lease)
         return lease

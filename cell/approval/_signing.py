@@ -24,6 +24,7 @@ from cell._approvaltypes import (
     Signature,
 )
 from cell._clock import Clock
+from cell._drivetypes import DriveBoard
 from cell._feed import Feed
 from cell._types import CellStatus, SafetySnapshot
 from cell.approval._accounts import normalize_user_name
@@ -67,6 +68,7 @@ class Signing:
         mint: Callable[[ApprovalRecord, str, str], CycleLease],
         fault_reset: FaultReset,
         drive_commands: DriveCommands,
+        drives: Feed[DriveBoard] | None = None,
     ) -> None:
         self._store = store
         self._identity = identity
@@ -81,6 +83,7 @@ class Signing:
         self._mint = mint
         self._fault_reset = fault_reset
         self._drive_commands = drive_commands
+        self._drives = drives
 
     async def sign(self, approval_id: str, signature: Signature) -> Decision:
         """Verify a signature and decide the request, or say why not (and ledger the refusal)."""
@@ -228,7 +231,8 @@ class Signing:
         if request.action.drive_action:
             return self._drive_commands.precondition(request)
         safety, status, alarms = self._safety.latest, self._status.latest, self._alarms.latest
-        return signing_precondition(request.action, safety, status, alarms)
+        drives = self._drives.latest if self._drives is not None else None
+        return signing_precondition(request.action, safety, status, alarms, drives)
 
     async def revoke_lease(
         self, lease_id: str, lease: CycleLease | None, signature: Signature

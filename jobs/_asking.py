@@ -1,6 +1,7 @@
 """Asking for approval: a job's start or resume goes to a person, through the approval service.
 
-Nobody is asked while the cell is not safe (they could not approve). A request asked before a
+Nobody is asked while the cell is not safe, or while the drives hold it (they could not
+approve). A request asked before a
 restart of either service is followed again rather than asked twice, so the desk does not show
 it twice; a request the job no longer wants (it was updated, revoked, stopped) is withdrawn.
 """
@@ -11,10 +12,11 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from cell import CapabilityError, Clock, Feed, SafetySnapshot
+from cell import CapabilityError, Clock, DriveBoard, Feed, SafetySnapshot
 from cell._approvaltypes import ApprovalAction, ApprovalRequest, ApprovalState
 from cell._jobtypes import JobState, JobSubstate
 from jobs._book import JobBook
+from jobs._drivehold import drive_problems
 from jobs._machine import CellMove
 from jobs._model import JOBS_ACTOR, InterruptCause, JobRecord, via_for
 from jobs._ports import ApprovalPort, LeasePort, TicketPort
@@ -47,6 +49,7 @@ class ApprovalAsker:
         waits: Waits,
         leases: Leases,
         set_phase: Callable[[str], None],
+        drives: Feed[DriveBoard] | None = None,
     ) -> None:
         self._book = book
         self._approvals = approvals
@@ -55,6 +58,8 @@ class ApprovalAsker:
         self._waits = waits
         self._leases = leases
         self._set_phase = set_phase
+        self._drives = drives
+        self._told_drives: dict[str, str] = {}  # job id -> the drive problems it was told of
         self._refollow: dict[str, str] = {}  # job id -> approval id asked before a restart
         self._ask_not_before_ns = 0
         self.asked = 0
@@ -89,6 +94,18 @@ class ApprovalAsker:
             self._set_phase(f"job {job_order_id}: waiting for safety to be ok")
             await self._waits.until_change()
             return None
+        # Nor while the drives hold the cell (the approval service would refuse it): the job is
+        # told once why it waits, and asks as soon as the drives are back.
+        problems = drive_problems(self._drives.latest) if self._drives is not None else ()
+        if problems:
+            said = "; ".join(problems)
+            self._set_phase(f"job {job_order_id}: waiting for the drives ({said})")
+            if self._told_drives.get(job_order_id) != said:
+                self._told_drives[job_order_id] = said
+                self._book.note(job_order_id, "waiting_for_drives", f"waits: {said}")
+            await self._waits.until_change()
+            return None
+        self._told_drives.pop(job_order_id, None)
         wait_s = (self._ask_not_before_ns - self._clock.monotonic_ns()) / 1e9
         if wait_s > 0:
             await self._waits.until_change(wait_s)

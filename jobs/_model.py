@@ -42,6 +42,7 @@ class InterruptCause(enum.Enum):
     NONE = ""
     HELD = "held"  # paused by a person; the cycle lease still stands
     SAFETY_TRIP = "safety_trip"  # the safety state went not ok while it ran
+    DRIVE_PROBLEM = "drive_problem"  # a drive went missing, silent, faulted or unknown
     LEASE_LOST = "lease_lost"  # the lease died (expiry, revocation, keep-alive, fault)
     PROGRAM_STOPPED = "program_stopped"  # the robot program stopped on its own, or a hold failed
     RESTART = "restart"  # the jobs service restarted while the job ran

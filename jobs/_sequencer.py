@@ -3,9 +3,10 @@
 It takes the job that has the cell's attention (`_choosing`), asks the approval service for a
 cycle lease (`_asking`), runs the program through that lease (`_runs`), has its runs and parts
 counted from the PLC's counters (`_count_keeper`, by the rule of `_counting`), and ends the job
-when the planned runs are done. A safety trip suspends the job and voids the lease; a lease that
-dies otherwise suspends it too; resuming either needs a fresh approval. Stop and Abort go
-straight to the cell's Stop capability (`_stopping`) and never wait for the sequencer.
+when the planned runs are done. A safety trip suspends the job and voids the lease; so does a
+drive problem (a drive missing, silent, faulted, or the drive state unknown), which also stops
+the cycle; a lease that dies otherwise suspends it too; resuming needs a fresh approval. Stop
+and Abort go straight to the cell's Stop capability (`_stopping`) and never wait for the sequencer.
 
 Counting outlives running: a program run stays counted after its job is suspended or ended,
 until the PLC reports the robot stopped, and no approval is asked while it is, so the next
@@ -26,13 +27,14 @@ from collections.abc import Coroutine
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from cell import Actor, CellStatus, Clock, Feed, SafetySnapshot
+from cell import Actor, CellStatus, Clock, DriveBoard, Feed, SafetySnapshot
 from cell._jobtypes import JobState, JobSubstate, Refusal, Transition, TransitionResult
 from jobs._asking import RETRY_S, ApprovalAsker
 from jobs._audit_pump import pump_audit
 from jobs._book import JobBook
 from jobs._choosing import next_job, waiting_behind, window_wait_s
 from jobs._count_keeper import CountKeeper, CountStatistics
+from jobs._drivehold import drive_problems
 from jobs._machine import CellMove
 from jobs._model import JOBS_ACTOR, InterruptCause, JobRecord
 from jobs._ports import ApprovalPort, AuditRecorder, LeasePort, StopPort
@@ -80,9 +82,12 @@ class Sequencer:
         status: Feed[CellStatus],
         clock: Clock,
         audit: AuditRecorder,
+        drives: Feed[DriveBoard] | None = None,
     ) -> None:
         self._book = book
         self._safety = safety
+        # The drive board as gateways.canopen shows it; None: the cell has no drives.
+        self._drives = drives
         self._status = status
         self._clock = clock
         self._audit = audit
@@ -91,7 +96,7 @@ class Sequencer:
         self._stop_cell = CellStop(stop, clock, self._spawn)
         self._leases = Leases(clock, self._waits, self._wake)
         self._asker = ApprovalAsker(
-            book, approvals, safety, clock, self._waits, self._leases, self._set_phase
+            book, approvals, safety, clock, self._waits, self._leases, self._set_phase, drives
         )
         self._counter = CountKeeper(book, status, clock, on_close=self._wake.set)
         self._active: Run | None = None
@@ -117,6 +122,8 @@ class Sequencer:
         self._counter.recover()
         self._spawn(self._counter.follow())
         self._spawn(self._follow(self._safety))
+        if self._drives is not None:
+            self._spawn(self._follow(self._drives))
         self._spawn(self._follow(self._status, only_while_counting=True))
         self._spawn(pump_audit(self._book, self._audit, self._clock, self._audit_idle))
         self._main_task = self._spawn(self._main())
@@ -584,6 +591,20 @@ class Sequencer:
                 CellMove.SUSPENDED,
                 f"safety trip: {reasons}; resuming needs a fresh approval",
                 cause=InterruptCause.SAFETY_TRIP,
+            )
+            return
+        problems = drive_problems(self._drives.latest) if self._drives is not None else ()
+        if problems:
+            # As a safety trip: the approval service voids the lease itself, and nothing more
+            # goes through it; unlike one, the PLC does not stop the robot for it, so we do.
+            run.void = True
+            said = "; ".join(problems)
+            outcome = await self._stop_cell(JOBS_ACTOR, f"job {job_order_id}: {said}"[:200])
+            self._book.move(
+                job_order_id,
+                CellMove.SUSPENDED,
+                f"drive problem: {said} (cell stop {outcome}); resuming needs a fresh approval",
+                cause=InterruptCause.DRIVE_PROBLEM,
             )
             return
         record = self._book.live(job_order_id)

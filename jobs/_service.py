@@ -1,7 +1,8 @@
 """The `jobs` service process: the job store, the sequencer, and JobOrders/JobResults served.
 
-It holds ApprovalRequests, CellStatus, SafetyState, Stop and its AuditWriter, nothing that can
-move the robot by itself: starting or resuming a job only asks a person to approve it.
+It holds ApprovalRequests, CellStatus, SafetyState, DriveStatus, Stop and its AuditWriter,
+nothing that can move the robot by itself: starting or resuming a job only asks a person to
+approve it.
 """
 
 from __future__ import annotations
@@ -18,12 +19,14 @@ from cell import (
     CapabilityRevoked,
     CellStatus,
     CommandResult,
+    DriveBoard,
     Exports,
     Feed,
     SafetySnapshot,
     ServiceContext,
     StopClient,
     drive_nodes,
+    mirror_drives,
     mirror_safety,
     mirror_status,
     unknown_safety,
@@ -110,6 +113,16 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
     )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
+    drives: Feed[DriveBoard] = Feed(
+        DriveBoard.unknown(
+            drive_nodes(context.settings), "", "nothing heard from gateways.canopen yet"
+        )
+    )
+    context.tasks.create_task(
+        mirror_drives(
+            context.grants, drives, context.clock, context.settings.canopen_data_age_limit_ms
+        )
+    )
     record = context.recorder()
     with JobStore(store_path(context.settings.state_dir)) as store:
         book = JobBook(store, context.clock, safety=safety)
@@ -122,6 +135,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
             status,
             context.clock,
             context.recorder(),
+            drives=drives,
         ) as sequencer:
             control = JobOrderControl(
                 book,

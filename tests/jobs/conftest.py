@@ -32,6 +32,7 @@ from cell import (
 )
 from cell._approvalcaps import AskResult, LeaseGrant
 from cell._approvaltypes import ApprovalRecord, ApprovalRequest, ApprovalState, LeaseState
+from cell._drivetypes import Cia402State, DriveBoard, DriveSnapshot, NmtState
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from jobs import JobBook, JobOrderControl, JobStore, Sequencer
 from jobs._driveasks import DriveActionAsker
@@ -121,6 +122,35 @@ def order(job_order_id: str = "J-1", **changes: object) -> JobOrder:
     """A valid job order."""
     base = JobOrder(job_order_id=job_order_id, program=1, runs_planned=3, name="brackets")
     return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
+
+
+def drive(name: str, node_id: int, **changes: object) -> DriveSnapshot:
+    """A healthy drive (present, heard, operational, switched on) unless changed."""
+    healthy = DriveSnapshot(
+        name=name,
+        node_id=node_id,
+        present=True,
+        nmt=NmtState.OPERATIONAL,
+        state=Cia402State.SWITCHED_ON,
+        statusword=0x0023,
+        heartbeat_fresh=True,
+        heartbeat_age_ms=40,
+    )
+    return dataclasses.replace(healthy, **changes)  # type: ignore[arg-type]
+
+
+def drive_board(revision: int = 1, **drives: DriveSnapshot) -> DriveBoard:
+    """The sim cell's drive board (conveyor 2, gripper 3), healthy unless given."""
+    return DriveBoard(
+        revision=revision,
+        drives=(
+            drives.get("conveyor", drive("conveyor", 2)),
+            drives.get("gripper", drive("gripper", 3)),
+        ),
+        bus_up=True,
+        source="test",
+        checked_at_mono_ns=1,
+    )
 
 
 class FakeLease:
@@ -303,6 +333,7 @@ class Harness:
         self.clock = clock
         self.safety: Feed[SafetySnapshot] = Feed(safe())
         self.status: Feed[CellStatus] = Feed(cell_status(1, running=False))
+        self.drives: Feed[DriveBoard] = Feed(drive_board())
         self.approvals = FakeApprovals()
         self.stop = FakeStop()
         self.ledger = FakeLedger()
@@ -324,6 +355,7 @@ class Harness:
             self.status,
             self.clock,
             self.ledger,
+            drives=self.drives,
         )
         await self.sequencer.__aenter__()
         self.control = JobOrderControl(

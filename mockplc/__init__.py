@@ -1,12 +1,16 @@
 """Mock cell PLC: real Modbus TCP and OPC UA servers over a simulated robot cell, with faults.
 
-Implements the register map and handshake of DESIGN §4.1. Imports nothing of the supervisor.
+Implements the register map and handshake of DESIGN §4.1 and, over a socketcand endpoint, two
+simulated CiA 402 drives on CANopen (DESIGN §4.2). Imports nothing of the supervisor.
 """
 
+from mockplc._canbus import CanFace
+from mockplc._canjournal import CanJournalEntry, FrameKind
 from mockplc._cell import SimulatedCell
 from mockplc._celltypes import (
     CommandRecord,
     CommandSource,
+    DriveReadiness,
     FieldInputs,
     ImageFaults,
     LocalStartOutcome,
@@ -29,15 +33,19 @@ from mockplc._docs import (
     render_reference,
     render_register_table,
 )
-from mockplc._faults import (
-    FAULT_SPECS,
-    FaultError,
-    FaultKind,
-    FaultParam,
-    FaultSpec,
-    fault_spec,
-    parse_fault_args,
+from mockplc._drive402 import STATUSWORDS, State402
+from mockplc._drives import (
+    DRIVE_NAMES,
+    DRIVES,
+    EDS_PATH,
+    DriveSnapshot,
+    DriveSpec,
+    NmtState,
+    error_register_for,
 )
+from mockplc._faultargs import fault_spec, parse_fault_args
+from mockplc._faulttable import FAULT_SPECS
+from mockplc._faulttypes import FaultError, FaultKind, FaultParam, FaultSpec
 from mockplc._journal import JOURNAL_CAPACITY, CommandJournal, JournalEntry
 from mockplc._plc import ControlReply, MockPlc, MockPlcConfig, MockPlcStatistics
 from mockplc._programs import PROGRAMS, ProgramSpec
@@ -60,15 +68,24 @@ from mockplc._registers import (
     SafetyBit,
     StopCause,
 )
+from mockplc._socketcand import DEFAULT_BUS_NAME, DEFAULT_CAN_PORT, SocketcandServer
 
 __all__ = [
+    "DEFAULT_BUS_NAME",
+    "DEFAULT_CAN_PORT",
+    "DRIVES",
+    "DRIVE_NAMES",
+    "EDS_PATH",
     "FAULT_SPECS",
     "JOURNAL_CAPACITY",
     "MAP_VERSION_VALUE",
     "PROGRAMS",
     "REGISTER_COUNT",
     "REGISTER_MAP",
+    "STATUSWORDS",
     "UNIT_ID",
+    "CanFace",
+    "CanJournalEntry",
     "Command",
     "CommandJournal",
     "CommandRecord",
@@ -78,11 +95,15 @@ __all__ = [
     "ControlReply",
     "ControlUnavailableError",
     "ConveyorState",
+    "DriveReadiness",
+    "DriveSnapshot",
+    "DriveSpec",
     "FaultError",
     "FaultKind",
     "FaultParam",
     "FaultSpec",
     "FieldInputs",
+    "FrameKind",
     "GripperState",
     "ImageFaults",
     "JournalEntry",
@@ -90,6 +111,7 @@ __all__ = [
     "MockPlc",
     "MockPlcConfig",
     "MockPlcStatistics",
+    "NmtState",
     "OperatingMode",
     "PartSensor",
     "PlcState",
@@ -104,9 +126,12 @@ __all__ = [
     "SafetyResetOutcome",
     "ScanResult",
     "SimulatedCell",
+    "SocketcandServer",
+    "State402",
     "StopCause",
     "SupervisorRequests",
     "default_control_path",
+    "error_register_for",
     "fault_spec",
     "parse_fault_args",
     "render_fault_table",

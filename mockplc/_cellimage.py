@@ -12,7 +12,13 @@ import enum
 from collections.abc import Iterable
 
 from mockplc._cellstate import U16, CellState, Run
-from mockplc._celltypes import ALL_DOORS_CLOSED, ALL_ESTOPS_HEALTHY, ImageFaults, OperatingMode
+from mockplc._celltypes import (
+    ALL_DOORS_CLOSED,
+    ALL_ESTOPS_HEALTHY,
+    DriveReadiness,
+    ImageFaults,
+    OperatingMode,
+)
 from mockplc._registers import (
     MAP_VERSION_VALUE,
     STATUS_BLOCK_END,
@@ -79,6 +85,20 @@ class ImageRendering(CellState):
         )
 
     def _process_outputs(self) -> tuple[GripperState, ConveyorState, PartSensor]:
+        gripper, conveyor, sensors = self._cycle_outputs()
+        # The cycle goes on whatever the drives do (the mock has no drive interlock); the state
+        # registers say what the drives make of it: the conveyor moves only when its drive is
+        # enabled, and a faulted or missing drive reads as a fault.
+        conveyor_drive = self._inputs.conveyor_drive
+        if conveyor_drive is DriveReadiness.FAULT:
+            conveyor = ConveyorState.FAULT
+        elif conveyor_drive is not DriveReadiness.ENABLED:
+            conveyor = ConveyorState.STOPPED
+        if self._inputs.gripper_drive is DriveReadiness.FAULT:
+            gripper = GripperState.FAULT
+        return gripper, conveyor, sensors
+
+    def _cycle_outputs(self) -> tuple[GripperState, ConveyorState, PartSensor]:
         if self._run is Run.IDLE:
             return GripperState.OPEN, ConveyorState.STOPPED, PartSensor.INFEED
         moving = self._run is Run.RUNNING

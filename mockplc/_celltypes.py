@@ -27,6 +27,17 @@ class OperatingMode(enum.StrEnum):
     T2 = "t2"
 
 
+class DriveReadiness(enum.StrEnum):
+    """What the PLC reads of a CANopen drive's state: enabled, not enabled, or faulted.
+
+    A drive that is missing from the bus reads as a fault, as its contacts would.
+    """
+
+    NOT_ENABLED = "not-enabled"
+    ENABLED = "enabled"
+    FAULT = "fault"
+
+
 @dataclass(frozen=True, slots=True)
 class FieldInputs:
     """The physical inputs the PLC reads each scan: buttons, switches, sensors."""
@@ -40,6 +51,9 @@ class FieldInputs:
     part_sensor_flip: int = 0
     # Safety signals toggling right now; the reset button refuses while any of them chatters.
     chattering: tuple[str, ...] = ()
+    # The drives as they boot: present, not enabled. The conveyor runs only when enabled.
+    conveyor_drive: DriveReadiness = DriveReadiness.NOT_ENABLED
+    gripper_drive: DriveReadiness = DriveReadiness.NOT_ENABLED
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,7 +15,9 @@ from typing import NoReturn
 
 from mockplc._control import ControlUnavailableError, default_control_path, request_control
 from mockplc._docs import render_reference
-from mockplc._faults import FAULT_SPECS, FaultError, args_from_words, fault_spec
+from mockplc._faultargs import args_from_words, fault_spec
+from mockplc._faulttable import FAULT_SPECS
+from mockplc._faulttypes import FaultError
 from mockplc._opcua_security import MockOpcUaSecurity, MockSecurityError, read_user_file
 from mockplc._plc import MockPlc, MockPlcConfig
 

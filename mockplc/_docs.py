@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from mockplc._cell import PROGRAMS
-from mockplc._faults import FAULT_SPECS, FaultParam, ParamType
+from mockplc._faulttable import FAULT_SPECS
+from mockplc._faulttypes import FaultParam, ParamType
 from mockplc._opcua import NAMESPACE_URI, OBJECT_NAME, OPCUA_VARIABLES
 from mockplc._registers import REGISTER_MAP
 

@@ -7,21 +7,17 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-from mockplc._cell import CellEvent, CommandRecord, SimulatedCell
+from mockplc._canbus import CanFace
+from mockplc._cell import CellEvent, CommandRecord, FieldInputs, SimulatedCell
 from mockplc._control import ControlServer
-from mockplc._faults import (
-    FaultError,
-    FaultKind,
-    FaultState,
-    FaultValue,
-    fault_spec,
-    parse_fault_args,
-)
+from mockplc._faultargs import fault_spec, parse_fault_args
+from mockplc._faults import FaultState
+from mockplc._faulttypes import FaultError, FaultKind, FaultValue
 from mockplc._journal import (
     JOURNAL_CAPACITY,
     STATUS_JOURNAL_ENTRIES,
@@ -31,10 +27,12 @@ from mockplc._journal import (
 from mockplc._opcua import OpcUaFace
 from mockplc._opcua_security import MockOpcUaSecurity
 from mockplc._proxy import FaultProxy
-from mockplc._registers import decode_points
+from mockplc._registers import ConveyorState, Reg, decode_points
 from mockplc._server import ModbusFace, bound_port, build_modbus_server
+from mockplc._socketcand import DEFAULT_BUS_NAME
 
 _log = logging.getLogger("mockplc")
+CONTROL_OPS = ("inject", "clear", "status", "journal", "drives", "can-journal")
 # The internal pymodbus server is only ever reached through the proxy on the same host.
 _INTERNAL_HOST = "127.0.0.1"
 
@@ -55,6 +53,10 @@ class MockPlcConfig:
     opcua_security: MockOpcUaSecurity | None = None
     # How many journal entries are kept; older ones are dropped, the index keeps counting.
     journal_capacity: int = JOURNAL_CAPACITY
+    # None: the simulated drives run on the mock's own bus only; else the socketcand port
+    # (0: any free port) on `address`, and the bus name its clients open.
+    can_port: int | None = None
+    can_bus_name: str = DEFAULT_BUS_NAME
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,6 +110,7 @@ class MockPlc:
         self._faults = FaultState()
         self._cell = SimulatedCell(boot_s=monotonic(), seed=self._config.seed)
         self._face = ModbusFace(self._faults.exception_for_request)
+        self._can: CanFace | None = None
         self._proxy: FaultProxy | None = None
         self._opcua: OpcUaFace | None = None
         self._opcua_proxy: FaultProxy | None = None
@@ -147,6 +150,23 @@ class MockPlc:
         """The OPC UA endpoint URL, None when not served."""
         address = self.opcua_address
         return None if address is None else f"opc.tcp://{address[0]}:{address[1]}/"
+
+    @property
+    def can_address(self) -> tuple[str, int] | None:
+        """The socketcand endpoint (host, bound port), None when not served."""
+        return None if self._can is None else self._can.address
+
+    @property
+    def can_bus_name(self) -> str:
+        """The CAN bus name socketcand clients open."""
+        return self._config.can_bus_name
+
+    @property
+    def can(self) -> CanFace:
+        """The simulated drives, their bus and its journal."""
+        if self._can is None:
+            raise RuntimeError("the mock PLC is not running")
+        return self._can
 
     @property
     def control_path(self) -> Path | None:
@@ -189,6 +209,13 @@ class MockPlc:
     async def _run(self) -> None:
         # Each resource is released in reverse order even when releasing another one fails.
         async with contextlib.AsyncExitStack() as resources:
+            self._can = CanFace(
+                host=self._config.address,
+                port=self._config.can_port,
+                bus_name=self._config.can_bus_name,
+            )
+            resources.push_async_callback(self._can.aclose)
+            await self._can.start()
             # One scan before listening, so the very first read sees a valid image.
             self._scan_once()
             server = build_modbus_server(self._face, _INTERNAL_HOST, 0)
@@ -265,15 +292,26 @@ class MockPlc:
             self._scan_once()
             await self._show()
 
+    def _inputs(self, now_s: float) -> FieldInputs:
+        inputs = self._faults.field_inputs(now_s)
+        if self._can is None:
+            return inputs
+        conveyor, gripper = self._can.readiness()
+        return replace(inputs, conveyor_drive=conveyor, gripper_drive=gripper)
+
     def _scan_once(self) -> None:
         now_s = self._monotonic()
         result = self._cell.scan(
             now_s,
             self._face.supervisor_requests(),
-            self._faults.field_inputs(now_s),
+            self._inputs(now_s),
             self._faults.image_faults(),
         )
         self._face.publish(self._faults.published_status(result.status), result.speed_override_pct)
+        if self._can is not None:
+            # The cell's own image (not a garbage one published over it) runs the conveyor.
+            running = result.status[Reg.CONVEYOR_STATE] == ConveyorState.RUNNING
+            self._can.follow_cell(running)
         self._scans += 1
         for record in result.commands:
             self._journal_record(record, now_s)
@@ -322,14 +360,22 @@ class MockPlc:
         return {
             "modbus": {"address": host, "port": port, "unit": 1},
             "opcua": None if opcua is None else {"endpoint": self.opcua_endpoint},
+            "can": self._can_status(),
             "faults": self.active_faults(),
             "registers": decode_points(self._face.snapshot()),
+            "drives": [drive.to_json() for drive in self.can.snapshots()],
             "statistics": asdict(self.statistics()),
             "journal": {
                 "total": self._journal.total,
                 "newest": [e.to_json() for e in self._journal.newest(STATUS_JOURNAL_ENTRIES)],
             },
         }
+
+    def _can_status(self) -> dict[str, object] | None:
+        address = self.can_address
+        if address is None:
+            return None
+        return {"address": address[0], "port": address[1], "bus": self.can_bus_name}
 
     def journal(self, since: int = 0) -> tuple[JournalEntry, ...]:
         """The journal entries with an index above `since` that are still kept, oldest first."""
@@ -362,7 +408,7 @@ class MockPlc:
         now_s = self._monotonic()
         fields: dict[str, object] = {"kind": kind, **parsed}
         if spec.kind is FaultKind.SAFETY_RESET:
-            outcome = self._cell.press_safety_reset(self._faults.field_inputs(now_s))
+            outcome = self._cell.press_safety_reset(self._inputs(now_s))
             if not outcome.accepted:
                 causes = list(outcome.remaining_causes)
                 _log.info("safety reset refused", extra={"fields": {"causes": causes}})
@@ -383,6 +429,7 @@ class MockPlc:
             self._log_events(self._cell.raise_robot_fault(int(parsed["code"])))
         else:
             self._faults.activate(spec, parsed, now_s)
+            self._apply_drive_faults()
         self._sense(now_s)
         await self._show()
         if spec.kind is FaultKind.DROP_LINK:
@@ -411,9 +458,7 @@ class MockPlc:
         # The safety PLC sees an input change at once, so even an e-stop cleared again before
         # the next scan has latched its trip, as the real (mechanically latching) button would;
         # and a client reads the effect of an injection without waiting for the next scan.
-        result = self._cell.sense(
-            now_s, self._faults.field_inputs(now_s), self._faults.image_faults()
-        )
+        result = self._cell.sense(now_s, self._inputs(now_s), self._faults.image_faults())
         self._face.publish(self._faults.published_status(result.status), result.speed_override_pct)
         self._log_events(result.events)
 
@@ -441,7 +486,12 @@ class MockPlc:
         _log.info("all faults cleared", extra={"fields": {"kinds": kinds}})
         return ControlReply(True, detail={"cleared": kinds})
 
+    def _apply_drive_faults(self) -> None:
+        if self._can is not None:
+            self._can.apply_faults(self._faults.active())
+
     async def _after_clear(self) -> None:
+        self._apply_drive_faults()
         self._sense(self._monotonic())
         await self._show()
         if not self._faults.link_faults().link_down:
@@ -471,6 +521,18 @@ class MockPlc:
                     return (await self.clear(kind)).to_json()
                 case "status":
                     return {"ok": True, **self.status()}
+                case "drives":
+                    return {"ok": True, "drives": [d.to_json() for d in self.can.snapshots()]}
+                case "can-journal":
+                    since = request.get("since", 0)
+                    if not isinstance(since, int) or isinstance(since, bool) or since < 0:
+                        return {"ok": False, "error": "'since' must be a non-negative integer"}
+                    entries = self.can.journal_since(since)
+                    return {
+                        "ok": True,
+                        "entries": [entry.to_json() for entry in entries],
+                        "next": self.can.journal.total,
+                    }
                 case "journal":
                     since = request.get("since", 0)
                     if not isinstance(since, int) or isinstance(since, bool) or since < 0:
@@ -483,7 +545,7 @@ class MockPlc:
                 case _:
                     return {
                         "ok": False,
-                        "error": f"unknown op {op!r} (known: inject, clear, status, journal)",
+                        "error": f"unknown op {op!r} (known: {', '.join(CONTROL_OPS)})",
                     }
         except FaultError as err:
             return {"ok": False, "error": str(err)}

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from mockplc import FAULT_SPECS, FaultError, FaultKind, OperatingMode, PartSensor
-from mockplc._faults import FaultState, args_from_words, fault_spec, parse_fault_args
+from mockplc._faultargs import args_from_words, fault_spec, parse_fault_args
+from mockplc._faults import FaultState
 
 
 def test_every_kind_has_a_spec() -> None:

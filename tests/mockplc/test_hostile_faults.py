@@ -9,7 +9,7 @@ import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from mockplc import MockPlc, Reg, RobotMode
-from mockplc._faults import MODBUS_EXCEPTION_CODES, WRONG_LENGTH_VARIANTS
+from mockplc._faulttypes import MODBUS_EXCEPTION_CODES, WRONG_LENGTH_VARIANTS
 from mockplc._proxy import bend_read_answer
 
 from .conftest import UNIT, wait_until

@@ -55,9 +55,9 @@ async def start_mock_plc(
 
 
 def mock_plc_ports(settings: Settings) -> list[int]:
-    """The TCP ports the mock serves: Modbus, and OPC UA when the gateway uses it."""
+    """The TCP ports the mock serves: Modbus, socketcand, and OPC UA when the gateway uses it."""
     # The mock serves OPC UA only when the gateway uses it: asyncua costs ~0.7 s CPU to start.
-    ports = [settings.plc_port]
+    ports = [settings.plc_port, settings.mockplc_can_port]
     if settings.plc_protocol == "opcua":
         ports.append(settings.mockplc_opcua_port)
     return ports
@@ -79,6 +79,8 @@ def mock_plc_argv(settings: Settings, python: str) -> list[str]:
         settings.plc_host,
         "--port",
         str(settings.plc_port),
+        "--can-port",
+        str(settings.mockplc_can_port),
         *opcua_args,
         "--control",
         control,

@@ -24,7 +24,8 @@ def console_url(settings: Settings) -> str:
 
 
 def endpoints(settings: Settings) -> dict[str, object]:
-    """Where the cell answers: the console, the MES endpoint, the PLC, the mock's control."""
+    """Where the cell answers: the console, the MES endpoint, the PLC, the drives' CAN bus (sim),
+    the mock's control."""
     return {
         "web": console_url(settings),
         "opcua": f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}",
@@ -33,6 +34,15 @@ def endpoints(settings: Settings) -> dict[str, object]:
             "host": settings.plc_host,
             "port": settings.plc_port,
         },
+        # The simulated drives' CAN bus, served by the mock over socketcand (sim only).
+        "can": {
+            "interface": "socketcand",
+            "host": settings.plc_host,
+            "port": settings.mockplc_can_port,
+            "channel": "can0",
+        }
+        if settings.sim
+        else None,
         "mockplc_control": (settings.mockplc_control or default_mockplc_control())
         if settings.sim
         else None,

@@ -20,6 +20,7 @@ from mockplc._faulttable import FAULT_SPECS
 from mockplc._faulttypes import FaultError
 from mockplc._opcua_security import MockOpcUaSecurity, MockSecurityError, read_user_file
 from mockplc._plc import MockPlc, MockPlcConfig
+from mockplc._socketcand import DEFAULT_BUS_NAME, DEFAULT_CAN_PORT
 
 _log = logging.getLogger("mockplc")
 _USAGE_ERROR = 2
@@ -136,6 +137,19 @@ def _build_parser() -> _Parser:
         metavar="FILE",
         help="accept only this user (file mode 0600: name on line 1, password on line 2)",
     )
+    serve.add_argument(
+        "--can-port",
+        type=_port,
+        default=DEFAULT_CAN_PORT,
+        help=f"socketcand port of the simulated drives' CAN bus (0: any free; default "
+        f"{DEFAULT_CAN_PORT})",
+    )
+    serve.add_argument(
+        "--can-bus",
+        default=DEFAULT_BUS_NAME,
+        metavar="NAME",
+        help=f"the bus name socketcand clients open (default {DEFAULT_BUS_NAME})",
+    )
     serve.add_argument("--seed", type=int, default=0, help="seed of the part-yield generator")
     serve.add_argument("--scan-ms", type=int, default=10, help="PLC scan period in ms")
     serve.add_argument("--log-level", default="info", choices=("debug", "info", "warning"))
@@ -169,6 +183,24 @@ def _build_parser() -> _Parser:
     )
     with_control(journal)
 
+    drives = commands.add_parser(
+        "drives", help="print the simulated drives' NMT and CiA 402 states as JSON"
+    )
+    with_control(drives)
+
+    can_journal = commands.add_parser(
+        "can-journal",
+        help="print the frames the drives received, one JSON object per line",
+    )
+    can_journal.add_argument(
+        "--since",
+        type=_index,
+        default=0,
+        metavar="N",
+        help="only the entries with an index above N (default 0: every entry kept)",
+    )
+    with_control(can_journal)
+
     commands.add_parser("kinds", help="list fault kinds and their arguments")
     commands.add_parser("docs", help="print the generated reference tables (markdown)")
     return parser
@@ -190,6 +222,9 @@ async def _serve(config: MockPlcConfig) -> None:
         }
         if plc.opcua_endpoint is not None:
             ready["opcua_endpoint"] = plc.opcua_endpoint
+        if plc.can_address is not None:
+            ready["can_address"], ready["can_port"] = plc.can_address
+            ready["can_bus"] = plc.can_bus_name
         if plc.opcua_certificate is not None:
             ready["opcua_certificate"] = str(plc.opcua_certificate)
         _log.info("ready", extra={"fields": ready})
@@ -212,6 +247,8 @@ def _run_serve(ns: argparse.Namespace) -> int:
         return _fail("--address must name an interface (127.0.0.1 unless you mean otherwise)")
     if ns.scan_ms < 1:
         return _fail("--scan-ms must be at least 1")
+    if not ns.can_bus or len(ns.can_bus) > 16 or not ns.can_bus.isprintable() or " " in ns.can_bus:
+        return _fail("--can-bus must be 1..16 printable characters without spaces")
     try:
         security = _opcua_security(ns)
     except (MockSecurityError, OSError) as err:
@@ -226,6 +263,8 @@ def _run_serve(ns: argparse.Namespace) -> int:
         control_path=ns.control,
         opcua_port=ns.opcua_port,
         opcua_security=security,
+        can_port=ns.can_port,
+        can_bus_name=ns.can_bus,
     )
     try:
         asyncio.run(_serve(config))
@@ -320,6 +359,20 @@ def _run_journal(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _run_drives(ns: argparse.Namespace) -> int:
+    print(json.dumps(_ask(ns.control, {"op": "drives"}).get("drives"), indent=2))
+    return 0
+
+
+def _run_can_journal(ns: argparse.Namespace) -> int:
+    entries = _ask(ns.control, {"op": "can-journal", "since": ns.since}).get("entries")
+    if not isinstance(entries, list):
+        raise ControlUnavailableError(f"the mock PLC at {ns.control} sent no CAN journal")
+    for entry in entries:
+        print(json.dumps(entry))
+    return 0
+
+
 def _run_kinds(ns: argparse.Namespace) -> int:
     for spec in FAULT_SPECS:
         print(f"{spec.usage():40} {spec.doc}")
@@ -337,6 +390,8 @@ _COMMANDS = {
     "clear": _run_clear,
     "status": _run_status,
     "journal": _run_journal,
+    "drives": _run_drives,
+    "can-journal": _run_can_journal,
     "kinds": _run_kinds,
     "docs": _run_docs,
 }

@@ -109,6 +109,7 @@ def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings
         opcua_port=free_port(),
         plc_port=free_port(),
         mockplc_opcua_port=free_port(),
+        mockplc_can_port=free_port(),
         mockplc_control=str(control_dir / "control.sock"),
         plc_protocol=plc_protocol,
         plc_data_age_limit_ms=500,

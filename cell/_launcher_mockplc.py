@@ -32,6 +32,12 @@ async def start_mock_plc(
             f"cannot start the mock PLC: {settings.plc_host}:{settings.plc_port} "
             "is already in use (another cell running? use --plc-port)"
         )
+    if port_open(settings.plc_host, settings.mockplc_can_port):
+        raise MockPlcStartError(
+            f"cannot start the mock PLC: its CAN port {settings.plc_host}:"
+            f"{settings.mockplc_can_port} is already in use (another cell running? use "
+            "--mockplc-can-port)"
+        )
     ports = mock_plc_ports(settings)
     process = await asyncio.create_subprocess_exec(
         *mock_plc_argv(settings, python),
@@ -81,6 +87,8 @@ def mock_plc_argv(settings: Settings, python: str) -> list[str]:
         str(settings.plc_port),
         "--can-port",
         str(settings.mockplc_can_port),
+        "--can-bus",
+        settings.canopen_channel,
         *opcua_args,
         "--control",
         control,

@@ -39,7 +39,7 @@ def endpoints(settings: Settings) -> dict[str, object]:
             "interface": "socketcand",
             "host": settings.plc_host,
             "port": settings.mockplc_can_port,
-            "channel": "can0",
+            "channel": settings.canopen_channel,
         }
         if settings.sim
         else None,

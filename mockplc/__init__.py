@@ -27,7 +27,9 @@ from mockplc._control import (
     request_control,
 )
 from mockplc._docs import (
+    render_drive_table,
     render_fault_table,
+    render_object_table,
     render_opcua_table,
     render_program_table,
     render_reference,
@@ -134,7 +136,9 @@ __all__ = [
     "error_register_for",
     "fault_spec",
     "parse_fault_args",
+    "render_drive_table",
     "render_fault_table",
+    "render_object_table",
     "render_opcua_table",
     "render_program_table",
     "render_reference",

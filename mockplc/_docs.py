@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import canopen
+from canopen.objectdictionary import ODVariable
+
 from mockplc._cell import PROGRAMS
+from mockplc._drives import DRIVES, EDS_PATH
 from mockplc._faulttable import FAULT_SPECS
 from mockplc._faulttypes import FaultParam, ParamType
 from mockplc._opcua import NAMESPACE_URI, OBJECT_NAME, OPCUA_VARIABLES
@@ -92,6 +96,54 @@ def render_fault_table() -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_drive_table() -> str:
+    """The simulated drives and their COB-IDs as a markdown table."""
+    lines = [
+        "| drive | node | 0x1008 name | what it is | boot-up / heartbeat | TPDO1 | RPDO1 | "
+        "SDO rx / tx | EMCY |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for spec in DRIVES:
+        n = spec.node_id
+        lines.append(
+            f"| {spec.name} | {n} | {spec.device_name} | {_cell(spec.doc)} | 0x{0x700 + n:03X} "
+            f"| 0x{0x180 + n:03X} | 0x{0x200 + n:03X} | 0x{0x600 + n:03X} / 0x{0x580 + n:03X} "
+            f"| 0x{0x80 + n:03X} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _od_default(variable: ODVariable) -> str:
+    value = variable.default
+    if isinstance(value, str):
+        return f"`{value}`"
+    if value is None:
+        return ""
+    if variable.relative:
+        return f"$NODEID+0x{value - DRIVES[0].node_id:X}"
+    return f"0x{value:X}" if value > 0xFFFF else str(value)
+
+
+def render_object_table() -> str:
+    """The drives' object dictionary (mockplc/eds/sim-drive-402.eds) as a markdown table."""
+    od = canopen.import_od(str(EDS_PATH), DRIVES[0].node_id)
+    lines = [
+        "| index | sub | name | access | default | PDO |",
+        "|---|---|---|---|---|---|",
+    ]
+    for index in od:
+        entry = od[index]
+        members = [entry] if isinstance(entry, ODVariable) else [entry[s] for s in entry]
+        for variable in members:
+            sub = "" if isinstance(entry, ODVariable) else str(variable.subindex)
+            name = variable.name if sub == "" else f"{entry.name}: {variable.name}"
+            lines.append(
+                f"| 0x{index:04X} | {sub} | {_cell(name)} | {variable.access_type} "
+                f"| {_od_default(variable)} | {'yes' if variable.pdo_mappable else ''} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def render_reference() -> str:
     """All generated tables, as `python -m mockplc docs` prints them."""
     return "\n".join(
@@ -104,5 +156,9 @@ def render_reference() -> str:
             render_program_table(),
             "## Fault kinds\n",
             render_fault_table(),
+            "## CANopen drives\n",
+            render_drive_table(),
+            "## Drive object dictionary\n",
+            render_object_table(),
         ]
     )

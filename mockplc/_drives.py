@@ -175,9 +175,10 @@ class SimulatedDrive:
         # The drive runs NMT itself (see the module docstring): canopen's NmtSlave stays idle.
         self._network.unsubscribe(0, self._node.nmt.on_command)
         self._node._write_callbacks.remove(self._node.nmt.on_write)
-        self._node.add_write_callback(self._on_sdo_write)
-        self._node.tpdo.read(from_od=True)
-        self._node.rpdo.read(from_od=True)
+        # canopen 2.4.1 leaves these three unannotated.
+        self._node.add_write_callback(self._on_sdo_write)  # type: ignore[no-untyped-call]
+        self._node.tpdo.read(from_od=True)  # type: ignore[no-untyped-call]
+        self._node.rpdo.read(from_od=True)  # type: ignore[no-untyped-call]
         self._node.rpdo[1].add_callback(self._on_rpdo)
 
     # -- life --------------------------------------------------------------------------------
@@ -300,7 +301,7 @@ class SimulatedDrive:
 
     def _stop_heartbeat(self) -> None:
         if self._heartbeat_task is not None:
-            self._heartbeat_task.stop()
+            self._heartbeat_task.stop()  # type: ignore[no-untyped-call]
             self._heartbeat_task = None
 
     def _stop_tpdo(self) -> None:

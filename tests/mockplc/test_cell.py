@@ -14,6 +14,7 @@ from mockplc import (
     CommandResult,
     CommandSource,
     ConveyorState,
+    DriveReadiness,
     FieldInputs,
     GripperState,
     ImageFaults,
@@ -474,6 +475,7 @@ def test_every_change_of_safety_status_counts(rig: CellRig) -> None:
 def test_gripper_conveyor_and_sensors_follow_the_cycle(rig: CellRig) -> None:
     assert rig[Reg.GRIPPER_STATE] == GripperState.OPEN
     assert rig[Reg.CONVEYOR_STATE] == ConveyorState.STOPPED
+    rig.inputs = dataclasses.replace(rig.inputs, conveyor_drive=DriveReadiness.ENABLED)
     rig.select_and_start(1)
     seen: set[tuple[int, int, int]] = set()
     for _ in range(100):
@@ -487,6 +489,34 @@ def test_gripper_conveyor_and_sensors_follow_the_cycle(rig: CellRig) -> None:
     assert rig[Reg.PART_SENSORS] == PartSensor.INFEED  # idle: a part waits at the infeed
     rig.set_inputs(part_sensor_flip=PartSensor.INFEED)  # a chattering sensor reads the opposite
     assert rig[Reg.PART_SENSORS] == 0
+
+
+def test_the_conveyor_stands_while_its_drive_is_not_enabled_and_the_cycle_runs_on(
+    rig: CellRig,
+) -> None:
+    rig.select_and_start(1)
+    conveyor_states, cycles_before = set(), rig[Reg.CYCLE_COUNT]
+    for _ in range(round(2.5 / SCAN_S)):
+        rig.scan()
+        conveyor_states.add(rig[Reg.CONVEYOR_STATE])
+    assert conveyor_states == {ConveyorState.STOPPED}
+    assert rig[Reg.CYCLE_COUNT] >= cycles_before + 2  # the cycle does not wait for the drives
+
+
+@pytest.mark.parametrize("running", [False, True])
+def test_a_faulted_drive_reads_as_fault_in_its_state_register(rig: CellRig, running: bool) -> None:
+    if running:
+        rig.select_and_start(1)
+    rig.inputs = dataclasses.replace(
+        rig.inputs, conveyor_drive=DriveReadiness.FAULT, gripper_drive=DriveReadiness.FAULT
+    )
+    for _ in range(20):
+        rig.scan()
+        assert rig[Reg.CONVEYOR_STATE] == ConveyorState.FAULT
+        assert rig[Reg.GRIPPER_STATE] == GripperState.FAULT
+    rig.inputs = dataclasses.replace(rig.inputs, gripper_drive=DriveReadiness.NOT_ENABLED)
+    rig.scan()
+    assert rig[Reg.GRIPPER_STATE] != GripperState.FAULT
 
 
 def test_a_trip_shorter_than_a_scan_still_latches(rig: CellRig) -> None:

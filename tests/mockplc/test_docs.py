@@ -9,7 +9,9 @@ import pytest
 
 from mockplc import (
     REGISTER_MAP,
+    render_drive_table,
     render_fault_table,
+    render_object_table,
     render_opcua_table,
     render_program_table,
     render_reference,
@@ -20,7 +22,15 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "mockplc.md"
 
 
 @pytest.mark.parametrize(
-    "render", [render_register_table, render_opcua_table, render_program_table, render_fault_table]
+    "render",
+    [
+        render_register_table,
+        render_opcua_table,
+        render_program_table,
+        render_fault_table,
+        render_drive_table,
+        render_object_table,
+    ],
 )
 def test_doc_contains_the_generated_table(render: Callable[[], str]) -> None:
     assert render() in DOC.read_text(), (
@@ -39,5 +49,12 @@ def test_register_table_lists_every_point_once() -> None:
 
 def test_reference_has_every_section() -> None:
     reference = render_reference()
-    for section in ("## Register map", "## OPC UA address space", "## Programs", "## Fault kinds"):
+    for section in (
+        "## Register map",
+        "## OPC UA address space",
+        "## Programs",
+        "## Fault kinds",
+        "## CANopen drives",
+        "## Drive object dictionary",
+    ):
         assert section in reference

@@ -191,7 +191,11 @@ class CanBus:
         """Connect, watch, and reconnect with back-off, until cancelled."""
         loop = asyncio.get_running_loop()
         counter = _UnparseableCounter(loop, self._clock, self._on_frame)
+        # Its warnings are counted here, not logged: a babbling peer must not flood the log.
         socketcand_log = logging.getLogger("can.interfaces.socketcand")
+        level, propagate = socketcand_log.level, socketcand_log.propagate
+        socketcand_log.setLevel(logging.WARNING)
+        socketcand_log.propagate = False
         socketcand_log.addHandler(counter)
         delay_s = RETRY_FIRST_S
         try:
@@ -211,6 +215,8 @@ class CanBus:
                 await self._clock.sleep(delay_s)
         finally:
             socketcand_log.removeHandler(counter)
+            socketcand_log.setLevel(level)
+            socketcand_log.propagate = propagate
             self.up = False
             await asyncio.to_thread(self._disconnect)
 

@@ -146,7 +146,7 @@ class DriveCommandExecutor:
                 outcome = await self._fault_reset(tracker)
         finally:
             self._busy.discard(name)
-            self._supervisor.changed()
+        await self._supervisor.publish_now()
         return await self._finish(
             action, frame, name, tracker.node_id, outcome, {"dispatch_ledger_seq": dispatched}
         )
@@ -205,7 +205,7 @@ class DriveCommandExecutor:
         extra = dict(notes)
         if dispatched is not None:
             extra["dispatch_ledger_seq"] = dispatched
-        self._supervisor.changed()
+        await self._supervisor.publish_now()
         return await self._finish(
             DriveAction.DISABLE, frame, tracker.name, tracker.node_id, verdict, extra
         )

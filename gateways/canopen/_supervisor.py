@@ -43,6 +43,7 @@ FIRST_ROUND_BOUND_S = 2.0
 STATUSWORD_POLL_S = 0.1
 # After an NMT start, the next one waits this long for the heartbeat to say operational.
 NMT_START_SPACING_S = 0.5
+FIRST_HEARTBEAT_POLL_S = 0.01
 CONTROLWORD = 0x6040
 CW_DISABLE_VOLTAGE = 0x0000
 
@@ -185,6 +186,10 @@ class DriveSupervisor:
     def changed(self) -> None:
         """Something a tracker holds changed: publish the board soon."""
         self._changed.set()
+
+    async def publish_now(self) -> None:
+        """Publish the board at once if it changed (a command's result and the board agree)."""
+        await self._publish_if_changed()
 
     async def wait_statusword(self, timeout_s: float) -> None:
         """Wait for the next statusword of any drive (TPDO or SDO), at most `timeout_s`."""
@@ -329,9 +334,20 @@ class DriveSupervisor:
                 _log.info("drive %s (node %d) answers again", tracker.name, tracker.node_id)
             missing_since = None
             delay_s = BOOT_RETRY_FIRST_S
+            if not self._first_round[tracker.name].is_set():
+                await self._first_heartbeat(tracker)
             self.changed()
             self._first_round[tracker.name].set()
             await wake.wait()  # the bus came back: identify the drive again
+
+    async def _first_heartbeat(self, tracker: DriveTracker) -> None:
+        """Give a just-started drive a few heartbeat periods to say operational, so the first
+        board consumers see is a known one."""
+        identity = tracker.identity
+        period_s = (identity.heartbeat_producer_ms if identity else 0) / 1000 or 0.1
+        deadline_ns = self._clock.monotonic_ns() + round(min(1.0, 3 * period_s) * 1e9)
+        while tracker.nmt is not NmtState.OPERATIONAL and self._clock.monotonic_ns() < deadline_ns:
+            await self._clock.sleep(FIRST_HEARTBEAT_POLL_S)
 
     async def _boot(self, tracker: DriveTracker) -> None:
         bus, node = self.bus, tracker.node_id

@@ -57,6 +57,9 @@ def _configure_logging(level: str) -> None:
     logging.getLogger("pymodbus").setLevel(logging.WARNING)
     # asyncua logs every request and publish at info; its warnings say what matters.
     logging.getLogger("asyncua").setLevel(logging.WARNING)
+    # canopen logs each PDO it reads and each NMT change at info; python-can its bus at info.
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    logging.getLogger("can").setLevel(logging.WARNING)
 
 
 class _Parser(argparse.ArgumentParser):

@@ -375,7 +375,13 @@ class MockPlc:
         address = self.can_address
         if address is None:
             return None
-        return {"address": address[0], "port": address[1], "bus": self.can_bus_name}
+        statistics = self.can.statistics()
+        return {
+            "address": address[0],
+            "port": address[1],
+            "bus": self.can_bus_name,
+            "statistics": None if statistics is None else asdict(statistics),
+        }
 
     def journal(self, since: int = 0) -> tuple[JournalEntry, ...]:
         """The journal entries with an index above `since` that are still kept, oldest first."""

@@ -29,7 +29,7 @@ _MAX_COMMAND_BYTES = 4096
 _SEND_BUFFER_BYTES = 64 * 1024
 _MAX_CLIENTS = 16
 # python-can's client reads the `< ok >` of rawmode with one recv() and wants nothing else in
-# it: frames start flowing a moment after it, never in the same segment.
+# it: the frames of the first moment after it are held back and sent together after it.
 _RAW_SETTLE_S = 0.1
 
 
@@ -87,15 +87,28 @@ class _Client:
         self.peer = peer
         self.mode = _Mode.NO_BUS
         self.malformed_logged = False
+        # Frames held back just after rawmode's `< ok >` (see _RAW_SETTLE_S), with their size.
+        self.held: list[bytes] | None = None
+        self.held_bytes = 0
 
     def write(self, line: bytes) -> bool:
         """Queue a line; False when the client has stopped reading and must go."""
         if self.writer.is_closing():
             return False
+        if self.held is not None:
+            self.held.append(line)
+            self.held_bytes += len(line)
+            return self.held_bytes <= _SEND_BUFFER_BYTES
         if self.writer.transport.get_write_buffer_size() > _SEND_BUFFER_BYTES:
             return False
         self.writer.write(line)
         return True
+
+    def release(self) -> None:
+        """Send the frames held back, and every frame from now on as it comes."""
+        held, self.held, self.held_bytes = self.held or [], None, 0
+        if held and not self.writer.is_closing():
+            self.writer.write(b"".join(held))
 
 
 class SocketcandServer:
@@ -194,6 +207,9 @@ class SocketcandServer:
         sock = writer.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            # A fixed kernel buffer (no autotuning to megabytes): a client that stops reading
+            # reaches the drop limit after a bounded backlog.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SEND_BUFFER_BYTES)
         client = _Client(writer, peer)
         self._clients.add(client)
         self._tasks.add(task)
@@ -254,8 +270,10 @@ class SocketcandServer:
         if verb == "rawmode":
             client.write(b"< ok >")
             await client.writer.drain()
-            await asyncio.sleep(_RAW_SETTLE_S)
+            client.held = []
             client.mode = _Mode.RAW
+            await asyncio.sleep(_RAW_SETTLE_S)
+            client.release()
             return True
         if verb == "bcmmode":
             client.mode = _Mode.BCM

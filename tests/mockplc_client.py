@@ -56,6 +56,30 @@ class MockPlc:
         assert isinstance(entries, list) and all(isinstance(e, dict) for e in entries), answer
         return entries
 
+    def can_journal(self, since: int = 0) -> list[dict[str, object]]:
+        """The frames the simulated drives received, entries with an index above `since`."""
+        answer = self.request({"op": "can-journal", "since": since})
+        assert answer.get("ok"), answer
+        entries = answer["entries"]
+        assert isinstance(entries, list) and all(isinstance(e, dict) for e in entries), answer
+        return entries
+
+    def can_journal_next(self) -> int:
+        """The index of the newest CAN journal entry: the `since` that skips what came before."""
+        answer = self.request({"op": "can-journal", "since": 0})
+        assert answer.get("ok"), answer
+        next_index = answer["next"]
+        assert isinstance(next_index, int), answer
+        return next_index
+
+    def drives(self) -> dict[str, dict[str, object]]:
+        """The simulated drives' states, by drive name."""
+        answer = self.request({"op": "drives"})
+        assert answer.get("ok"), answer
+        drives = answer["drives"]
+        assert isinstance(drives, list), answer
+        return {str(drive["name"]): drive for drive in drives}
+
     def registers(self, address: int, count: int) -> list[int]:
         """Read holding registers with a plain synchronous Modbus client."""
         client = ModbusTcpClient(self.host, port=self.port, timeout=1, retries=0)

@@ -1,4 +1,5 @@
-"""Fixtures for the mock PLC: a control path → a running mock → a Modbus client → a supervisor.
+"""Fixtures for the mock PLC: a control path → a running mock → a Modbus client → a supervisor;
+and one served mock per module for the CAN tests.
 
 Everything binds 127.0.0.1 on free ports and polls for conditions with a bounded timeout.
 """
@@ -6,10 +7,16 @@ Everything binds 127.0.0.1 on free ports and polls for conditions with a bounded
 from __future__ import annotations
 
 import asyncio
+import json
+import selectors
 import shutil
+import signal
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
@@ -17,6 +24,7 @@ import pytest
 from pymodbus.client import AsyncModbusTcpClient
 
 from mockplc import Command, CommandResult, MockPlc, MockPlcConfig, Reg
+from tests.mockplc_client import MockPlc as MockPlcClient
 
 T = TypeVar("T")
 UNIT = 1
@@ -122,3 +130,63 @@ class Supervisor:
 def supervisor(client: AsyncModbusTcpClient) -> Supervisor:
     """A supervisor talking to the mock over Modbus TCP."""
     return Supervisor(client)
+
+
+@dataclass
+class ServedCanMock:
+    """`python -m mockplc serve` in a process of its own, with its socketcand endpoint."""
+
+    process: subprocess.Popen[str]
+    control: MockPlcClient
+    can_host: str
+    can_port: int
+    can_bus: str
+
+
+def _read_ready_line(process: subprocess.Popen[str], timeout_s: float) -> dict[str, object]:
+    assert process.stdout is not None
+    with selectors.DefaultSelector() as selector:
+        selector.register(process.stdout, selectors.EVENT_READ)
+        if not selector.select(timeout_s):
+            raise AssertionError(f"the mock printed no ready line within {timeout_s} s")
+    ready = json.loads(process.stdout.readline())
+    assert isinstance(ready, dict)
+    return ready
+
+
+@pytest.fixture(scope="module")
+def can_mock() -> Iterator[ServedCanMock]:
+    """One served mock for a module of CAN tests (free Modbus and CAN ports, its own socket)."""
+    directory = Path(tempfile.mkdtemp(prefix="mockcan-"))
+    control_path = directory / "control.sock"
+    process = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "mockplc", "serve", "--address", "127.0.0.1", "--port", "0"),
+            *("--can-port", "0", "--control", str(control_path), "--seed", "1"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    try:
+        ready = _read_ready_line(process, timeout_s=15)
+        control = MockPlcClient(
+            str(control_path), str(ready["modbus_address"]), int(str(ready["modbus_port"]))
+        )
+        yield ServedCanMock(
+            process,
+            control,
+            str(ready["can_address"]),
+            int(str(ready["can_port"])),
+            str(ready["can_bus"]),
+        )
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+        try:
+            process.communicate(timeout=5)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.communicate(timeout=5)
+        shutil.rmtree(directory, ignore_errors=True)

@@ -59,7 +59,7 @@ def served(control_path: Path) -> Iterator[ServedMock]:
     process = subprocess.Popen(
         [
             *(sys.executable, "-m", "mockplc", "serve", "--address", "127.0.0.1", "--port", "0"),
-            *("--control", str(control_path), "--seed", "1"),
+            *("--control", str(control_path), "--seed", "1", "--can-port", "0"),
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -78,6 +78,8 @@ def served(control_path: Path) -> Iterator[ServedMock]:
 def test_serve_inject_status_clear_and_stop(served: ServedMock) -> None:
     assert served.ready["msg"] == "ready" and served.ready["service"] == "mockplc"
     assert served.ready["modbus_address"] == "127.0.0.1"
+    assert served.ready["can_address"] == "127.0.0.1" and served.ready["can_bus"] == "can0"
+    assert isinstance(served.ready["can_port"], int) and served.ready["can_port"] > 0
     control = str(served.control)
 
     injected = mockplc("inject", "estop", "--control", control)

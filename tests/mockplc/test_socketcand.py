@@ -5,6 +5,7 @@ One served mock for the module; every test starts from cleared faults and freshl
 
 from __future__ import annotations
 
+import itertools
 import statistics
 import threading
 import time
@@ -56,7 +57,7 @@ def test_heartbeats_of_both_drives_at_the_0x1017_period(bus: RawCanClient) -> No
         assert {f.data for f in beats} == {b"\x7f"}  # pre-operational
         # 15 expected; wide bounds, a loaded 2-core machine delays some.
         assert 8 <= len(beats) <= 20, len(beats)
-        gaps = [b.time_s - a.time_s for a, b in zip(beats, beats[1:], strict=False)]
+        gaps = [b.time_s - a.time_s for a, b in itertools.pairwise(beats)]
         assert 0.6 * HEARTBEAT_S <= statistics.median(gaps) <= 2 * HEARTBEAT_S, gaps
     assert not [f for f in frames if f.can_id in (0x182, 0x183)]  # no PDOs in pre-operational
 

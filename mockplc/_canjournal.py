@@ -37,7 +37,8 @@ class CanFrameRecord:
     dropped: str = ""
     # SDO: the request's command ("upload", "download", "segment", "abort", "block").
     sdo_command: str = ""
-    # SDO initiate requests: the object addressed, and for an expedited download its value.
+    # SDO initiate requests and aborts: the object addressed; an expedited download's value, an
+    # abort's abort code.
     od_index: int | None = None
     od_subindex: int | None = None
     value: int | None = None
@@ -134,13 +135,15 @@ def decode_frame(cob_id: int, data: bytes, node: int, drive: str) -> CanFrameRec
     if cob_id != 0x600 + node:
         return None
     command = _sdo_command(data[0]) if data else "unknown"
-    if command not in ("download", "upload") or len(data) < 4:
+    if command not in ("download", "upload", "abort") or len(data) < 4:
         return CanFrameRecord(cob_id, node, drive, FrameKind.SDO, data, sdo_command=command)
     value = None
     expedited, size_given = data[0] & 0x02, data[0] & 0x01
     if command == "download" and expedited and len(data) == 8:
         unused = (data[0] >> 2) & 0x03 if size_given else 0
         value = int.from_bytes(data[4 : 8 - unused], "little")
+    elif command == "abort" and len(data) == 8:
+        value = int.from_bytes(data[4:8], "little")
     return CanFrameRecord(
         cob_id,
         node,

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
+from drills import DrillFileError, load_drill
+from drills._model import Inject
 from mockplc import FAULT_SPECS, FaultError, FaultKind, OperatingMode, PartSensor
 from mockplc._faultargs import args_from_words, fault_spec, parse_fault_args
 from mockplc._faults import FaultState
@@ -32,6 +36,12 @@ def test_every_kind_has_a_spec() -> None:
         ("local-start", [], {}),  # the mock chooses: the program selected then, else 1
         ("local-start", ["3"], {"program": 3}),
         ("local-start", ["program=5"], {"program": 5}),
+        ("drive-emcy", ["gripper", "code=0x2310"], {"drive": "gripper", "code": 0x2310}),
+        ("drive-emcy", ["conveyor", "8976"], {"drive": "conveyor", "code": 0x2310}),
+        ("drive-emcy", ["drive=GRIPPER", "code=0xFF01"], {"drive": "gripper", "code": 0xFF01}),
+        ("drive-fault", ["conveyor"], {"drive": "conveyor"}),
+        ("drive-heartbeat-loss", ["drive=gripper"], {"drive": "gripper"}),
+        ("drive-missing", ["conveyor"], {"drive": "conveyor"}),
     ],
 )
 def test_command_line_words_become_named_arguments(
@@ -56,6 +66,13 @@ def test_command_line_words_become_named_arguments(
         ("estop", ["speed=3"], "unknown argument 'speed'"),
         ("local-start", ["0"], "must be in 1..6"),
         ("local-start", ["1", "2"], "too many arguments"),
+        ("drive-emcy", ["gripper"], "missing argument code"),
+        ("drive-emcy", ["gripper", "code=0"], "must be in 1..65535"),
+        ("drive-emcy", ["gripper", "code=0x10000"], "must be in 1..65535"),
+        ("drive-emcy", ["gripper", "code=zz"], "must be an integer"),
+        ("drive-emcy", ["belt", "code=0x2310"], "must be one of conveyor, gripper"),
+        ("drive-missing", [], "missing argument drive"),
+        ("drive-fault", ["robot"], "must be one of conveyor, gripper"),
     ],
 )
 def test_bad_arguments_are_refused_with_the_reason(
@@ -124,3 +141,28 @@ def test_light_curtain_chatter_interrupts_the_curtain() -> None:
     assert not faults.field_inputs(0.05).light_curtain_clear
     assert faults.field_inputs(0.15).light_curtain_clear
     assert faults.field_inputs(0.15).chattering == ("light-curtain",)
+
+
+def test_drive_faults_are_kept_per_drive() -> None:
+    state = FaultState()
+    for drive in ("conveyor", "gripper"):
+        spec, args = parse_fault_args("drive-missing", {"drive": drive})
+        state.activate(spec, args, 1.0)
+    assert sorted(str(f.args["drive"]) for f in state.active()) == ["conveyor", "gripper"]
+    assert state.clear(FaultKind.DRIVE_MISSING)
+    assert state.active() == ()
+
+
+def test_a_drill_file_takes_the_drive_faults(tmp_path: Path) -> None:
+    path = tmp_path / "drive.toml"
+    path.write_text(
+        'name = "gripper overcurrent"\ndescription = "EMCY from the gripper"\n'
+        '[[steps]]\ninject = "drive-emcy"\nargs = { drive = "gripper", code = 0x2310 }\n'
+        '[[steps]]\nclear = "drive-emcy"\n'
+    )
+    inject = load_drill(path).steps[0].does
+    assert isinstance(inject, Inject)
+    assert (inject.kind, dict(inject.args)) == ("drive-emcy", {"drive": "gripper", "code": 0x2310})
+    path.write_text(path.read_text().replace('"gripper"', '"belt"'))
+    with pytest.raises(DrillFileError, match="must be one of conveyor, gripper"):
+        load_drill(path)

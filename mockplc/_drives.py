@@ -13,6 +13,7 @@ read state: everything that touches a drive holds its lock, and nothing here tou
 from __future__ import annotations
 
 import enum
+import functools
 import logging
 import threading
 from collections.abc import Callable
@@ -22,7 +23,7 @@ from pathlib import Path
 import can
 import canopen
 from canopen.network import PeriodicMessageTask
-from canopen.objectdictionary import ODVariable
+from canopen.objectdictionary import ObjectDictionary, ODVariable
 
 from mockplc._canjournal import CanJournal, FrameKind, decode_frame
 from mockplc._drive402 import CONTROLWORD_FAULT_RESET, DriveStateMachine, State402
@@ -31,7 +32,7 @@ _log = logging.getLogger("mockplc.drives")
 
 EDS_PATH = Path(__file__).resolve().parent / "eds" / "sim-drive-402.eds"
 # How often canopen's notifier thread wakes to see whether it should stop.
-_NOTIFIER_CYCLE_S = 0.1
+_NOTIFIER_CYCLE_S = 0.01
 
 
 class NmtState(enum.IntEnum):
@@ -123,6 +124,16 @@ class DriveSnapshot:
         }
 
 
+@functools.cache
+def object_dictionary(node_id: int) -> ObjectDictionary:
+    """The drives' object dictionary for one node id, read from the EDS once per process.
+
+    Shared by every drive with that node id (a mock per test in one process): a `LocalNode`
+    keeps its values in its own data store and only reads the dictionary's definitions.
+    """
+    return canopen.import_od(str(EDS_PATH), node_id)
+
+
 def error_register_for(code: int) -> int:
     """The error register (0x1001) an EMCY code sets, by the code's class (CiA 301 7.5.2.2)."""
     register = 0x01  # generic error, set with any error
@@ -168,7 +179,7 @@ class SimulatedDrive:
         self._emcy_sent = False
         self._cell_moving = False
         self._closed = False
-        self._node = canopen.LocalNode(spec.node_id, canopen.import_od(str(EDS_PATH), spec.node_id))
+        self._node = canopen.LocalNode(spec.node_id, object_dictionary(spec.node_id))
         bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._network = _DriveNetwork(bus, self._receive)
         self._network.add_node(self._node)

@@ -26,13 +26,13 @@ from mockplc._journal import (
 )
 from mockplc._opcua import OpcUaFace
 from mockplc._opcua_security import MockOpcUaSecurity
+from mockplc._plccontrol import answer_control
 from mockplc._proxy import FaultProxy
 from mockplc._registers import ConveyorState, Reg, decode_points
 from mockplc._server import ModbusFace, bound_port, build_modbus_server
 from mockplc._socketcand import DEFAULT_BUS_NAME
 
 _log = logging.getLogger("mockplc")
-CONTROL_OPS = ("inject", "clear", "status", "journal", "drives", "can-journal")
 # The internal pymodbus server is only ever reached through the proxy on the same host.
 _INTERNAL_HOST = "127.0.0.1"
 
@@ -508,50 +508,13 @@ class MockPlc:
 
     async def handle_control(self, request: Mapping[str, object]) -> dict[str, object]:
         """Answer one control-protocol request (see docs/mockplc.md)."""
-        op = request.get("op")
-        try:
-            match op:
-                case "inject":
-                    kind, args = request.get("kind"), request.get("args", {})
-                    if not isinstance(kind, str):
-                        return {"ok": False, "error": "inject needs a string 'kind'"}
-                    if not isinstance(args, dict):
-                        return {"ok": False, "error": "'args' must be a JSON object"}
-                    return (await self._inject(kind, args)).to_json()
-                case "clear":
-                    if request.get("all") is True:
-                        return (await self.clear_all()).to_json()
-                    kind = request.get("kind")
-                    if not isinstance(kind, str):
-                        return {"ok": False, "error": "clear needs a string 'kind' or all=true"}
-                    return (await self.clear(kind)).to_json()
-                case "status":
-                    return {"ok": True, **self.status()}
-                case "drives":
-                    return {"ok": True, "drives": [d.to_json() for d in self.can.snapshots()]}
-                case "can-journal":
-                    since = request.get("since", 0)
-                    if not isinstance(since, int) or isinstance(since, bool) or since < 0:
-                        return {"ok": False, "error": "'since' must be a non-negative integer"}
-                    entries = self.can.journal_since(since)
-                    return {
-                        "ok": True,
-                        "entries": [entry.to_json() for entry in entries],
-                        "next": self.can.journal.total,
-                    }
-                case "journal":
-                    since = request.get("since", 0)
-                    if not isinstance(since, int) or isinstance(since, bool) or since < 0:
-                        return {"ok": False, "error": "'since' must be a non-negative integer"}
-                    return {
-                        "ok": True,
-                        "entries": [entry.to_json() for entry in self.journal(since)],
-                        "next": self._journal.total,
-                    }
-                case _:
-                    return {
-                        "ok": False,
-                        "error": f"unknown op {op!r} (known: {', '.join(CONTROL_OPS)})",
-                    }
-        except FaultError as err:
-            return {"ok": False, "error": str(err)}
+        return await answer_control(self, request)
+
+    async def inject_from_json(self, kind: str, args: Mapping[str, object]) -> ControlReply:
+        """`inject` with arguments as the control protocol carries them (checked here)."""
+        return await self._inject(kind, args)
+
+    @property
+    def journal_total(self) -> int:
+        """The index of the newest command journal entry, 0 when none."""
+        return self._journal.total

@@ -147,7 +147,7 @@ class SocketcandServer:
         """Join the virtual bus and listen on host:port (0: any free port)."""
         loop = asyncio.get_running_loop()
         self._bus = can.Bus(interface="virtual", channel=self._channel)
-        self._notifier = can.Notifier(self._bus, [self._from_bus], timeout=0.1, loop=loop)
+        self._notifier = can.Notifier(self._bus, [self._from_bus], timeout=0.02, loop=loop)
         self._server = await asyncio.start_server(
             self._serve, self._host, self._port, reuse_address=True
         )

@@ -111,6 +111,7 @@ bench: setup
 	$(BIN)/python -m bench.fail_closed
 	$(BIN)/python -m bench.confinement
 	$(BIN)/python -m bench.drills
+	$(BIN)/python -m bench.canopen
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md

@@ -20,6 +20,7 @@ from typing import Any
 
 from cell import DRIVE_PUSH_PERIOD_S, Clock, DriveBoard, DriveSnapshot, NmtState
 from gateways.canopen._bus import NMT_START, BusConfig, BusDown, CanBus, SdoNoAnswer, SdoRefused
+from gateways.canopen._emcy import emcy_text
 from gateways.canopen._frames import (
     BadFrame,
     Emergency,
@@ -253,8 +254,9 @@ class DriveSupervisor:
                 tracker.name,
                 tracker.node_id,
                 frame.code,
-                tracker.last_emcy.text if tracker.last_emcy else "",
+                emcy_text(frame.code),
                 frame.error_register,
+                extra={"drive": tracker.name, "emcy_code": frame.code},
             )
             self.changed()
         elif isinstance(frame, Statusword):

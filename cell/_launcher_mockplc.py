@@ -32,6 +32,12 @@ async def start_mock_plc(
             f"cannot start the mock PLC: {settings.plc_host}:{settings.plc_port} "
             "is already in use (another cell running? use --plc-port)"
         )
+    if port_open(settings.plc_host, settings.mockplc_can_port):
+        raise MockPlcStartError(
+            f"cannot start the mock PLC: its CAN port {settings.plc_host}:"
+            f"{settings.mockplc_can_port} is already in use (another cell running? use "
+            "--mockplc-can-port)"
+        )
     ports = mock_plc_ports(settings)
     process = await asyncio.create_subprocess_exec(
         *mock_plc_argv(settings, python),
@@ -55,9 +61,9 @@ async def start_mock_plc(
 
 
 def mock_plc_ports(settings: Settings) -> list[int]:
-    """The TCP ports the mock serves: Modbus, and OPC UA when the gateway uses it."""
+    """The TCP ports the mock serves: Modbus, socketcand, and OPC UA when the gateway uses it."""
     # The mock serves OPC UA only when the gateway uses it: asyncua costs ~0.7 s CPU to start.
-    ports = [settings.plc_port]
+    ports = [settings.plc_port, settings.mockplc_can_port]
     if settings.plc_protocol == "opcua":
         ports.append(settings.mockplc_opcua_port)
     return ports
@@ -79,6 +85,10 @@ def mock_plc_argv(settings: Settings, python: str) -> list[str]:
         settings.plc_host,
         "--port",
         str(settings.plc_port),
+        "--can-port",
+        str(settings.mockplc_can_port),
+        "--can-bus",
+        settings.canopen_channel,
         *opcua_args,
         "--control",
         control,

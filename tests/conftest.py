@@ -199,6 +199,8 @@ def cell_run_command(settings: Settings) -> list[str]:
         settings.plc_protocol,
         "--mockplc-opcua-port",
         str(settings.mockplc_opcua_port),
+        "--mockplc-can-port",
+        str(settings.mockplc_can_port),
         "--mockplc-control",
         settings.mockplc_control,
         "--plc-data-age-ms",

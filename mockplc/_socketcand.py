@@ -219,6 +219,9 @@ class SocketcandServer:
             await self._commands(reader, client)
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
+        except Exception:
+            # A client must never take the server down, whatever it sent.
+            _log.exception("socketcand client failed", extra={"fields": {"peer": peer}})
         finally:
             self._clients.discard(client)
             self._tasks.discard(task)

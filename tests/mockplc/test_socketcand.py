@@ -168,3 +168,33 @@ def socketcand_statistics(mock: ServedCanMock) -> dict[str, int]:
     can = mock.control.request({"op": "status"})["can"]
     assert isinstance(can, dict) and isinstance(can["statistics"], dict), can
     return can["statistics"]
+
+
+def test_clients_past_the_cap_are_refused_and_served_again_when_one_leaves(
+    bus: RawCanClient, can_mock: ServedCanMock
+) -> None:
+    clients = []
+    try:
+        while True:  # the server serves 16 at once; `bus` is one of them
+            client = RawCanClient(can_mock.can_host, can_mock.can_port)
+            clients.append(client)
+            greeting = client.next_element()
+            if greeting != b"< hi >":
+                break
+            assert len(clients) < 16, "no cap on clients"
+        assert greeting == b"< error too many clients >"
+        assert client.next_element() == b""
+        assert len(clients) == 16  # 15 served beside `bus`, the 16th refused
+        clients.pop().close()
+        clients.pop().close()
+        deadline = time.monotonic() + 3
+        while True:  # the server learns of the close a moment later
+            with RawCanClient(can_mock.can_host, can_mock.can_port) as again:
+                if again.next_element() == b"< hi >":
+                    break
+            assert time.monotonic() < deadline, "a client that left still counts"
+            time.sleep(0.05)
+        assert bus.wait_for(0x702).data == b"\x7f"
+    finally:
+        for client in clients:
+            client.close()

@@ -184,6 +184,8 @@ class SimulatedDrive:
         self._network = _DriveNetwork(bus, self._receive)
         self._network.add_node(self._node)
         # The drive runs NMT itself (see the module docstring): canopen's NmtSlave stays idle.
+        # Its write hook would restart the heartbeat on any SDO write of 0x1017, even while
+        # drive-heartbeat-loss holds it off; LocalNode offers no way to remove it but its list.
         self._network.unsubscribe(0, self._node.nmt.on_command)
         self._node._write_callbacks.remove(self._node.nmt.on_write)
         # canopen 2.4.1 leaves these three unannotated.

@@ -235,7 +235,8 @@ def test_heartbeat_loss_stops_heartbeats_only(master: Master) -> None:
     conveyor, heard = master.nodes["conveyor"], master.heard["conveyor"]
     conveyor.nmt.state = "OPERATIONAL"
     master.mock.control.inject("drive-heartbeat-loss", drive="conveyor")
-    t_s = time.monotonic() + 0.05
+    time.sleep(0.3)  # a heartbeat already on its way may still arrive
+    t_s = time.monotonic()
     assert conveyor.tpdo[1].wait_for_reception(1.0) is not None  # PDOs go on
     assert conveyor.sdo[0x6041].raw == SOD  # and SDO
     time.sleep(0.5)
@@ -252,11 +253,11 @@ def test_a_missing_drive_is_silent_and_boots_again_when_plugged_in(master: Maste
     control = master.mock.control
     sdo_walk(conveyor, (0x06, RTSO))
     control.inject("drive-missing", drive="conveyor")
-    t_s = time.monotonic() + 0.05
     started = time.monotonic()
     with pytest.raises(SdoCommunicationError):
         _ = conveyor.sdo[0x6041].raw
     assert time.monotonic() - started < 2.0
+    t_s = time.monotonic()  # a heartbeat sent before the unplugging is in by now
     time.sleep(0.4)
     assert heard.states_since(t_s) == []
     assert master.register(Reg.CONVEYOR_STATE) == ConveyorState.FAULT

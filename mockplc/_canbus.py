@@ -87,8 +87,7 @@ class CanFace:
 
     def readiness(self) -> tuple[DriveReadiness, DriveReadiness]:
         """What the PLC reads of (conveyor, gripper): enabled, not enabled, or fault."""
-        conveyor, gripper = self._drives["conveyor"].snapshot(), self._drives["gripper"].snapshot()
-        return _readiness(conveyor), _readiness(gripper)
+        return _readiness(self._drives["conveyor"]), _readiness(self._drives["gripper"])
 
     def follow_cell(self, conveyor_running: bool) -> None:
         """Whether the cell runs the conveyor now; its drive's velocity follows."""
@@ -115,9 +114,10 @@ class CanFace:
             self._drives[name].set_faults(faults)
 
 
-def _readiness(drive: DriveSnapshot) -> DriveReadiness:
-    if drive.missing or drive.state in (State402.FAULT, State402.FAULT_REACTION_ACTIVE):
+def _readiness(drive: SimulatedDrive) -> DriveReadiness:
+    missing, state = drive.condition()
+    if missing or state in (State402.FAULT, State402.FAULT_REACTION_ACTIVE):
         return DriveReadiness.FAULT
-    if drive.state is State402.OPERATION_ENABLED:
+    if state is State402.OPERATION_ENABLED:
         return DriveReadiness.ENABLED
     return DriveReadiness.NOT_ENABLED

@@ -232,6 +232,11 @@ class SimulatedDrive:
                 target_velocity=self._get(0x60FF),
             )
 
+    def condition(self) -> tuple[bool, State402]:
+        """Whether the drive is missing, and its CiA 402 state: what the cell reads each scan."""
+        with self._lock:
+            return self._faults.missing, self._machine.state
+
     def follow_cell(self, moving: bool) -> None:
         """The cell drives the motor now (or not): velocity actual follows the target or 0."""
         with self._lock:

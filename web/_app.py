@@ -15,6 +15,7 @@ from fastapi.templating import Jinja2Templates
 
 from cell._clock import Clock, SystemClock
 from cell._drillcaps import DrillBench
+from cell._drivetypes import DriveBoard
 from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import CellStatus, SafetySnapshot
@@ -24,6 +25,7 @@ from web import (
     _audit,
     _cellstop,
     _drills,
+    _drives,
     _events,
     _faultreset,
     _jobs,
@@ -108,6 +110,8 @@ def create_app(
     seat_idle_s: float = DEFAULT_IDLE_S,
     stop: StopPort | None = None,
     drills: DrillBench | None = None,
+    drives: Feed[DriveBoard] | None = None,
+    drive_age_limit_ms: int = 500,
 ) -> FastAPI:
     """Build the console app on read-only feeds and the services it relays people's requests to.
 
@@ -116,6 +120,8 @@ def create_app(
     is how long the control seat's holder may be idle before the seat is released; `stop` is the
     console's own cell Stop (`POST /api/cell/stop`); `drills` the launcher's drill bench, which
     only a simulated cell grants: the drills page and its API exist only with it and `sim`.
+    `drives` is the drive board mirrored from the CANopen gateway, read as unknown once the
+    gateway has not stood behind it for `drive_age_limit_ms`.
     """
     if not sim:
         drills = None
@@ -140,6 +146,7 @@ def create_app(
                 tasks.create_task(job_watch.run()),
                 tasks.create_task(follow_seat(console)),
                 tasks.create_task(sweep_seat(console)),
+                tasks.create_task(_drives.follow_drives(console, hub)),
             ]
             watchers += [tasks.create_task(watch.run()) for watch in list_watches(console)]
             try:
@@ -184,6 +191,10 @@ def create_app(
         users=users,
         stop=stop,
         drills=drills,
+        drives=Feed(DriveBoard.unknown((), "", "no drives are configured"))
+        if drives is None
+        else drives,
+        drive_age_limit_ms=drive_age_limit_ms,
     )
     install_error_handlers(app, secure_cookies=secure_cookies, clock=clock)
     # Added first, so it runs inside SecurityHeaders and its 413 gets the headers too.
@@ -197,6 +208,7 @@ def create_app(
         _programs,
         _cellstop,
         _faultreset,
+        _drives,
         _approvals,
         _leases,
         _alarms,

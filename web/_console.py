@@ -12,6 +12,7 @@ from fastapi.templating import Jinja2Templates
 
 from cell._clock import Clock
 from cell._drillcaps import DrillBench
+from cell._drivetypes import DriveBoard
 from cell._feed import Feed
 from cell._jobtypes import JobStatus
 from cell._types import AuditEntryDraft, CellStatus, SafetySnapshot
@@ -70,6 +71,12 @@ class Console:
     # The launcher's drill bench, held in --sim only; None elsewhere, and then the drills page
     # and its API do not exist (web/_drills.py).
     drills: DrillBench | None = None
+    # The drive board, mirrored from the CANopen gateway and aged against `drive_age_limit_ms`
+    # (web/_drivemodels.py); a console built without one has no drives.
+    drives: Feed[DriveBoard] = field(
+        default_factory=lambda: Feed(DriveBoard.unknown((), "", "no drives are configured"))
+    )
+    drive_age_limit_ms: int = 500
 
 
 def console_of(app: FastAPI) -> Console:

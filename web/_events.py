@@ -1,8 +1,8 @@
 """`GET /api/events`: the console's live topics as Server-Sent Events, coalesced, with a heartbeat.
 
-Named events, each carrying the JSON of its GET route: `status` (/api/status), `approvals`
-(/api/approvals), `jobs` (/api/jobs), `leases` (/api/leases), `alarms` (/api/alarms) and `seat`
-(/api/seat, without the caller's own fields). Each is sent on connect and on every change.
+Named events, each carrying the JSON of its GET route: `status` (/api/status), `drives`
+(/api/drives), `approvals` (/api/approvals), `jobs` (/api/jobs), `leases` (/api/leases),
+`alarms` (/api/alarms) and `seat` (/api/seat, without the caller's own fields). Each is sent on connect and on every change.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ SESSION_ENDED = "event: session-ended\ndata: {}\n\n"
     responses={200: {"content": {"text/event-stream": {}}, "description": "An event stream."}},
 )
 async def stream_events(caller: CallerDep, console: ConsoleDep) -> StreamingResponse:
-    """Named events (`status`, `approvals`, `jobs`, `leases`, `alarms`, `seat`), each with the
-    JSON of its GET route, on connect and on every change.
+    """Named events (`status`, `drives`, `approvals`, `jobs`, `leases`, `alarms`, `seat`), each
+    with the JSON of its GET route, on connect and on every change.
 
     The session is checked again about every heartbeat, without counting as activity (an open
     page does not keep its session alive); the stream ends (after a `session-ended` event) once

@@ -29,6 +29,7 @@ from cell._approvaltypes import (
     UserListing,
 )
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
+from cell._drivetypes import DriveAction
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from cell._types import Actor, CommandResult
 
@@ -148,6 +149,13 @@ class JobOrdersPort(Protocol):
 
     async def request_fault_reset(self, actor: Actor) -> tuple[TransitionResult, str]:
         """Ask for a robot fault reset behind approval; the result and the approval id."""
+        ...
+
+    async def request_drive_action(
+        self, actor: Actor, action: DriveAction, drive: str
+    ) -> tuple[TransitionResult, str]:
+        """Ask for a drive's enable, disable or fault reset behind approval; the result and the
+        approval id."""
         ...
 
 

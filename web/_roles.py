@@ -95,6 +95,12 @@ ROUTE_RULES: tuple[RouteRule, ...] = (
     RouteRule("POST", "/api/cell/stop", OPERATORS, backend=_PLC),
     # Only asks: the approval service resets the robot fault once a second person signs.
     RouteRule("POST", "/api/cell/fault-reset", OPERATORS, backend=_JOBS),
+    # The drives: read from the console's own mirror (no service behind the read); enable,
+    # disable and fault reset only ask, and the approval service acts once a second person signs.
+    RouteRule("GET", "/api/drives", READERS),
+    RouteRule("POST", "/api/drives/{name}/enable", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/drives/{name}/disable", OPERATORS, backend=_JOBS),
+    RouteRule("POST", "/api/drives/{name}/fault-reset", OPERATORS, backend=_JOBS),
     RouteRule("GET", "/api/approvals", READERS, backend=_APPROVAL),
     RouteRule("GET", "/api/approvals/{approval_id}", READERS, backend=_APPROVAL),
     RouteRule("POST", "/api/approvals/{approval_id}/approve", OPERATORS, backend=_APPROVAL),

@@ -12,11 +12,15 @@ import uvicorn
 
 from cell import (
     CellStatus,
+    DriveAction,
+    DriveBoard,
     Exports,
     Feed,
     SafetySnapshot,
     ServiceContext,
     ServiceStartError,
+    drive_nodes,
+    mirror_drives,
     mirror_safety,
     mirror_status,
     unknown_safety,
@@ -45,8 +49,10 @@ from cell._drillcaps import (
 )
 from cell._freshgrant import FreshGrant
 from cell._jobcaps import JobOrdersClient
+from cell._jobtypes import TransitionResult
 from cell._relays import AlarmsRelay, IdentityRelay, JobOrdersRelay, StopRelay
 from cell._serviceusers import runs_as_service_user
+from cell._types import Actor
 from cell._webtls import WebTlsError, check_web_tls_files
 from web._app import create_app
 from web._confinement import give_confinement
@@ -128,6 +134,20 @@ class _ApprovalDesk:
         return await self._grant.client.revoke_lease(lease_id, signature)
 
 
+class _JobOrders(JobOrdersRelay):
+    """JobOrdersPort over the current jobOrders grant, with the drive requests."""
+
+    def __init__(self, orders: FreshGrant[JobOrdersClient]) -> None:
+        super().__init__(orders)
+        self._grant = orders
+
+    async def request_drive_action(
+        self, actor: Actor, action: DriveAction, drive: str
+    ) -> tuple[TransitionResult, str]:
+        """Relay."""
+        return await self._grant.client.request_drive_action(actor, action, drive)
+
+
 class _AuditReader:
     """AuditPort over the current auditReader grant."""
 
@@ -193,6 +213,12 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
     )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
+    drives: Feed[DriveBoard] = Feed(
+        DriveBoard.unknown(drive_nodes(settings), "", "nothing heard from gateways.canopen yet")
+    )
+    context.tasks.create_task(
+        mirror_drives(context.grants, drives, context.clock, settings.canopen_data_age_limit_ms)
+    )
     identity = FreshGrant(context, "identity", IdentityClient)
     desk = FreshGrant(context, "approvalDesk", ApprovalDeskClient)
     orders = FreshGrant(context, "jobOrders", JobOrdersClient)
@@ -217,12 +243,14 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         sim=settings.sim,
         identity=IdentityRelay(identity),
         approvals=_ApprovalDesk(desk),
-        jobs=JobOrdersRelay(orders),
+        jobs=_JobOrders(orders),
         alarms=AlarmsRelay(alarm_view, alarm_actions),
         audit=_AuditReader(audit_reader),
         users=_UserAdmin(user_admin),
         stop=StopRelay(stop),
         drills=drills,
+        drives=drives,
+        drive_age_limit_ms=settings.canopen_data_age_limit_ms,
         secret=secret,
         clock=context.clock,
         # Secure whenever the browser speaks HTTPS: to this server, or to a proxy in front.

@@ -28,7 +28,7 @@ from web._console import console_of
 WAIT_S = 3.0
 
 # The named events that carry data (the rest are heartbeat and session-ended).
-TOPICS = {"status", "approvals", "jobs", "leases", "alarms", "seat"}
+TOPICS = {"status", "drives", "approvals", "jobs", "leases", "alarms", "seat"}
 
 
 @dataclass

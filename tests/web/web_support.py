@@ -34,6 +34,7 @@ from cell._approvaltypes import (
 )
 from cell._audittypes import AuditQuery, AuditRecord, AuditVerdict
 from cell._clock import FakeClock
+from cell._drivetypes import DriveAction
 from cell._feed import Feed
 from cell._jobtypes import (
     JobOrder,
@@ -386,7 +387,14 @@ _MOVES: dict[Transition, tuple[frozenset[JobState], JobState, JobSubstate]] = {
 class FakeJobOrders(_Fake):
     """The jobs service: validates programs, moves jobs through a small ISA-95 machine."""
 
-    MUTATING = ("submit", "update", "control", "cell_stopped", "request_fault_reset")
+    MUTATING = (
+        "submit",
+        "update",
+        "control",
+        "cell_stopped",
+        "request_fault_reset",
+        "request_drive_action",
+    )
 
     def __init__(self, clock: FakeClock) -> None:
         super().__init__()
@@ -477,6 +485,15 @@ class FakeJobOrders(_Fake):
         if self.fault_reset_refusal:
             return TransitionResult(Refusal.UNABLE_TO_ACCEPT, self.fault_reset_refusal), ""
         return TransitionResult(Refusal.NONE, "fault reset asked (A-reset)"), "A-reset"
+
+    async def request_drive_action(
+        self, actor: Actor, action: DriveAction, drive: str
+    ) -> tuple[TransitionResult, str]:
+        """Files the request (an approval id) unless told to refuse it."""
+        self._called("request_drive_action", actor, action, drive)
+        if self.fault_reset_refusal:
+            return TransitionResult(Refusal.UNABLE_TO_ACCEPT, self.fault_reset_refusal), ""
+        return TransitionResult(Refusal.NONE, f"{action.value} asked (A-drive)"), "A-drive"
 
     async def cell_stopped(self, actor: Actor, reason: str) -> TransitionResult:
         """The running job goes Interrupted/Suspended saying who stopped the cell, as the

@@ -160,7 +160,7 @@
   }
 
   // Calls `handler(data)` with each `name` event of the stream (and at once with the last one
-  // heard). Names: status, approvals, jobs, leases, alarms, seat; and connection {live}.
+  // heard). Names: status, drives, approvals, jobs, leases, alarms, seat; and connection {live}.
   function onEvent(name, handler) {
     if (!handlers.has(name)) {
       handlers.set(name, []);
@@ -205,7 +205,7 @@
     reconnectLater();
   }
 
-  const TOPICS = ["status", "approvals", "jobs", "leases", "alarms", "seat"];
+  const TOPICS = ["status", "drives", "approvals", "jobs", "leases", "alarms", "seat"];
 
   function connect() {
     source = new EventSource("/api/events");

@@ -2,7 +2,8 @@
 
 Named events, each carrying the JSON of its GET route: `status` (/api/status), `drives`
 (/api/drives), `approvals` (/api/approvals), `jobs` (/api/jobs), `leases` (/api/leases),
-`alarms` (/api/alarms) and `seat` (/api/seat, without the caller's own fields). Each is sent on connect and on every change.
+`alarms` (/api/alarms) and `seat` (/api/seat, without the caller's own fields). Each is sent on
+connect and on every change.
 """
 
 from __future__ import annotations

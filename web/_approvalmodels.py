@@ -69,6 +69,9 @@ class ApprovalOut(_Response):
     job_id: str
     program: int
     runs: int
+    drive: str | None = Field(
+        default=None, description="The drive a drive action commands; null for the others."
+    )
     requested_by: str = Field(description="The requester's user name (for the MES: its user).")
     requested_via: str = Field(description="`web`, `mes` or `cli`.")
     requested_at: datetime | None
@@ -121,6 +124,7 @@ def approval_out(record: ApprovalRecord, safety_now: SafetySnapshot) -> Approval
         job_id=request.job_order_id,
         program=request.program,
         runs=request.runs,
+        drive=request.drive or None,
         # A request from a service with no person behind it names the service instead.
         requested_by=request.requester.person or request.requester.service,
         requested_via=request.via,

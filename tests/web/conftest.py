@@ -14,9 +14,11 @@ from fastapi import FastAPI
 
 from cell import Settings
 from cell._clock import FakeClock
+from cell._drivetypes import DriveBoard
 from cell._feed import Feed
 from cell._types import AuditEntryDraft
 from tests.web.web_support import (
+    SIM_DRIVES,
     SIM_USERS,
     FakeApprovalDesk,
     FakeIdentity,
@@ -38,6 +40,12 @@ from web._server import ConsoleServer
 def feeds() -> Feeds:
     """Feeds holding a safe snapshot and a running cell."""
     return Feeds(safety=Feed(safe_snapshot()), cell=Feed(running_cell_status()))
+
+
+@pytest.fixture
+def drive_board() -> Feed[DriveBoard]:
+    """The console's drive board: the sim cell's two drives, nothing heard of them yet."""
+    return Feed(DriveBoard.unknown(SIM_DRIVES, "", "nothing heard from gateways.canopen yet"))
 
 
 @pytest.fixture
@@ -78,6 +86,7 @@ def app(
     heartbeat_s: float,
     recorded: list[AuditEntryDraft],
     seat_idle_s: float,
+    drive_board: Feed[DriveBoard],
 ) -> FastAPI:
     """The console app on the test's feeds and fakes, in simulation mode, its ledger entries
     kept in `recorded`."""
@@ -101,6 +110,7 @@ def app(
         record=record,
         seat_idle_s=seat_idle_s,
         stop=services.stop,
+        drives=drive_board,
     )
     give_programs(app, Settings().programs)  # the sim cell's, as the web service hands them over
     return app

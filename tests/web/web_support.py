@@ -137,6 +137,9 @@ class RunningConsole:
 
 # --- Fakes of the services the console relays to --------------------------------------------
 
+# The sim cell's drives (`[canopen] nodes` by default): name and CANopen node id.
+SIM_DRIVES: tuple[tuple[str, int], ...] = (("conveyor", 2), ("gripper", 3))
+
 # The accounts of the sim identity store, with their sim passwords.
 SIM_USERS: dict[str, tuple[str, frozenset[Role]]] = {
     "viewer": ("viewer-sim", frozenset({Role.VIEWER})),

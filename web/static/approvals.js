@@ -50,6 +50,11 @@
     return reasons.length > 0 ? `Not safe: ${reasons.join("; ")}` : "Not safe";
   }
 
+  // What a request is about: its job, or the drive a drive action commands.
+  function subject(approval) {
+    return approval.drive ? `drive ${approval.drive}` : `job ${approval.job_id}`;
+  }
+
   function actionText(approval) {
     return labels.action[approval.action] ?? approval.action;
   }
@@ -68,7 +73,17 @@
           "safety stop is reset: that takes the reset button at the cell."
         );
       case "drive_enable":
-        return "The drives will be enabled.";
+        return (
+          `Drive ${approval.drive} will be brought to Operation enabled (CiA 402): it may then ` +
+          "move when the cell commands it."
+        );
+      case "drive_disable":
+        return `Drive ${approval.drive} will be switched off (disable voltage): it cannot move.`;
+      case "drive_fault_reset":
+        return (
+          `The fault of drive ${approval.drive} will be reset (and a latched heartbeat loss ` +
+          "cleared). Nothing moves, and no safety stop is reset."
+        );
       default:
         return `${actionText(approval)} will be carried out (job ${job}).`;
     }
@@ -83,7 +98,7 @@
       return "";
     }
     if (meaning() === "reject") {
-      return `The request will be rejected: nothing is executed, and your comment says why. (${actionText(current)}, job ${current.job_id})`;
+      return `The request will be rejected: nothing is executed, and your comment says why. (${actionText(current)}, ${subject(current)})`;
     }
     const warning = current.safety_now.ok
       ? ""
@@ -114,10 +129,17 @@
     const li = element("li", undefined, "item");
     li.dataset.approvalId = approval.id;
     li.dataset.jobId = approval.job_id;
-    const forJob = approval.job_id ? ` · job ${approval.job_id}` : "";
+    li.dataset.drive = approval.drive ?? "";
+    const forJob = approval.job_id
+      ? ` · job ${approval.job_id}`
+      : approval.drive
+        ? ` · ${approval.drive}`
+        : "";
     li.append(element("h3", `${actionText(approval)}${forJob}`));
     const facts = element("dl", undefined, "item-facts");
-    if (approval.action !== "fault_reset") {
+    if (approval.drive) {
+      fact(facts, "Drive", approval.drive);
+    } else if (approval.action !== "fault_reset") {
       fact(facts, "Program", programLabel(approval.program));
       fact(facts, "Runs", String(approval.runs));
     }
@@ -167,8 +189,9 @@
     if (current === null) {
       return;
     }
-    byId("sign-what").textContent =
-      current.action === "fault_reset"
+    byId("sign-what").textContent = current.drive
+      ? `${actionText(current)} · drive ${current.drive} · asked by ${current.requested_by}`
+      : current.action === "fault_reset"
         ? `${actionText(current)} · asked by ${current.requested_by}`
         : `${actionText(current)} · job ${current.job_id} · program ` +
           `${programLabel(current.program)}, ${times(current.runs)} · asked by ` +
@@ -210,7 +233,7 @@
       current = null;
       const record = answer.data;
       const outcome =
-        chosen === "approve" ? `Approved by you: ${told}` : `Rejected by you (job ${approval.job_id}).`;
+        chosen === "approve" ? `Approved by you: ${told}` : `Rejected by you (${subject(approval)}).`;
       const reason = record.reason ? ` ${record.reason}` : "";
       show("sign-result", `${outcome} The request is now ${record.state}.${reason}`);
     } catch {

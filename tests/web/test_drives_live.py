@@ -148,6 +148,12 @@ async def test_an_enable_asked_on_the_panel_and_approved_by_another_shows_operat
         assert found is not None
         approval_id = found.group(1)
 
+        # The card says what waits, so nobody asks twice.
+        await expect(conveyor.locator(".drive-pending")).to_have_text(
+            f"Waiting for approval: Enable asked by op1 (approval {approval_id})",
+            timeout=LIVE_MS,
+        )
+
         item = approver.locator(f'li[data-approval-id="{approval_id}"]')
         await expect(item).to_contain_text("Enable a drive · conveyor", timeout=LIVE_MS)
         await expect(item).to_contain_text("op1 (via web)")
@@ -165,6 +171,7 @@ async def test_an_enable_asked_on_the_panel_and_approved_by_another_shows_operat
             "Operation enabled", timeout=LIVE_MS
         )
         await expect(conveyor.locator(".drive-condition")).to_have_text("Enabled")
+        await expect(conveyor.locator(".drive-pending")).to_be_hidden()
         await expect(conveyor.locator('button[data-action="disable"]')).to_be_enabled()
         await operator.screenshot(path="/tmp/drives-panel-enabled.png", full_page=True)
         assert operator_errors == [] and approver_errors == []

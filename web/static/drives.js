@@ -15,6 +15,13 @@
     ["fault_reset", "Fault reset", "fault-reset"],
   ];
   const cards = new Map();
+  // The drive requests waiting for a signature, from the `approvals` event.
+  let pending = [];
+  const PENDING_WORDS = {
+    drive_enable: "Enable",
+    drive_disable: "Disable",
+    drive_fault_reset: "Fault reset",
+  };
   // Requests on their way, per drive: their buttons stay disabled until the answer.
   const asking = new Set();
   let live = false;
@@ -69,6 +76,9 @@
       }
       card.append(row);
     }
+    parts.pending = element("p", undefined, "drive-pending");
+    parts.pending.hidden = true;
+    card.append(parts.pending);
     parts.result = element("p", undefined, "drive-result");
     parts.result.setAttribute("role", "status");
     parts.result.hidden = true;
@@ -123,6 +133,22 @@
     }
   }
 
+  // Which requests for this drive wait for a second person, so nobody asks twice.
+  function showPending() {
+    for (const [name, parts] of cards) {
+      const waiting = pending.filter((approval) => approval.drive === name);
+      const text = waiting
+        .map(
+          (approval) =>
+            `${PENDING_WORDS[approval.action] ?? approval.action} asked by ` +
+            `${approval.requested_by} (approval ${approval.id})`,
+        )
+        .join("; ");
+      setText(parts.pending, text ? `Waiting for approval: ${text}` : "");
+      parts.pending.hidden = text === "";
+    }
+  }
+
   function boardWords(board) {
     if (!board.live) {
       return `Drive state unknown: ${board.detail || "no current drive state from the CANopen gateway"}`;
@@ -145,6 +171,7 @@
       list.replaceChildren(...board.drives.map(buildCard));
     }
     board.drives.forEach(update);
+    showPending();
     if (board.drives.length === 0) {
       list.replaceChildren(element("li", "No drives are configured.", "empty"));
     }
@@ -206,5 +233,9 @@
   }
 
   page.onEvent("drives", render);
+  page.onEvent("approvals", (list) => {
+    pending = list.filter((approval) => approval.drive);
+    showPending();
+  });
   page.onEvent("connection", showUnknown);
 })();

@@ -4,6 +4,12 @@ only asking (behind approval), refused in words, never a traceback."""
 
 from __future__ import annotations
 
+import asyncio
+from collections.abc import AsyncIterator
+from typing import Any
+
+import httpx
+
 from cell._clock import FakeClock
 from cell._drivetypes import Cia402State, DriveAction, DriveBoard, cia402_state
 from cell._feed import Feed
@@ -16,7 +22,8 @@ from tests.web.drive_support import (
     drive,
     gripper_faulted,
 )
-from tests.web.web_support import LoggedIn, Services
+from tests.web.test_events import ServerSentEvent, read_events
+from tests.web.web_support import LoggedIn, RunningConsole, Services, log_in
 from web._drivemodels import drives_from
 
 LIMIT_MS = 500
@@ -212,3 +219,33 @@ async def test_the_clock_ages_the_board_on_the_api(
     answer = (await viewer.get("/api/drives")).json()
     assert answer["live"] is False
     assert {d["condition_text"] for d in answer["drives"]} == {"Drive state unknown"}
+
+
+async def test_the_event_stream_carries_the_drives_as_get_answers_them(
+    running_console: RunningConsole, services: Services, drive_board: Feed[DriveBoard]
+) -> None:
+    async with httpx.AsyncClient(base_url=running_console.base_url) as client:
+        await log_in(client, "viewer")
+        async with client.stream("GET", "/api/events") as response:
+            events = read_events(response)
+            first = await _next_drives(events)
+            assert first["live"] is False
+            assert [d["condition"] for d in first["drives"]] == ["unknown", "unknown"]
+
+            await services.clock.advance(1.0)
+            await drive_board.publish(gripper_faulted(services.clock.monotonic_ns()))
+            changed = await _next_drives(events)
+
+            # The fake clock stands still: the same JSON as GET /api/drives, byte for byte.
+            assert changed == (await client.get("/api/drives")).json()
+            assert changed["drives"][1]["last_emcy"]["code_hex"] == "0x2310"
+
+
+async def _next_drives(events: AsyncIterator[ServerSentEvent]) -> dict[str, Any]:
+    async with asyncio.timeout(5):
+        async for event in events:
+            if event.event == "drives":
+                board = event.json()
+                assert isinstance(board, dict)
+                return board
+    raise AssertionError("the stream ended before a drives event")

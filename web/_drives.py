@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import logging
 
 from fastapi import APIRouter, Path, status
 from pydantic import BaseModel, ConfigDict, Field
@@ -21,8 +20,6 @@ from web._console import Console, ConsoleDep
 from web._drivemodels import ACTION_TEXT, DrivesOut, drives_from
 from web._errors import COMMON_RESPONSES, ApiError, Responses, answer
 from web._hub import StatusHub
-
-log = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/api/drives", tags=["drives"], responses=COMMON_RESPONSES)
 

@@ -128,6 +128,23 @@ async def _person(
         await context.close()
 
 
+async def _sign_when_safe(approver: Page) -> None:
+    """Approve in the open dialog once the cell is safe. A PLC read that fails on these loaded
+    cores makes safety not ok for a moment; the approval service then refuses, the request
+    stays pending, and the approver signs again once safe, as a person would (at most thrice)."""
+    banner = approver.locator("#safety-banner")
+    for _ in range(3):
+        await expect(banner).to_have_attribute("data-ok", "true", timeout=LIVE_MS)
+        await approver.locator("#sign-password").fill("op2-sim")
+        await approver.locator("#sign-confirm").click()
+        signed = approver.locator("#sign-result").filter(has_text="Approved by you")
+        refused = approver.locator("#sign-error").filter(has_text="safety is not ok")
+        await expect(signed.or_(refused)).to_be_visible(timeout=LIVE_MS)
+        if await signed.is_visible():
+            return
+    raise AssertionError("the approval service refused three times: the cell was not safe")
+
+
 async def test_an_enable_asked_on_the_panel_and_approved_by_another_shows_operation_enabled(
     cell: RunningCell, browser: Browser
 ) -> None:
@@ -163,15 +180,17 @@ async def test_an_enable_asked_on_the_panel_and_approved_by_another_shows_operat
         await expect(approver.locator("#sign-effect")).to_contain_text(
             "Drive conveyor will be brought to Operation enabled"
         )
-        await approver.locator("#sign-password").fill("op2-sim")
-        await approver.locator("#sign-confirm").click()
-        await expect(approver.locator("#sign-result")).to_contain_text("Approved by you")
+        await _sign_when_safe(approver)
 
         await expect(conveyor.locator('dd[data-fact="state"]')).to_have_text(
             "Operation enabled", timeout=LIVE_MS
         )
         await expect(conveyor.locator(".drive-condition")).to_have_text("Enabled")
         await expect(conveyor.locator(".drive-pending")).to_be_hidden()
+        await expect(result).to_have_text(
+            f"Enable (approval {approval_id}) no longer waits: see the approvals page for how "
+            "it was decided."
+        )
         await expect(conveyor.locator('button[data-action="disable"]')).to_be_enabled()
         await operator.screenshot(path="/tmp/drives-panel-enabled.png", full_page=True)
         assert operator_errors == [] and approver_errors == []

@@ -24,6 +24,8 @@
   };
   // Requests on their way, per drive: their buttons stay disabled until the answer.
   const asking = new Set();
+  // Per drive, the request this page filed last: {id, label, seen} (seen pending yet).
+  const filed = new Map();
   let live = false;
 
   function setText(node, text) {
@@ -146,6 +148,17 @@
         .join("; ");
       setText(parts.pending, text ? `Waiting for approval: ${text}` : "");
       parts.pending.hidden = text === "";
+      const mine = filed.get(name);
+      if (mine === undefined) {
+        continue;
+      }
+      if (waiting.some((approval) => approval.id === mine.id)) {
+        mine.seen = true;
+      } else if (mine.seen) {
+        // Signed, rejected or expired: the drive's state above says what came of it.
+        filed.delete(name);
+        say(name, `${mine.label} (approval ${mine.id}) no longer waits: see the approvals page for how it was decided.`, false);
+      }
     }
   }
 
@@ -199,6 +212,7 @@
     try {
       const answer = await page.call("POST", `/api/drives/${encodeURIComponent(name)}/${path}`);
       if (answer.ok) {
+        filed.set(name, { id: answer.data.approval_id, label, seen: false });
         say(
           name,
           `${label} asked (approval ${answer.data.approval_id}): waiting for a second person's ` +

@@ -124,6 +124,9 @@ async def _person(
             await page.goto(base_url + to)
         await expect(page.locator("body")).to_have_attribute("data-connection", "live")
         yield page, errors
+        # As a person leaves the console: the session ends, and with it a control seat held.
+        await page.locator("#logout").click()
+        await expect(page).to_have_url(base_url + "/login")
     finally:
         await context.close()
 
@@ -217,3 +220,39 @@ async def test_an_emcy_on_the_gripper_shows_its_text_and_code(
         assert errors == []
     cleared = cell.mockplc("clear", "drive-emcy")
     assert cleared.returncode == 0, cleared.stderr
+
+
+async def test_a_fault_reset_asked_on_the_panel_and_approved_brings_the_gripper_back(
+    cell: RunningCell, browser: Browser
+) -> None:
+    async with (
+        _person(browser, cell.base_url, "op1", "/") as (operator, operator_errors),
+        _person(browser, cell.base_url, "op2", "/approvals") as (approver, approver_errors),
+    ):
+        gripper = operator.locator('li.drive[data-drive="gripper"]')
+        # Left faulted by the EMCY above, its cause cleared on the mock.
+        await expect(gripper.locator('dd[data-fact="state"]')).to_have_text("Fault")
+        await expect(gripper.locator('button[data-action="enable"]')).to_be_disabled()
+
+        await gripper.locator('button[data-action="fault_reset"]').click()
+        result = gripper.locator(".drive-result")
+        await expect(result).to_contain_text("Fault reset asked (approval ")
+        found = re.search(r"approval (\S+)\)", await result.inner_text())
+        assert found is not None
+        item = approver.locator(f'li[data-approval-id="{found.group(1)}"]')
+        await expect(item).to_contain_text("Reset a drive's fault · gripper", timeout=LIVE_MS)
+        await approver.locator("#seat-take").click()
+        await expect(approver.locator("#seat-text")).to_contain_text("You have control")
+        await item.locator(".sign-open").click()
+        await expect(approver.locator("#sign-effect")).to_contain_text(
+            "The fault of drive gripper will be reset"
+        )
+        await _sign_when_safe(approver)
+
+        await expect(gripper.locator('dd[data-fact="state"]')).to_have_text(
+            "Switch on disabled", timeout=LIVE_MS
+        )
+        await expect(gripper.locator(".drive-condition")).to_have_text("Disabled")
+        await expect(gripper).to_have_attribute("data-abnormal", "false")
+        await expect(gripper.locator('button[data-action="enable"]')).to_be_enabled()
+        assert operator_errors == [] and approver_errors == []

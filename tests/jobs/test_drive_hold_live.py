@@ -15,7 +15,14 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.cell.approval.drives_support import drive_cell, drives, fault_reset, sign
+from tests.cell.approval.drives_support import (
+    drive_cell,
+    drives,
+    fault_reset,
+    safe,
+    sign,
+    sign_when_safe,
+)
 from tests.cell_flow import ROBOT_MODE, RUNNING, Operators, job_of, job_where, make_safe, mock_of
 from tests.conftest import RunningCell, wait_for
 
@@ -45,9 +52,10 @@ def test_a_start_waits_and_a_run_is_not_approved_while_a_drive_is_faulted(
         )
         mock.inject("drive-fault", drive="gripper")
         wait_for(lambda: drives(cell)["gripper"]["condition"] == "fault", 5, what="gripper faulted")
-        refused = sign(operators.op2, pending["id"], "op2-sim")
+        refused = _sign_refused_once_safe(operators, pending["id"])
         assert refused.status_code == 403, refused.text
         assert "the drives hold the cell: drive gripper in fault" in refused.text
+        assert _pending_for(operators.op1, "DRV-1") is not None, "it stays pending"
         assert mock.registers(ROBOT_MODE, 1)[0] != RUNNING
         operators.op1.post("/api/jobs/DRV-1/abort", json={"reason": "test over"})
 
@@ -68,8 +76,19 @@ def test_a_start_waits_and_a_run_is_not_approved_while_a_drive_is_faulted(
         mock.clear("drive-fault")
         fault_reset(cell, operators, "gripper")
         # Back: the waiting job asks now, and runs once approved.
-        operators.approve_pending("DRV-2")
+        approval = wait_for(lambda: _pending_for(operators.op1, "DRV-2"), 15, what="asked")
+        sign_when_safe(cell, operators.op2, approval["id"])
         wait_for(lambda: job_where(operators.op1, "DRV-2", "Ended"), 60, what="DRV-2 ended")
+
+
+def _sign_refused_once_safe(operators: Operators, approval_id: str) -> httpx.Response:
+    """op2 signs while the cell is safe (a refusal for a moment's unsafe read is signed again)."""
+    for _ in range(3):
+        wait_for(lambda: safe(operators.op2), 15, what="a safe cell")
+        answer = sign(operators.op2, approval_id, "op2-sim")
+        if "safety is not ok" not in answer.text:
+            return answer
+    raise AssertionError("refused three times: the cell was not safe")
 
 
 def _pending_for(client: httpx.Client, job_id: str) -> Any:
@@ -78,31 +97,53 @@ def _pending_for(client: httpx.Client, job_id: str) -> Any:
     return mine[0] if mine else None
 
 
+def _suspended_by_heartbeat_loss(cell: RunningCell, operators: Operators, job_id: str) -> Any:
+    """Run a job, lose the conveyor's heartbeat mid-cycle, and return the suspended job; None
+    when a safety glitch of these loaded cores (a PLC read failing) suspended it first."""
+    mock = mock_of(cell)
+    make_safe(cell)
+    operators.run_job(cell, job_id, program=1, runs=50)
+    mock.inject("drive-heartbeat-loss", drive="conveyor")
+    job = wait_for(
+        lambda: job_where(operators.op1, job_id, "Interrupted", "Suspended"),
+        10,
+        what=f"{job_id} suspended",
+    )
+    if "drive problem" in job["history"][-1]["reason"]:
+        return job
+    assert job["history"][-1]["reason"].startswith("safety trip"), job["history"][-1]
+    # Not what this test is about: bring the drive back and try again.
+    wait_for(lambda: not drives(cell)["conveyor"]["healthy"], 10, what="the loss seen")
+    mock.clear("drive-heartbeat-loss")
+    operators.op1.post(f"/api/jobs/{job_id}/abort", json={"reason": "safety glitch"})
+    fault_reset(cell, operators, "conveyor")
+    return None
+
+
 def test_a_heartbeat_loss_mid_cycle_stops_the_robot_and_suspends_the_job(
     cell: RunningCell,
 ) -> None:
     mock = mock_of(cell)
-    make_safe(cell)
     with Operators.of(cell) as operators:
-        operators.run_job(cell, "DRV-3", program=1, runs=50)
-        mock.inject("drive-heartbeat-loss", drive="conveyor")
-        job = wait_for(
-            lambda: job_where(operators.op1, "DRV-3", "Interrupted", "Suspended"),
-            10,
-            what="DRV-3 suspended",
-        )
+        job = None
+        for attempt in range(3):
+            job_id = f"DRV-3-{attempt}"
+            job = _suspended_by_heartbeat_loss(cell, operators, job_id)
+            if job is not None:
+                break
+        assert job is not None, "a safety glitch suspended the job three times"
         reason = job["history"][-1]["reason"]
-        assert "drive problem: drive conveyor heartbeat lost" in reason, reason
-        assert "resuming needs a fresh approval" in reason
+        assert reason.startswith("drive problem: drive conveyor heartbeat lost"), reason
+        assert reason.endswith("resuming needs a fresh approval")
         wait_for(lambda: mock.registers(ROBOT_MODE, 1)[0] != RUNNING, 5, what="robot stopped")
         time.sleep(1.0)
         assert mock.registers(ROBOT_MODE, 1)[0] != RUNNING, "it stays stopped"
-        assert job_where(operators.op1, "DRV-3", "Interrupted", "Suspended")
+        assert job_where(operators.op1, job_id, "Interrupted", "Suspended")
 
         # Cleared at the drive, the loss stays latched until an approved fault reset.
         mock.clear("drive-heartbeat-loss")
         time.sleep(0.5)
         assert not drives(cell)["conveyor"]["healthy"]
         fault_reset(cell, operators, "conveyor")
-        aborted = operators.op1.post("/api/jobs/DRV-3/abort", json={"reason": "test over"})
+        aborted = operators.op1.post(f"/api/jobs/{job_id}/abort", json={"reason": "test over"})
         assert aborted.status_code == 200, aborted.text

@@ -45,6 +45,8 @@ STATUSWORD_POLL_S = 0.1
 # After an NMT start, the next one waits this long for the heartbeat to say operational.
 NMT_START_SPACING_S = 0.5
 FIRST_HEARTBEAT_POLL_S = 0.01
+# How long a heartbeat loss waits for frames this process may not have read yet.
+LOSS_CONFIRM_S = 0.02
 CONTROLWORD = 0x6040
 CW_DISABLE_VOLTAGE = 0x0000
 
@@ -332,6 +334,8 @@ class DriveSupervisor:
                     await asyncio.wait_for(wake.wait(), delay_s)
                 delay_s = min(delay_s * 2, BOOT_RETRY_MAX_S)
                 continue
+            # Heartbeats heard while it was still being identified asked for this very round.
+            wake.clear()
             if missing_since is not None:
                 _log.info("drive %s (node %d) answers again", tracker.name, tracker.node_id)
             missing_since = None
@@ -393,12 +397,22 @@ class DriveSupervisor:
     async def _board_forever(self) -> None:
         while True:
             now_ns = self._clock.monotonic_ns()
+            if any(self._going_stale(t, now_ns) for t in self._trackers.values()):
+                # A stall of this process (the loop or the notifier thread held up) leaves
+                # heartbeats unread in the socket: let them in before calling it a loss.
+                await self._clock.sleep(LOSS_CONFIRM_S)
+                now_ns = self._clock.monotonic_ns()
             for tracker in self._trackers.values():
                 if tracker.check(now_ns):
                     self._heartbeat_lost(tracker, now_ns)
             await self._publish_if_changed()
             self._malformed.summarize()
             await self._wait_for_news(self._next_wake_s())
+
+    @staticmethod
+    def _going_stale(tracker: DriveTracker, now_ns: int) -> bool:
+        heard = tracker.heartbeat_at_ns is not None
+        return heard and not tracker.heartbeat_lost and not tracker.heartbeat_fresh(now_ns)
 
     def _next_wake_s(self) -> float:
         now_ns = self._clock.monotonic_ns()

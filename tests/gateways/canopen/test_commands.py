@@ -72,7 +72,8 @@ async def test_refused_commands_send_nothing_and_are_recorded(
         assert result.outcome is outcome, result.detail
         assert "nothing was sent" in result.detail
     await asyncio.sleep(0.1)
-    assert await _sent_to(can_mock, mark, 3) == []
+    sent = await _sent_to(can_mock, mark, 3)
+    assert sent == [], [(e["kind"], e.get("od_index"), e.get("write")) for e in sent]
     assert [(e.action, e.result) for e in gateway.ledger.entries] == [
         ("drive.enable", outcome.value),
         ("drive.fault_reset", outcome.value),

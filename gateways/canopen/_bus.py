@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import can
+import can.interfaces.socketcand.socketcand as socketcand_module
 import canopen
 from canopen.objectdictionary import ObjectDictionary
 from canopen.sdo.client import SdoClient
@@ -130,6 +131,28 @@ class _UnparseableCounter(logging.Handler):
             pass
 
 
+def _tolerate_unparseable_frames() -> None:
+    """Make python-can's socketcand bus drop a frame it cannot parse instead of dying on it.
+
+    Its parser raises on a malformed `< frame ... >` element (a bad hex digit, a missing
+    field), which stops the notifier thread, and the element stays in its buffer to raise
+    again after a reconnect. Wrapped, such an element reads as "no frame": the bus logs it as
+    an invalid frame (counted by `_UnparseableCounter`) and goes on. Idempotent."""
+    module = socketcand_module
+    original = module.convert_ascii_message_to_can_message
+    if getattr(original, "_cell_tolerant", False):
+        return
+
+    def tolerant(ascii_msg: str) -> can.Message | None:
+        try:
+            return original(ascii_msg)
+        except Exception:
+            return None
+
+    tolerant._cell_tolerant = True  # type: ignore[attr-defined]
+    module.convert_ascii_message_to_can_message = tolerant  # type: ignore[assignment]  # (None too)
+
+
 def _probe(host: str, port: int) -> None:
     """Fail fast when nothing listens: python-can's socketcand bus would retry for 10 s,
     logging every attempt, inside our connect thread."""
@@ -190,6 +213,7 @@ class CanBus:
     async def run(self) -> None:
         """Connect, watch, and reconnect with back-off, until cancelled."""
         loop = asyncio.get_running_loop()
+        _tolerate_unparseable_frames()
         counter = _UnparseableCounter(loop, self._clock, self._on_frame)
         # Its warnings are counted here, not logged: a babbling peer must not flood the log.
         socketcand_log = logging.getLogger("can.interfaces.socketcand")

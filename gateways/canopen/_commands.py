@@ -13,6 +13,7 @@ it is not operational.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import struct
 from collections.abc import Awaitable, Callable
@@ -199,7 +200,11 @@ class DriveCommandExecutor:
                 else Verdict(CommandOutcome.LINK_DOWN, "The CAN bus is down; nothing was sent.")
             )
         else:
-            verdict = await self._step(tracker, CW_SHUTDOWN, None) or Verdict(
+            # Quick stop active leaves only by disable voltage; elsewhere shutdown is enough.
+            controlword = (
+                CW_DISABLE_VOLTAGE if state is Cia402State.QUICK_STOP_ACTIVE else CW_SHUTDOWN
+            )
+            verdict = await self._step(tracker, controlword, None) or Verdict(
                 CommandOutcome.ACCEPTED, f"Drive {tracker.name} is switched off."
             )
         extra = dict(notes)
@@ -309,6 +314,8 @@ class DriveCommandExecutor:
         return CommandResult(verdict.outcome, detail, ledger_seq=ledger_seq or 0)
 
     async def _ledger(self, entry: AuditEntryDraft) -> int | None:
+        if not entry.cell_mode:
+            entry = dataclasses.replace(entry, cell_mode=self._cell().safety.mode.value)
         try:
             return int(await self._record(entry))
         except Exception as err:

@@ -183,10 +183,13 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
         )
 
         info = launcher.statistics()
-        for name, service in info["services"].items():  # type: ignore[union-attr]
+        services = info["services"]
+        assert isinstance(services, dict)
+        for name, service in services.items():
             rows.append((f"RSS {name}", f"{_rss_kib(service['pid']) / 1024:.1f} MiB", ""))
-        if info["mockplc_pid"]:
-            rows.append(("RSS mockplc", f"{_rss_kib(int(info['mockplc_pid'])) / 1024:.1f} MiB", ""))  # type: ignore[arg-type]
+        mock_pid = info["mockplc_pid"]
+        if isinstance(mock_pid, int) and mock_pid:
+            rows.append(("RSS mockplc", f"{_rss_kib(mock_pid) / 1024:.1f} MiB", ""))
         rows.append(("RSS launcher", f"{_rss_kib(os.getpid()) / 1024:.1f} MiB", ""))
     return rows
 

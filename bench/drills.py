@@ -10,57 +10,32 @@ library's share of it. One run of each; bounded by the runner's own limits.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from bench._support import free_port, print_table
+from bench._support import print_table
 from cell import Settings
+from drills._cellproc import fresh_cell
 
 _READY_TIMEOUT_S = 90.0
 _LIBRARY_TIMEOUT_S = 900.0
 
 
 def _cell_start_s(work: Path) -> float:
-    """Seconds from `cell run --sim` to its "cell ready" line, then stop it."""
-    control = Path(tempfile.mkdtemp(prefix="bench-drills-", dir="/tmp")) / "control.sock"
-    log_path = work / "cell-run.log"
-    command = [
-        sys.executable,
-        "-m",
-        "cell",
-        "run",
-        "--sim",
-        "--state-dir",
-        str(work / "state"),
-        "--web-port",
-        str(free_port()),
-        "--opcua-port",
-        str(free_port()),
-        "--plc-port",
-        str(free_port()),
-        "--mockplc-opcua-port",
-        str(free_port()),
-        "--mockplc-control",
-        str(control),
-    ]
-    started = time.monotonic()
-    with log_path.open("w") as log:
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, text=True)
-    try:
-        while "cell ready" not in log_path.read_text():
-            if process.poll() is not None or time.monotonic() - started > _READY_TIMEOUT_S:
-                raise SystemExit("bench.drills: the cell did not start:\n" + log_path.read_text())
-            time.sleep(0.02)
-        return time.monotonic() - started
-    finally:
-        process.send_signal(signal.SIGTERM)
-        process.wait(timeout=30)
+    """Seconds from `cell run --sim` to its "cell ready" line: the drill runner's own fresh cell."""
+
+    async def start() -> float:
+        started = time.monotonic()
+        async with fresh_cell(work):
+            return time.monotonic() - started
+
+    return asyncio.run(start())
 
 
 def _library(report: Path) -> tuple[float, int, str]:

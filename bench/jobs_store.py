@@ -20,6 +20,7 @@ from pathlib import Path
 from cell import Actor, SystemClock
 from cell._jobtypes import JobOrder, Transition
 from jobs import JobBook, JobStore
+from jobs._counting import RunCounters
 
 ACTOR = Actor(service="web", person="bench", terminal="bench")
 
@@ -67,7 +68,11 @@ async def _job_store(folder: Path, rounds: int) -> tuple[list[float], list[float
             assert book.apply("B-1", step, ACTOR).ok
 
         transitions = _timed(rounds, transition)
-        counts = _timed(rounds, lambda index: book.record_counts("B-1", index, index, 0))
+        record = book.find("B-1")
+        assert record is not None
+        one_cycle = RunCounters(cycles=1, good=1, bad=0)
+        seq = record.seq
+        counts = _timed(rounds, lambda _index: book.record_counts(seq, "B-1", one_cycle, None))
     return transitions, counts
 
 

@@ -166,6 +166,8 @@ async def fresh_cell(
         plc_protocol,
         "--mockplc-opcua-port",
         str(_free_port()),
+        "--mockplc-can-port",
+        str(_free_port()),
         "--mockplc-control",
         str(control_dir / "control.sock"),
         "--plc-data-age-ms",

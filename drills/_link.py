@@ -21,7 +21,11 @@ CONNECT_TIMEOUT_S = 15.0
 class CellLink:
     """Observers and hands on one cell, for as long as the runner uses it."""
 
-    def __init__(self, cell: CellHandle, pki_dir: Path | None, clock: Clock | None = None) -> None:
+    def __init__(
+        self, cell: CellHandle, pki_dir: Path | None = None, clock: Clock | None = None
+    ) -> None:
+        # `pki_dir` None: the MES client's key lives in a temporary folder of its own, never in
+        # the report folder (a private key must not travel with a report).
         self.cell = cell
         self.recorder = Recorder(clock or SystemClock())
         self.sessions = Sessions(cell.url)

@@ -93,13 +93,9 @@ class _Runner:
         name = "cell-run.log" if self._cells == 1 else f"cell-run-{self._cells}.log"
         async with (
             fresh_cell(log_dir, self._options.plc_protocol, log_name=name) as cell,
-            CellLink(cell, self._pki_dir()) as link,
+            CellLink(cell) as link,
         ):
             yield link
-
-    def _pki_dir(self) -> Path | None:
-        # Never the report folder: the MES client's private key must not travel with a report.
-        return None
 
     async def run_shared(self, drills: list[Drill]) -> list[DrillResult]:
         """Drills one after the other on one cell; a cell that cannot be cleaned is replaced."""
@@ -170,7 +166,7 @@ class _Runner:
     @contextlib.asynccontextmanager
     async def _shared_link(self) -> AsyncIterator[CellLink]:
         if self._attached is not None:
-            async with CellLink(self._attached, self._pki_dir()) as link:
+            async with CellLink(self._attached) as link:
                 yield link
         else:
             async with self._fresh() as link:
@@ -187,18 +183,7 @@ class _Runner:
 
     def _error(self, drill: Drill, message: str) -> DrillResult:
         self._progress.drill_start(drill)
-        result = DrillResult(
-            name=drill.name,
-            file=drill.file,
-            description=drill.description,
-            started_at=_now_iso(),
-            duration_ms=0.0,
-            outcome=Outcome.ERROR,
-            steps=tuple(skipped_step(s) for s in drill.steps),
-            timeline=(),
-            ledger=None,
-            message=message,
-        )
+        result = self._error_result(drill, message)
         for skipped in result.steps:
             self._progress.step(drill, skipped)
         self._progress.drill_end(result)

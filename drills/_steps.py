@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from drills._keys import ACTIONS, EXPECTATIONS
 from drills._model import (
     AlarmIs,
     ApprovalIs,
@@ -30,30 +31,9 @@ from drills._model import (
     Wait,
 )
 
-_ACTION_KINDS: dict[type, str] = {
-    Inject: "inject",
-    Clear: "clear",
-    Wait: "wait_ms",
-    CreateJob: "job",
-    JobCall: "job_call",
-    Approve: "approve",
-    Stop: "stop",
-    FaultReset: "fault_reset",
-    ResetAlarm: "reset_alarm",
-    Kill: "kill",
-    MesCall: "mes",
-}
-_EXPECT_KINDS: dict[type, str] = {
-    SafetyIs: "safety",
-    AlarmIs: "alarm",
-    JobIs: "job",
-    ApprovalIs: "approval",
-    NoCommand: "no_command",
-    RobotIs: "robot",
-    LedgerHas: "ledger",
-    OpcuaEventSeen: "opcua_event",
-    ConsoleShows: "console",
-}
+# Model class -> its key, read from the parser's own table: one list of step kinds.
+_ACTION_KINDS: dict[type, str] = {kind.cls: kind.key for kind in ACTIONS}
+_EXPECT_KINDS: dict[type, str] = {kind.cls: kind.key for kind in EXPECTATIONS}
 
 
 def step_kind(step: Step) -> str:

@@ -27,6 +27,16 @@ _RUN_FLAGS = {
     ),
     "mockplc_control": ("--mockplc-control", str, "control socket of the mock PLC (sim)"),
     "mockplc_opcua_port": ("--mockplc-opcua-port", int, "mock PLC OPC UA port (sim default 4841)"),
+    "canopen_heartbeat_timeout_ms": (
+        "--canopen-heartbeat-ms",
+        int,
+        "a drive whose heartbeat is older is lost (default 300)",
+    ),
+    "canopen_data_age_limit_ms": (
+        "--canopen-data-age-ms",
+        int,
+        "a copy of the drive state older than this reads as unknown (default 500)",
+    ),
     "mockplc_can_port": (
         "--mockplc-can-port",
         int,

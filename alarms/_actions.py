@@ -19,6 +19,8 @@ if TYPE_CHECKING:
 
 # Alarm points fed by the PLC's safety data (see alarms._definitions).
 SAFETY_PREFIX = "safety."
+# Alarm points fed by the CANopen gateway's drive board (see alarms._drivedefs).
+DRIVE_PREFIX = "drive."
 
 _ROLE_RANK = {Role.VIEWER: 0, Role.OPERATOR: 1, Role.SUPERVISOR: 2, Role.ADMIN: 3}
 _NEEDED_RANK = {
@@ -91,6 +93,11 @@ def _reset(
         # With the PLC's data lost, stale or corrupt, a safety cause reads as absent: that
         # proves nothing, so the latch stays until the cell can be read again.
         reason = "the PLC's safety state cannot be read now, so the cause is not known gone"
+        return ActionResult.refused(ActionRefusal.CONDITION_PRESENT, reason)
+    if p.definition.key.startswith(DRIVE_PREFIX) and not engine._drives_live:
+        # The same for a drive: with no board from the CANopen gateway, a heartbeat reads as
+        # absent without being known back.
+        reason = "the drives' state cannot be read now, so the drive is not known back"
         return ActionResult.refused(ActionRefusal.CONDITION_PRESENT, reason)
     p.latch_held = False
     if p.state is AlarmState.UNACK_ACTIVE:

@@ -23,23 +23,37 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from cell import AlarmPriority, CellMode, CellStatus, RobotMode, SafetyReason, SafetySnapshot
+from cell import (
+    AlarmPriority,
+    CellMode,
+    CellStatus,
+    DriveBoard,
+    RobotMode,
+    SafetyReason,
+    SafetySnapshot,
+)
 
 MANUAL_MODES = frozenset({CellMode.T1, CellMode.T2})
 
 
 @dataclass(frozen=True, slots=True)
 class AlarmInputs:
-    """Everything a condition may look at: the safety snapshot, the cell status, and the
-    supervisor events in force (service restarts, ledger-verify failures, drive EMCY)."""
+    """Everything a condition may look at: the safety snapshot, the cell status, the
+    supervisor events in force (service restarts, ledger-verify failures) and the drive board."""
 
     safety: SafetySnapshot
     status: CellStatus
     events: frozenset[str] = frozenset()
+    # The CANopen gateway's board as mirrored; None where no drive feed is wired.
+    drives: DriveBoard | None = None
+    # The gateway stood behind `drives` within the data-age limit (judged on the alarm
+    # service's clock); false: the board is the mirror's "lost" copy and says nothing.
+    drives_live: bool = False
 
 
 Condition = Callable[[AlarmInputs], bool]
 Detail = Callable[[AlarmInputs], str]
+PriorityOf = Callable[[AlarmInputs], AlarmPriority]
 
 
 def _no_detail(_inputs: AlarmInputs) -> str:
@@ -64,6 +78,9 @@ class AlarmDefinition:
     suppressed_in_modes: frozenset[CellMode] = frozenset()
     # Words added to the text at activation, e.g. the robot's fault code.
     detail: Detail = field(default=_no_detail)
+    # The priority an activation takes from what raised it (a drive EMCY's error class);
+    # None: always `priority`. A site override of the priority replaces it.
+    priority_of: PriorityOf | None = None
 
 
 def _reason(reason: SafetyReason) -> Condition:
@@ -125,14 +142,6 @@ def _stop_undelivered(inputs: AlarmInputs) -> bool:
     return inputs.status.stop_undelivered
 
 
-def _conveyor_fault(inputs: AlarmInputs) -> bool:
-    return inputs.status.link_up and inputs.status.conveyor_state == 2
-
-
-def _gripper_fault(inputs: AlarmInputs) -> bool:
-    return inputs.status.link_up and inputs.status.gripper_state == 4
-
-
 _P = AlarmPriority
 _INSPECT = "Inspect the cell, clear the cause, reset at the cell, then reset this alarm."
 _LINK = (
@@ -168,7 +177,7 @@ R = SafetyReason
 
 # Order matters only as a tie-break: when several alarms go active in the same reading, the
 # higher priority and then the earlier row is taken as the first-out (the likely root cause).
-DEFINITIONS: tuple[AlarmDefinition, ...] = (
+CELL_DEFINITIONS: tuple[AlarmDefinition, ...] = (
     _safety(R.ESTOP, _P.CRITICAL, "Find out why the e-stop was pressed. " + _INSPECT, latched=True),
     _safety(R.SAFETY_PLC_FAULT, _P.CRITICAL, "Call maintenance. " + _INSPECT, latched=True),
     _safety(
@@ -298,40 +307,10 @@ DEFINITIONS: tuple[AlarmDefinition, ...] = (
         "run until the switch is back on AUTO.",
         detail=_manual_mode_detail,
     ),
-    AlarmDefinition(
-        key="drive.conveyor_fault",
-        source="CellStatus.conveyor_state == 2 (fault)",
-        condition=_conveyor_fault,
-        priority=_P.HIGH,
-        text="Conveyor drive fault",
-        action="Check the conveyor drive's display and clear its fault.",
-    ),
-    AlarmDefinition(
-        key="drive.gripper_fault",
-        source="CellStatus.gripper_state == 4 (fault)",
-        condition=_gripper_fault,
-        priority=_P.HIGH,
-        text="Gripper fault",
-        action="Check the gripper and its air or power supply.",
-    ),
-    # Fed by supervisor events; nothing raises these events yet (DriveStatus is not granted to
-    # this service, and the launcher does not report restarts or verify failures to it).
-    AlarmDefinition(
-        key="drive.emcy",
-        source="supervisor event drive.emcy (CANopen EMCY)",
-        condition=_event("drive.emcy"),
-        priority=_P.HIGH,
-        text="Drive emergency message",
-        action="Read the drive's error code and clear its cause.",
-    ),
-    AlarmDefinition(
-        key="drive.heartbeat_lost",
-        source="supervisor event drive.heartbeat_lost (CANopen heartbeat consumer)",
-        condition=_event("drive.heartbeat_lost"),
-        priority=_P.HIGH,
-        text="Drive heartbeat lost",
-        action="Check the CAN cable and the drive's power.",
-    ),
+)
+
+# The drive rows (alarms._drivedefs) go between these and the supervisor's own.
+SUPERVISOR_DEFINITIONS: tuple[AlarmDefinition, ...] = (
     AlarmDefinition(
         key="supervisor.service_restarted",
         source="supervisor event supervisor.service_restarted (launcher)",
@@ -351,6 +330,9 @@ DEFINITIONS: tuple[AlarmDefinition, ...] = (
         latched=True,
     ),
 )
+
+# The rows that do not depend on the configured drives (`definitions_for` adds those).
+DEFINITIONS = CELL_DEFINITIONS + SUPERVISOR_DEFINITIONS
 
 _OVERRIDABLE = {
     "priority",
@@ -377,7 +359,10 @@ def apply_overrides(
         bad = sorted(set(fields) - _OVERRIDABLE)
         if bad:
             raise ValueError(f"alarm {key}: these fields cannot be overridden: {', '.join(bad)}")
-        changed[key] = dataclasses.replace(by_key[key], **_typed(key, fields))
+        typed = _typed(key, fields)
+        if "priority" in typed:
+            typed["priority_of"] = None  # the site fixes the priority of every activation
+        changed[key] = dataclasses.replace(by_key[key], **typed)
     return tuple(changed[d.key] for d in definitions)
 
 

@@ -31,6 +31,7 @@ from cell import (
     ActionResult,
     AlarmAction,
     AlarmInfo,
+    AlarmPriority,
     AlarmState,
     CellMode,
     Clock,
@@ -73,6 +74,7 @@ class AlarmEngine:
             self._points[definition.key] = Point(definition, order)
         self._mode = CellMode.UNKNOWN
         self._safety_trusted = False
+        self._drives_live = False
         self._cascade_start_ns: int | None = None
         self._out: list[JournalEntry] = []
         self._readings = 0
@@ -89,6 +91,7 @@ class AlarmEngine:
         now = self._clock.monotonic_ns()
         self._mode = inputs.safety.mode
         self._safety_trusted = inputs.safety.data_trusted
+        self._drives_live = inputs.drives_live
         self._readings += 1
         for point in self._points.values():
             raw = self._evaluate(point, inputs)
@@ -103,6 +106,7 @@ class AlarmEngine:
                 if raw:
                     point.rises_ns.append(now)
                     point.detail = _safe_detail(point.definition, inputs)
+                    point.taken_priority = _safe_priority(point.definition, inputs)
             suppressed = self._mode in point.definition.suppressed_in_modes
             if suppressed != point.suppressed:
                 point.suppressed = suppressed
@@ -119,7 +123,7 @@ class AlarmEngine:
         for point in self._points.values():
             self._settle(point, now, rising)
         # Highest priority, then table order, breaks ties inside one reading.
-        for point in sorted(rising, key=lambda p: (-p.definition.priority.rank, p.order)):
+        for point in sorted(rising, key=lambda p: (-p.priority.rank, p.order)):
             self._activate(point, now)
         out, self._out = self._out, []
         return out
@@ -320,7 +324,7 @@ class AlarmEngine:
             JournalEntry(
                 at_ns=self._clock.wall_ns(),
                 key=p.definition.key,
-                priority=p.definition.priority,
+                priority=p.priority,
                 state=p.state,
                 event=event,
                 value=value,
@@ -334,7 +338,7 @@ class AlarmEngine:
         return AlarmInfo(
             key=d.key,
             text=f"{d.text} ({p.detail})" if p.detail else d.text,
-            priority=d.priority,
+            priority=p.priority,
             state=p.state,
             latched=p.latch_held,
             shelved=p.shelve is not None,
@@ -355,3 +359,14 @@ def _safe_detail(definition: AlarmDefinition, inputs: AlarmInputs) -> str:
     except Exception:
         log.exception("alarm detail %s failed", definition.key)
         return ""
+
+
+def _safe_priority(definition: AlarmDefinition, inputs: AlarmInputs) -> AlarmPriority | None:
+    if definition.priority_of is None:
+        return None
+    try:
+        return definition.priority_of(inputs)
+    except Exception:
+        # The row's own priority is the one the table promises; it stands in.
+        log.exception("alarm priority %s failed", definition.key)
+        return None

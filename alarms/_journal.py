@@ -86,12 +86,14 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
             chattering INTEGER NOT NULL
         ) WITHOUT ROWID""",
     ),
+    # The priority an activation took from its cause (a drive EMCY's class); '' for the row's.
+    ("ALTER TABLE points ADD COLUMN priority TEXT NOT NULL DEFAULT ''",),
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 
 _POINT_COLUMNS = (
     "key, state, since_ns, latched, condition, silenced, first_out, detail, shelve,"
-    " shelved_until_ns, shelve_seen_active, suppressed, out_of_service, chattering"
+    " shelved_until_ns, shelve_seen_active, suppressed, out_of_service, chattering, priority"
 )
 
 
@@ -306,7 +308,7 @@ class AlarmJournal:
             )
             self._db.executemany(
                 f"INSERT OR REPLACE INTO points ({_POINT_COLUMNS})"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 [_point_row(p) for p in latest.values() if p.standing],
             )
             # A point back to plain Normal has nothing to carry over.
@@ -358,6 +360,7 @@ def _point_row(p: PointSnapshot) -> tuple[object, ...]:
         p.suppressed,
         p.out_of_service,
         p.chattering,
+        p.priority.value if p.priority is not None else "",
     )
 
 
@@ -377,6 +380,7 @@ def _point(row: tuple[object, ...]) -> PointSnapshot:
         suppressed,
         out_of_service,
         chattering,
+        priority,
     ) = row
     if kind not in _SHELVE_KINDS:
         raise ValueError(f"unknown shelve {kind!r}")
@@ -399,6 +403,7 @@ def _point(row: tuple[object, ...]) -> PointSnapshot:
         suppressed=bool(suppressed),
         out_of_service=bool(out_of_service),
         chattering=bool(chattering),
+        priority=AlarmPriority(priority) if priority else None,
     )
 
 

@@ -12,7 +12,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from alarms._definitions import AlarmDefinition
-from cell import AlarmState
+from cell import AlarmPriority, AlarmState
 
 NS_PER_S = 1_000_000_000
 
@@ -49,9 +49,16 @@ class Point:
     # A chattering flag carried over a restart (its edges were not kept) holds until then.
     chatter_hold_until_ns: int = 0
     detail: str = ""
+    # The priority the last activation took (`AlarmDefinition.priority_of`); None: the row's.
+    taken_priority: AlarmPriority | None = None
     rises_ns: deque[int] = field(default_factory=deque)
     # Carried over a restart and not read since: the first reading replaces its condition.
     restored: bool = False
+
+    @property
+    def priority(self) -> AlarmPriority:
+        """The priority the point annunciates and journals with now."""
+        return self.taken_priority or self.definition.priority
 
     @property
     def hidden(self) -> bool:

@@ -1,5 +1,5 @@
-"""The alarms service process: the engine fed from the mirrored safety and status feeds, its
-journal, the ledger record of every operator action, and the AlarmView/AlarmActions caps.
+"""The alarms service process: the engine fed from the mirrored safety, status and drive
+feeds, its journal, the ledger record of every operator action, and the AlarmView/AlarmActions caps.
 
 At start the service takes back from the journal the points a previous run left standing
 (latched, unacknowledged, shelved, out of service) and judges them on the first reading that
@@ -13,8 +13,10 @@ import contextlib
 import json
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from typing import Any
 
-from alarms._definitions import DEFINITIONS, AlarmDefinition, AlarmInputs, apply_overrides
+from alarms._definitions import AlarmDefinition, AlarmInputs, apply_overrides
+from alarms._drivedefs import definitions_for
 from alarms._engine import AlarmEngine, EngineSettings, PointSnapshot
 from alarms._journal import QUERY_LIMIT_MAX, AlarmJournal, journal_path, open_journal
 from alarms._kpis import compute_kpis
@@ -31,6 +33,7 @@ from cell import (
     CapabilityRevoked,
     CellStatus,
     Clock,
+    DriveBoard,
     Exports,
     Feed,
     JournalEntry,
@@ -40,12 +43,15 @@ from cell import (
     ServiceContext,
     SupervisorEventsServer,
     alarm_actions_minter,
+    drive_nodes,
+    mirror_drives,
     mirror_safety,
     mirror_status,
     unknown_safety,
 )
 from cell._approvalcaps import IdentityClient
 from cell._approvaltypes import Session
+from cell._drivemirror import DEFAULT_DRIVE_AGE_LIMIT_MS
 
 log = logging.getLogger(__name__)
 
@@ -70,9 +76,13 @@ class AlarmService:
         settings: EngineSettings | None = None,
         *,
         events_told: bool = False,
+        drive_age_limit_ms: int = DEFAULT_DRIVE_AGE_LIMIT_MS,
     ) -> None:
         """`events_told`: a launcher tells the supervisor events in force as soon as the
-        service is up (it always does), and the first reading waits for them."""
+        service is up (it always does), and the first reading waits for them.
+        `drive_age_limit_ms`: a drive board the gateway has not stood behind for this long
+        says nothing about the drives (`[canopen] data_age_limit_ms`)."""
+        self._drive_age_limit_ns = drive_age_limit_ms * 1_000_000
         self._engine = AlarmEngine(definitions, clock, settings)
         self._journal = journal
         self._clock = clock
@@ -106,18 +116,35 @@ class AlarmService:
         if entries:
             log.info("alarms carried over from the last run", extra={"alarms": len(entries)})
 
-    async def run(self, safety: Feed[SafetySnapshot], status: Feed[CellStatus]) -> None:
+    async def run(
+        self,
+        safety: Feed[SafetySnapshot],
+        status: Feed[CellStatus],
+        drives: Feed[DriveBoard] | None = None,
+    ) -> None:
         """Feed every reading and every due timer to the engine, for the service's life."""
         self._safety = safety
         async with asyncio.TaskGroup() as group:
-            group.create_task(self._watch(safety))
-            group.create_task(self._watch(status))
-            await self._first_reading(safety, status)
+            for feed in (safety, status, drives):
+                if feed is not None:
+                    group.create_task(self._watch(feed))
+            await self._first_reading(safety, status, drives)
             while True:
                 self._wake.clear()
-                inputs = AlarmInputs(safety.latest, status.latest, self._events)
+                board = drives.latest if drives is not None else None
+                inputs = AlarmInputs(
+                    safety.latest, status.latest, self._events, board, self._live(board)
+                )
                 await self._commit(self._engine.update(inputs))
                 await self._sleep_until_due()
+
+    def _live(self, board: DriveBoard | None) -> bool:
+        # The mirror publishes the board "lost" once it outlives the limit; the same age
+        # judged here tells that copy from a board on which the gateway reports its bus down.
+        if board is None or board.checked_at_mono_ns <= 0:
+            return False
+        age_ns = self._clock.monotonic_ns() - board.checked_at_mono_ns
+        return age_ns < self._drive_age_limit_ns
 
     async def set_events(self, events: frozenset[str]) -> None:
         """The supervisor events in force (restarts, verify failures, drive EMCY)."""
@@ -245,12 +272,22 @@ class AlarmService:
             return ActionResult(result.done, f"{result.reason} {note}".strip(), result.refusal)
         return result
 
-    async def _first_reading(self, safety: Feed[SafetySnapshot], status: Feed[CellStatus]) -> None:
+    async def _first_reading(
+        self,
+        safety: Feed[SafetySnapshot],
+        status: Feed[CellStatus],
+        drives: Feed[DriveBoard] | None,
+    ) -> None:
         # Until the mirrors are connected the feeds hold "unknown", and until the launcher has
         # spoken no supervisor event is known: judged on that, alarms carried over the restart
         # would clear and come back, and a suppressed one re-raise.
         deadline_ns = self._clock.monotonic_ns() + int(START_SETTLE_S * 1e9)
-        while not (safety.latest.link_up and status.latest.link_up and self._events_known):
+        while not (
+            safety.latest.link_up
+            and status.latest.link_up
+            and self._events_known
+            and (drives is None or self._live(drives.latest))
+        ):
             left_s = (deadline_ns - self._clock.monotonic_ns()) / 1e9
             if left_s <= 0:
                 log.info(
@@ -266,7 +303,7 @@ class AlarmService:
                 wake.cancel()
                 timer.cancel()
 
-    async def _watch(self, feed: Feed[SafetySnapshot] | Feed[CellStatus]) -> None:
+    async def _watch(self, feed: Feed[Any]) -> None:
         async for _ in feed.follow():
             self._wake.set()
 
@@ -307,25 +344,39 @@ class _SessionCheck:
 
 @contextlib.asynccontextmanager
 async def build(context: ServiceContext) -> AsyncIterator[Exports]:
-    """Mirror safety and status, run the engine and its journal, serve the alarm caps."""
+    """Mirror safety, status and the drives, run the engine and its journal, serve the alarm
+    caps."""
+    settings = context.settings
+    nodes = drive_nodes(settings)
     safety: Feed[SafetySnapshot] = Feed(unknown_safety())
     status: Feed[CellStatus] = Feed(CellStatus.unknown())
+    drives: Feed[DriveBoard] = Feed(
+        DriveBoard.unknown(nodes, "", "nothing heard from gateways.canopen yet")
+    )
     context.tasks.create_task(
-        mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
+        mirror_safety(context.grants, safety, context.clock, settings.plc_data_age_limit_ms)
     )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
-    async with open_journal(journal_path(context.settings.state_path)) as journal:
-        definitions = DEFINITIONS
-        if context.settings.alarm_overrides_json:
+    context.tasks.create_task(
+        mirror_drives(context.grants, drives, context.clock, settings.canopen_data_age_limit_ms)
+    )
+    async with open_journal(journal_path(settings.state_path)) as journal:
+        definitions = definitions_for(nodes)
+        if settings.alarm_overrides_json:
             # A bad override stops the service at start with the reason, never silently.
-            overrides = json.loads(context.settings.alarm_overrides_json)
-            definitions = apply_overrides(DEFINITIONS, overrides)
+            overrides = json.loads(settings.alarm_overrides_json)
+            definitions = apply_overrides(definitions, overrides)
             log.info("alarm definitions overridden", extra={"alarms": sorted(overrides)})
         service = AlarmService(
-            definitions, journal, context.clock, context.recorder(), events_told=True
+            definitions,
+            journal,
+            context.clock,
+            context.recorder(),
+            events_told=True,
+            drive_age_limit_ms=settings.canopen_data_age_limit_ms,
         )
         await service.restore()
-        context.tasks.create_task(service.run(safety, status))
+        context.tasks.create_task(service.run(safety, status, drives if nodes else None))
         yield Exports(
             servers={
                 "alarmView": AlarmViewServer(service.alarms, service, context.tasks),

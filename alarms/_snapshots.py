@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from alarms._points import NS_PER_S, Point, Shelve
-from cell import AlarmState
+from cell import AlarmPriority, AlarmState
 
 if TYPE_CHECKING:
     from alarms._engine import EngineSettings
@@ -55,6 +55,8 @@ class PointSnapshot:
     suppressed: bool = False
     out_of_service: bool = False
     chattering: bool = False
+    # The priority its activation took when the row's depends on the cause; None: the row's.
+    priority: AlarmPriority | None = None
 
     @property
     def standing(self) -> bool:
@@ -91,6 +93,7 @@ def snapshot_of(p: Point) -> PointSnapshot:
         suppressed=p.suppressed,
         out_of_service=p.out_of_service,
         chattering=p.chattering,
+        priority=p.taken_priority,
     )
 
 
@@ -113,6 +116,7 @@ def restore_point(
     p.silenced = snap.silenced
     p.first_out = snap.first_out
     p.detail = snap.detail
+    p.taken_priority = snap.priority if p.definition.priority_of is not None else None
     p.suppressed = snap.suppressed
     p.out_of_service = snap.out_of_service
     p.chattering = snap.chattering

@@ -198,7 +198,7 @@ async def test_a_version_1_journal_keeps_its_rows_and_gains_the_points_table(
         await journal.append_many([], [ESTOP])
     assert _stored(path) == (1, 1)
     db = sqlite3.connect(path)
-    assert db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    assert db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
     db.close()
 
 

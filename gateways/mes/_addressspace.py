@@ -13,7 +13,9 @@ of a `MachineryBuildingBlocks` folder, and Identification is also an AddIn of th
      │   │   └─ JobOrderResults                      ISA95JobResponseProviderObjectType
      │   ├─ HasAddIn MachineryItemState              MachineryItemState_StateMachineType
      │   └─ HasAddIn MachineryOperationMode          MachineryOperationModeStateMachineType
-     └─ HasComponent Supervisor                      vendor: cell state, safety, PLC link, Stop
+     ├─ HasComponent Supervisor                      vendor: cell state, safety, PLC link, Stop
+     └─ HasComponent Components                      MachineComponentsType: the CANopen drives
+                                                     (gateways/mes/_drives.py)
 
 asyncua's `instantiate` links what it makes with HasComponent (Organizes under a folder), so each
 AddIn's link is replaced by HasAddIn. It copies only the declarations under JobManagementType, so
@@ -27,6 +29,7 @@ NotAvailable and None until the first reading, JobOrderControl not active until 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from asyncua import Node, Server, ua
 from asyncua.common.instantiate_util import instantiate
@@ -35,6 +38,9 @@ from cell import JOB_ORDER_LIMITS, Settings
 from gateways.mes._isa95 import structure
 from gateways.mes._nodesets import DI_URI, ISA95_URI, JOBS_URI, MACHINERY_URI
 from gateways.mes._statemachines import FiniteStateMachine
+
+if TYPE_CHECKING:
+    from gateways.mes._drives import DriveComponent
 
 VENDOR_URI = "urn:cell-supervisor:opcua:cell"
 
@@ -108,6 +114,8 @@ class MesNodes:
     job_order_state: FiniteStateMachine  # JobOrderControl: the job order in focus
     supervisor: Node
     supervisor_nodes: SupervisorNodes
+    # The drives under Components (gateways/mes/_drives.py), in config order.
+    drives: tuple[DriveComponent, ...] = ()
 
 
 async def namespaces(server: Server) -> Namespaces:

@@ -27,13 +27,15 @@ This module holds the server's life (model, start, stop), the binding of the met
 access and argument checks (gateways/mes/_arguments.py), and the bounded calls every handler
 goes through. The handlers are `MesServer`'s own, written beside it: JobOrderControl and
 JobOrderResults in gateways/mes/_jobmethods.py, the vendor Stop and RequestFaultReset in
-gateways/mes/_vendormethods.py; the cell-state loop is gateways/mes/_cellstate.py's.
+gateways/mes/_vendormethods.py; the cell-state loop is gateways/mes/_cellstate.py's, the drive
+components' gateways/mes/_drives.py's.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
@@ -42,7 +44,7 @@ from typing import Any, TypeVar
 
 from asyncua import Node, Server, ua
 
-from cell import JOB_ORDER_LIMITS, Actor, Clock, JobStatus, Settings
+from cell import JOB_ORDER_LIMITS, Actor, Clock, DriveBoard, Feed, JobStatus, Settings
 from gateways.mes import _isa95 as isa95
 from gateways.mes._addressspace import (
     RECEIVER_METHODS,
@@ -54,6 +56,7 @@ from gateways.mes._arguments import _expected_inputs, check_arguments
 from gateways.mes._callgate import CallGate, has_invalid_utf8, request_timeout_hint_s
 from gateways.mes._cellstate import _CellStateWriter
 from gateways.mes._conditions import AlarmsPort, ConditionManager
+from gateways.mes._drives import DriveWriter, build_drive_components
 from gateways.mes._jobevents import END_STATE, END_STATE_NUMBER
 from gateways.mes._jobfeed import JobEvent, JobFeed
 from gateways.mes._jobmethods import _TRANSITIONS, JobsPort, _JobOrderMethods
@@ -119,7 +122,9 @@ async def _build_model(server: Server, settings: Settings, nodeset_folder: Path)
     server.set_server_name(f"{settings.cell_name} cell supervisor")
     server.set_endpoint(endpoint_of(settings))
     await import_nodesets(server, nodeset_folder)
-    return MesModel(server, await build_address_space(server, settings))
+    nodes = await build_address_space(server, settings)
+    drives = await build_drive_components(server, nodes.cell, nodes.ns, settings)
+    return MesModel(server, dataclasses.replace(nodes, drives=drives))
 
 
 def answer_wait_s(timeout_hint_s: float) -> float:
@@ -239,6 +244,13 @@ class MesServer(_JobOrderMethods, _VendorMethods, _CellStateWriter, _JobStateWri
             self._conditions.stop()
         with contextlib.suppress(Exception):
             await self._server.stop()
+
+    async def follow_drives(self, drives: Feed[DriveBoard]) -> None:
+        """Keep the drive components in step with the mirrored drive board."""
+        writer = DriveWriter(
+            self.nodes.drives, self._clock, self._settings.canopen_data_age_limit_ms
+        )
+        await writer.follow(drives)
 
     async def follow_alarms(self) -> None:
         """Keep the alarm conditions in step with the alarm service (none without `alarms`)."""

@@ -19,6 +19,7 @@ from cell import (
     AlarmActionsClient,
     AlarmViewClient,
     CellStatus,
+    DriveBoard,
     Exports,
     Feed,
     FeedSubscription,
@@ -30,6 +31,8 @@ from cell import (
     ServiceContext,
     Settings,
     StopClient,
+    drive_nodes,
+    mirror_drives,
     mirror_safety,
     mirror_status,
     unknown_safety,
@@ -130,6 +133,12 @@ async def build(context: ServiceContext, model: MesModel | None = None) -> Async
         mirror_safety(context.grants, safety, context.clock, context.settings.plc_data_age_limit_ms)
     )
     context.tasks.create_task(mirror_status(context.grants, status, context.clock))
+    drives: Feed[DriveBoard] = Feed(
+        DriveBoard.unknown(drive_nodes(settings), "", "nothing heard from gateways.canopen yet")
+    )
+    context.tasks.create_task(
+        mirror_drives(context.grants, drives, context.clock, settings.canopen_data_age_limit_ms)
+    )
     orders = FreshGrant(context, "jobOrders", JobOrdersClient)
     results = FreshGrant(context, "jobResults", JobResultsClient)
     stop = FreshGrant(context, "stop", StopClient)
@@ -158,6 +167,7 @@ async def build(context: ServiceContext, model: MesModel | None = None) -> Async
     context.tasks.create_task(server.follow_jobs())
     context.tasks.create_task(follow_diagnostics(server.opcua, context.clock))
     context.tasks.create_task(server.follow_cell(status, safety))
+    context.tasks.create_task(server.follow_drives(drives))
     context.tasks.create_task(server.follow_alarms())
     log.info("OPC UA server listening", extra={"url": server.endpoint})
     try:

@@ -112,15 +112,25 @@ async def build_drive_components(
             ua.AttributeIds.Description,
             ua.DataValue(ua.Variant(ua.LocalizedText(f"CiA 402 drive, CANopen node {node_id}"))),
         )
-        identification = await _instantiate(
-            component, identification_type, ua.QualifiedName("Identification", ns.di), idx
-        )
+        # The mandatory nameplate (Manufacturer, SerialNumber: not on the drive board, so
+        # empty) and the two optional properties this supervisor knows.
+        identification = (
+            await instantiate(
+                component,
+                identification_type,
+                bname=ua.QualifiedName("Identification", ns.di),
+                dname=ua.LocalizedText("Identification"),
+                idx=idx,
+                instantiate_optional=False,
+            )
+        )[0]
         await _add_in(component, identification, ua.ObjectIds.HasComponent)
         for prop, value in (
-            ("ComponentName", ua.LocalizedText(name)),
-            ("DeviceClass", "CiA 402 drive (CANopen)"),
+            ("ComponentName", ua.Variant(ua.LocalizedText(name), ua.VariantType.LocalizedText)),
+            ("DeviceClass", ua.Variant("CiA 402 drive (CANopen)", ua.VariantType.String)),
         ):
-            await (await identification.get_child(f"{ns.di}:{prop}")).write_value(value)
+            prop_id = ua.NodeId(f"{path}.Identification.{prop}", idx)
+            await identification.add_property(prop_id, ua.QualifiedName(prop, ns.di), value)
         variables: dict[str, Node] = {}
         for var_name, kind, initial in DRIVE_VARIABLES:
             value = node_id if var_name == "NodeId" else initial

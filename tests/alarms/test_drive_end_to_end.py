@@ -12,16 +12,10 @@ from typing import Any
 import httpx
 import pytest
 
-from cell import Settings
 from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
 from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(120)
-
-
-def can_args(settings: Settings) -> list[str]:
-    """The command-line flag that puts the test cell's CAN bus on its own free port."""
-    return ["--mockplc-can-port", str(settings.mockplc_can_port)]
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +23,7 @@ def drive_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningCell
     """One `cell run --sim` with its simulated drives, for the module."""
     folder = tmp_path_factory.mktemp("drives")
     settings = make_sim_settings(folder / "state")
-    with start_cell(settings, folder / "cell-run.log", can_args(settings)) as cell:
+    with start_cell(settings, folder / "cell-run.log") as cell:
         yield cell
 
 
@@ -122,6 +116,5 @@ def test_a_heartbeat_loss_is_alarmed_within_the_timeout_and_100_ms(
     assert done["alarm"]["state"] == "returned_unack"
 
 
-def test_settings_of_the_test_cell_use_their_own_can_port(drive_cell: RunningCell) -> None:
-    assert drive_cell.settings.mockplc_can_port != Settings().mockplc_can_port
+def test_no_service_logged_a_traceback_through_all_of_it(drive_cell: RunningCell) -> None:
     assert Path(drive_cell.log_path).read_text().count("Traceback") == 0

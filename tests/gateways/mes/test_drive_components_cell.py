@@ -20,11 +20,10 @@ pytestmark = pytest.mark.timeout(120)
 
 @pytest.fixture(scope="module")
 def drive_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningCell]:
-    """One `cell run --sim` with its simulated drives on its own CAN port."""
+    """One `cell run --sim` with its simulated drives."""
     folder = tmp_path_factory.mktemp("mes-drives")
     settings = make_sim_settings(folder / "state")
-    extra = ["--mockplc-can-port", str(settings.mockplc_can_port)]
-    with start_cell(settings, folder / "cell-run.log", extra) as cell:
+    with start_cell(settings, folder / "cell-run.log") as cell:
         yield cell
 
 

@@ -238,8 +238,9 @@ def _rows_for(name: str, node_id: int) -> tuple[AlarmDefinition, ...]:
             text=f"{title} not answering on the CAN bus",
             action=f"Check that {where} is powered, its CAN cable is plugged in and its node "
             "id is set right; the supervisor keeps trying to reach it.",
-            # A drive takes a moment to answer after the gateway starts.
-            on_delay_s=2.0,
+            # The gateway's boot round reads each drive by SDO, with retries, after it starts;
+            # under load that takes seconds, and a drive still being read is not missing.
+            on_delay_s=5.0,
         ),
     )
 

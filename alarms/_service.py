@@ -147,7 +147,7 @@ class AlarmService:
         return age_ns < self._drive_age_limit_ns
 
     async def set_events(self, events: frozenset[str]) -> None:
-        """The supervisor events in force (restarts, verify failures, drive EMCY)."""
+        """The supervisor events in force (service restarts, ledger-verify failures)."""
         self._events = events
         self._events_known = True
         self._wake.set()

@@ -172,8 +172,10 @@ async def test_a_drive_missing_at_boot_is_one_alarm_after_its_on_delay() -> None
         detail="no SDO answer; retrying in 2 s",
     )
     engine.update(reading(board(missing)))
+    await clock.advance(4.9)
+    engine.tick()
     assert engine.active() == []
-    await clock.advance(2.0)
+    await clock.advance(0.1)
     engine.tick()
     assert active_keys(engine) == {"drive.gripper.missing"}
     assert "CAN node 3" in shown(engine, "drive.gripper.missing").action

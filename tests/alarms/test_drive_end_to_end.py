@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import time
 from collections.abc import Iterator
@@ -16,14 +17,21 @@ from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
 from tests.mockplc_client import MockPlc
 
 pytestmark = pytest.mark.timeout(120)
+HEARTBEAT_TIMEOUT_MS = 600
 
 
 @pytest.fixture(scope="module")
 def drive_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningCell]:
     """One `cell run --sim` with its simulated drives, for the module."""
     folder = tmp_path_factory.mktemp("drives")
-    settings = make_sim_settings(folder / "state")
-    with start_cell(settings, folder / "cell-run.log") as cell:
+    # Two cores shared with other test cells stall a process now and then for a few hundred
+    # ms; the shipped 300 ms would turn those into real heartbeat losses before the test.
+    settings = dataclasses.replace(
+        make_sim_settings(folder / "state"), canopen_heartbeat_timeout_ms=HEARTBEAT_TIMEOUT_MS
+    )
+    config = folder / "cell.toml"
+    config.write_text(f"[canopen]\nheartbeat_timeout_ms = {HEARTBEAT_TIMEOUT_MS}\n")
+    with start_cell(settings, folder / "cell-run.log", ["--config", str(config)]) as cell:
         yield cell
 
 
@@ -44,13 +52,30 @@ def _mock(cell: RunningCell) -> MockPlc:
 
 
 def _drives_up(cell: RunningCell, op: httpx.Client) -> None:
-    # The drives are up once the gateway has heard them: no drive alarm stands but history.
-    def quiet() -> bool:
-        standing = {k for k, a in _alarms(op).items() if k.startswith("drive.")}
-        return not {k for k in standing if _alarms(op)[k]["state"] != "returned_unack"}
+    # Up once the gateway hears both drives: no drive alarm active. A heartbeat loss latched
+    # by a stall at start (a loaded machine) is reset once the drive is heard again.
+    time.sleep(6.0)  # past the missing alarm's on-delay at boot
 
-    time.sleep(3.0)  # past the missing alarm's on-delay at boot
+    def quiet() -> bool:
+        alarms = _alarms(op)
+        for key, alarm in alarms.items():
+            if key.endswith(".heartbeat") and alarm["latched"]:
+                _reset(op, key)
+        alarms = _alarms(op)
+        active = ("unack_active", "ack_active")
+        return not any(k.startswith("drive.") and a["state"] in active for k, a in alarms.items())
+
     wait_for(quiet, 15, interval_s=0.2, what="no drive alarm active")
+
+
+def _reset(op: httpx.Client, key: str) -> httpx.Response:
+    assert op.post("/api/seat/take").status_code == 200
+    try:
+        answer = op.post(f"/api/alarms/{key}/reset", json={"comment": "drive heard again"})
+        op.post(f"/api/alarms/{key}/ack", json={})
+        return answer
+    finally:
+        op.post("/api/seat/release")
 
 
 def test_an_emcy_reaches_the_operator_with_its_code_in_words(drive_cell: RunningCell) -> None:

@@ -107,6 +107,8 @@ class AlarmEngine:
                     point.rises_ns.append(now)
                     point.detail = _safe_detail(point.definition, inputs)
                     point.taken_priority = _safe_priority(point.definition, inputs)
+            elif raw and point.definition.priority_of is not None:
+                self._follow_cause(point, inputs)
             suppressed = self._mode in point.definition.suppressed_in_modes
             if suppressed != point.suppressed:
                 point.suppressed = suppressed
@@ -289,6 +291,22 @@ class AlarmEngine:
             else:
                 self._to_normal(p)
                 self._emit(p, "clear")
+
+    def _follow_cause(self, p: Point, inputs: AlarmInputs) -> None:
+        # A row whose priority comes from its cause (a drive's last EMCY) follows a new cause
+        # while its condition stands: the words and priority change, and an acknowledged
+        # alarm is annunciated again, since the new cause is news to the operator.
+        detail = _safe_detail(p.definition, inputs)
+        if detail == p.detail:
+            return
+        p.detail = detail
+        p.taken_priority = _safe_priority(p.definition, inputs)
+        if p.hidden or p.state is AlarmState.NORMAL:
+            return
+        if p.state is AlarmState.ACK_ACTIVE:
+            p.state = AlarmState.UNACK_ACTIVE
+        p.silenced = False
+        self._emit(p, "cause_changed", detail)
 
     def _activate(self, p: Point, now: int) -> None:
         p.state = AlarmState.UNACK_ACTIVE

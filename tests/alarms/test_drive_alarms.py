@@ -282,3 +282,22 @@ async def test_an_emcy_priority_is_carried_over_a_restart(tmp_path: Path) -> Non
     alarm = shown(after, "drive.gripper.emcy")
     assert alarm.state is AlarmState.UNACK_ACTIVE and alarm.priority is AlarmPriority.MEDIUM
     assert "0x8130" in alarm.text
+
+
+def test_a_new_emcy_while_one_stands_changes_the_words_and_priority_and_asks_again() -> None:
+    engine = drive_engine(FakeClock())
+    comms = emcy(0x8130, 0x11, "Life guard error or heartbeat error")
+    engine.update(reading(board(healthy("gripper", 3, last_emcy=comms))))
+    engine.act("drive.gripper.emcy", AlarmAction.ACK, "op1", OPERATOR)
+    assert shown(engine, "drive.gripper.emcy").state is AlarmState.ACK_ACTIVE
+    entries = engine.update(reading(board(healthy("gripper", 3, last_emcy=OVER_CURRENT))))
+    changed = [e for e in entries if e.key == "drive.gripper.emcy"]
+    assert [(e.event, e.value) for e in changed] == [
+        ("cause_changed", "0x2310: Continuous over-current")
+    ]
+    alarm = shown(engine, "drive.gripper.emcy")
+    assert alarm.state is AlarmState.UNACK_ACTIVE and alarm.priority is AlarmPriority.HIGH
+    assert "0x2310" in alarm.text
+    # The same EMCY seen again is no news.
+    again = engine.update(reading(board(healthy("gripper", 3, last_emcy=OVER_CURRENT))))
+    assert [e for e in again if e.key == "drive.gripper.emcy"] == []

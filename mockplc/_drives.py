@@ -184,6 +184,8 @@ class SimulatedDrive:
         self._network = _DriveNetwork(bus, self._receive)
         self._network.add_node(self._node)
         # The drive runs NMT itself (see the module docstring): canopen's NmtSlave stays idle.
+        # Its write hook would restart the heartbeat on any SDO write of 0x1017, even while
+        # drive-heartbeat-loss holds it off; LocalNode offers no way to remove it but its list.
         self._network.unsubscribe(0, self._node.nmt.on_command)
         self._node._write_callbacks.remove(self._node.nmt.on_write)
         # canopen 2.4.1 leaves these three unannotated.
@@ -229,6 +231,11 @@ class SimulatedDrive:
                 velocity_actual=self._get(0x606C),
                 target_velocity=self._get(0x60FF),
             )
+
+    def condition(self) -> tuple[bool, State402]:
+        """Whether the drive is missing, and its CiA 402 state: what the cell reads each scan."""
+        with self._lock:
+            return self._faults.missing, self._machine.state
 
     def follow_cell(self, moving: bool) -> None:
         """The cell drives the motor now (or not): velocity actual follows the target or 0."""

@@ -13,6 +13,7 @@ read state: everything that touches a drive holds its lock, and nothing here tou
 from __future__ import annotations
 
 import enum
+import functools
 import logging
 import threading
 from collections.abc import Callable
@@ -22,7 +23,7 @@ from pathlib import Path
 import can
 import canopen
 from canopen.network import PeriodicMessageTask
-from canopen.objectdictionary import ODVariable
+from canopen.objectdictionary import ObjectDictionary, ODVariable
 
 from mockplc._canjournal import CanJournal, FrameKind, decode_frame
 from mockplc._drive402 import CONTROLWORD_FAULT_RESET, DriveStateMachine, State402
@@ -31,7 +32,7 @@ _log = logging.getLogger("mockplc.drives")
 
 EDS_PATH = Path(__file__).resolve().parent / "eds" / "sim-drive-402.eds"
 # How often canopen's notifier thread wakes to see whether it should stop.
-_NOTIFIER_CYCLE_S = 0.1
+_NOTIFIER_CYCLE_S = 0.01
 
 
 class NmtState(enum.IntEnum):
@@ -123,6 +124,16 @@ class DriveSnapshot:
         }
 
 
+@functools.cache
+def object_dictionary(node_id: int) -> ObjectDictionary:
+    """The drives' object dictionary for one node id, read from the EDS once per process.
+
+    Shared by every drive with that node id (a mock per test in one process): a `LocalNode`
+    keeps its values in its own data store and only reads the dictionary's definitions.
+    """
+    return canopen.import_od(str(EDS_PATH), node_id)
+
+
 def error_register_for(code: int) -> int:
     """The error register (0x1001) an EMCY code sets, by the code's class (CiA 301 7.5.2.2)."""
     register = 0x01  # generic error, set with any error
@@ -168,11 +179,13 @@ class SimulatedDrive:
         self._emcy_sent = False
         self._cell_moving = False
         self._closed = False
-        self._node = canopen.LocalNode(spec.node_id, canopen.import_od(str(EDS_PATH), spec.node_id))
+        self._node = canopen.LocalNode(spec.node_id, object_dictionary(spec.node_id))
         bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._network = _DriveNetwork(bus, self._receive)
         self._network.add_node(self._node)
         # The drive runs NMT itself (see the module docstring): canopen's NmtSlave stays idle.
+        # Its write hook would restart the heartbeat on any SDO write of 0x1017, even while
+        # drive-heartbeat-loss holds it off; LocalNode offers no way to remove it but its list.
         self._network.unsubscribe(0, self._node.nmt.on_command)
         self._node._write_callbacks.remove(self._node.nmt.on_write)
         # canopen 2.4.1 leaves these three unannotated.
@@ -218,6 +231,11 @@ class SimulatedDrive:
                 velocity_actual=self._get(0x606C),
                 target_velocity=self._get(0x60FF),
             )
+
+    def condition(self) -> tuple[bool, State402]:
+        """Whether the drive is missing, and its CiA 402 state: what the cell reads each scan."""
+        with self._lock:
+            return self._faults.missing, self._machine.state
 
     def follow_cell(self, moving: bool) -> None:
         """The cell drives the motor now (or not): velocity actual follows the target or 0."""

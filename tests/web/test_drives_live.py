@@ -33,17 +33,14 @@ LIVE_MS = 5000
 
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningCell]:
-    """One simulated cell, its mock's CAN bus on a free port of its own."""
+    """One simulated cell (its mock's CAN bus on a free port, as every test cell's)."""
     folder = tmp_path_factory.mktemp("drives")
     settings = make_sim_settings(folder / "state")
     # Two cores shared with Chromium and other cells stall for a few hundred ms at times: a
     # 300 ms heartbeat timeout would latch a heartbeat loss the test did not ask for (seen).
     config = folder / "cell.toml"
     config.write_text("[canopen]\nheartbeat_timeout_ms = 1500\ndata_age_limit_ms = 1000\n")
-    # The CAN port is not yet in the shared cell command line: without it the cell would take
-    # the fixed sim port, which another test cell may hold.
-    extra = ("--mockplc-can-port", str(settings.mockplc_can_port), "--config", str(config))
-    with start_cell(settings, folder / "cell-run.log", extra_args=extra) as running:
+    with start_cell(settings, folder / "cell-run.log", ["--config", str(config)]) as running:
         wait_for(lambda: running.status()["safety"]["ok"], 20, what="a safe cell")
         viewer = running.client()
         wait_for(

@@ -28,17 +28,22 @@ from cell import (
     SafetySnapshot,
     Settings,
     StopCause,
+    drive_nodes,
 )
 from cell._approvalcaps import AskResult, LeaseGrant
 from cell._approvaltypes import ApprovalRecord, ApprovalRequest, ApprovalState, LeaseState
+from cell._drivetypes import Cia402State, DriveBoard, DriveSnapshot, NmtState
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from jobs import JobBook, JobOrderControl, JobStore, Sequencer
+from jobs._driveasks import DriveActionAsker
 
 ACCEPTED = CommandResult(CommandOutcome.ACCEPTED, "")
 OPERATOR = Actor(service="web", person="olga", terminal="console-1")
 MES = Actor(service="gateways.mes", person="mes-line-3", terminal="opc-session-7")
 # The sim cell's programs, 1 pick-and-place .. 6 long-weld.
 PROGRAMS = Settings().programs
+# The sim cell's drives (`[canopen] nodes`).
+DRIVES = tuple(name for name, _ in drive_nodes(Settings()))
 
 
 async def settle(rounds: int = 60) -> None:
@@ -117,6 +122,35 @@ def order(job_order_id: str = "J-1", **changes: object) -> JobOrder:
     """A valid job order."""
     base = JobOrder(job_order_id=job_order_id, program=1, runs_planned=3, name="brackets")
     return dataclasses.replace(base, **changes)  # type: ignore[arg-type]
+
+
+def drive(name: str, node_id: int, **changes: object) -> DriveSnapshot:
+    """A healthy drive (present, heard, operational, switched on) unless changed."""
+    healthy = DriveSnapshot(
+        name=name,
+        node_id=node_id,
+        present=True,
+        nmt=NmtState.OPERATIONAL,
+        state=Cia402State.SWITCHED_ON,
+        statusword=0x0023,
+        heartbeat_fresh=True,
+        heartbeat_age_ms=40,
+    )
+    return dataclasses.replace(healthy, **changes)  # type: ignore[arg-type]
+
+
+def drive_board(revision: int = 1, **drives: DriveSnapshot) -> DriveBoard:
+    """The sim cell's drive board (conveyor 2, gripper 3), healthy unless given."""
+    return DriveBoard(
+        revision=revision,
+        drives=(
+            drives.get("conveyor", drive("conveyor", 2)),
+            drives.get("gripper", drive("gripper", 3)),
+        ),
+        bus_up=True,
+        source="test",
+        checked_at_mono_ns=1,
+    )
 
 
 class FakeLease:
@@ -299,6 +333,7 @@ class Harness:
         self.clock = clock
         self.safety: Feed[SafetySnapshot] = Feed(safe())
         self.status: Feed[CellStatus] = Feed(cell_status(1, running=False))
+        self.drives: Feed[DriveBoard] = Feed(drive_board())
         self.approvals = FakeApprovals()
         self.stop = FakeStop()
         self.ledger = FakeLedger()
@@ -320,9 +355,16 @@ class Harness:
             self.status,
             self.clock,
             self.ledger,
+            drives=self.drives,
         )
         await self.sequencer.__aenter__()
-        self.control = JobOrderControl(self.book, self.sequencer, PROGRAMS, self.clock)
+        self.control = JobOrderControl(
+            self.book,
+            self.sequencer,
+            PROGRAMS,
+            self.clock,
+            drive_actions=DriveActionAsker(self.approvals, DRIVES),
+        )
         await settle()
         return self
 

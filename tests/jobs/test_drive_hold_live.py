@@ -19,6 +19,7 @@ from tests.cell.approval.drives_support import (
     drive_cell,
     drives,
     fault_reset,
+    latched_alarms,
     safe,
     sign,
     sign_when_safe,
@@ -144,6 +145,15 @@ def test_a_heartbeat_loss_mid_cycle_stops_the_robot_and_suspends_the_job(
         mock.clear("drive-heartbeat-loss")
         time.sleep(0.5)
         assert not drives(cell)["conveyor"]["healthy"]
+        # Its latched alarm does not hold the fault reset: clearing its cause is what it is for.
+        wait_for(
+            lambda: (
+                latched_alarms(operators.op1, "drive.conveyor.") == ["drive.conveyor.heartbeat"]
+            ),
+            5,
+            what="the latched heartbeat alarm",
+        )
         fault_reset(cell, operators, "conveyor")
+        assert latched_alarms(operators.op1, "drive.") == []
         aborted = operators.op1.post(f"/api/jobs/{job_id}/abort", json={"reason": "test over"})
         assert aborted.status_code == 200, aborted.text

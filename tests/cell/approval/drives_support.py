@@ -138,7 +138,29 @@ def sign_when_safe(cell: RunningCell, client: httpx.Client, approval_id: str) ->
 
 
 def fault_reset(cell: RunningCell, operators: Operators, drive: str) -> None:
-    """op1 asks for a fault reset of `drive`, op2 approves; until the drive is healthy."""
+    """op1 asks for a fault reset of `drive`, op2 approves; until the drive is healthy. Then op2
+    (holding the control seat) resets the drive's latched alarms, as a person would: they hold
+    the cell too."""
     approval_id = ask(operators.op1, drive, "fault-reset")
     sign_when_safe(cell, operators.op2, approval_id)
     wait_for(lambda: drives(cell)[drive]["healthy"], 10, what=f"{drive} healthy again")
+    reset_latched_alarms(operators.op2, f"drive.{drive}.")
+
+
+def latched_alarms(client: httpx.Client, prefix: str) -> list[str]:
+    """The keys of the latched alarms not yet reset whose key starts with `prefix`."""
+    alarms = client.get("/api/alarms").json()
+    return [a["key"] for a in alarms if a["key"].startswith(prefix) and a["latched"]]
+
+
+def reset_latched_alarms(client: httpx.Client, prefix: str) -> None:
+    """Reset (and acknowledge) every latched alarm of `prefix`; the client holds the seat."""
+    for key in latched_alarms(client, prefix):
+
+        def reset(key: str = key) -> bool:
+            answer = client.post(f"/api/alarms/{key}/reset", json={"comment": "drive back"})
+            return answer.status_code == 200
+
+        wait_for(reset, 10, interval_s=0.2, what=f"{key} reset")
+        client.post(f"/api/alarms/{key}/ack", json={})
+    wait_for(lambda: not latched_alarms(client, prefix), 10, what=f"no latched {prefix} alarm")

@@ -18,6 +18,7 @@ from drills._model import (
     Approve,
     Clear,
     CreateJob,
+    DriveCall,
     FaultReset,
     Inject,
     JobCall,
@@ -121,6 +122,12 @@ async def _perform(ctx: DrillContext, action: Action) -> str:
             if response.status_code not in (200, 202):
                 raise _refused("fault reset request", response)
             return "fault reset requested"
+        case DriveCall():
+            path = f"/api/drives/{quote(action.drive, safe='')}/{action.call}"
+            response = await ctx.sessions.call(action.user, "POST", path, {})
+            if response.status_code != 202:
+                raise _refused(f"drive {action.call} of {action.drive}", response)
+            return f"drive {action.call} of {action.drive} requested"
         case ResetAlarm():
             async with seat(ctx.sessions, action.user):
                 response = await ctx.sessions.call(

@@ -26,6 +26,10 @@ STOP_TIMEOUT_S = 15.0
 # Stale PLC data reads as unsafe after this long: the cell shares two cores with the runner (and
 # maybe a browser), and a stall of a few hundred ms must not trip safety mid-drill.
 PLC_DATA_AGE_MS = 500
+# Likewise a drive's heartbeat (300 ms by default) and the drive board: a stall of the mock or the
+# CANopen gateway would latch a heartbeat loss nobody injected, and the cell would run no job.
+DRIVE_HEARTBEAT_TIMEOUT_MS = 1500
+DRIVE_DATA_AGE_MS = 1000
 
 
 class CellRefused(Exception):
@@ -172,6 +176,10 @@ async def fresh_cell(
         str(control_dir / "control.sock"),
         "--plc-data-age-ms",
         str(PLC_DATA_AGE_MS),
+        "--canopen-heartbeat-ms",
+        str(DRIVE_HEARTBEAT_TIMEOUT_MS),
+        "--canopen-data-age-ms",
+        str(DRIVE_DATA_AGE_MS),
     ]
     process: asyncio.subprocess.Process | None = None
     try:

@@ -18,6 +18,7 @@ from cell import AlarmState, JobSubstate, SafetyReason
 from drills._model import (
     APPROVAL_STATES,
     DEFAULT_WITHIN_MS,
+    DRIVE_CALLS,
     JOB_CALLS,
     JOB_STATES,
     MES_CALLS,
@@ -30,6 +31,7 @@ from drills._model import (
     Clear,
     ConsoleShows,
     CreateJob,
+    DriveCall,
     FaultReset,
     Inject,
     JobCall,
@@ -47,6 +49,7 @@ from drills._model import (
     Stop,
     Wait,
 )
+from mockplc import DRIVE_NAMES
 
 # The `mes` calls that store a new job order (so its id is known to later steps), and the two
 # moves of the runner's OPC UA link, which concern no job.
@@ -83,6 +86,7 @@ ACTIONS: tuple[StepKind, ...] = (
     StepKind("approve", Approve, ValueForm.SCALAR),
     StepKind("stop", Stop, ValueForm.SCALAR),
     StepKind("fault_reset", FaultReset, ValueForm.SCALAR),
+    StepKind("drive_call", DriveCall, ValueForm.TABLE),
     StepKind("reset_alarm", ResetAlarm, ValueForm.TABLE),
     StepKind("kill", Kill, ValueForm.SCALAR),
     StepKind("mes", MesCall, ValueForm.TABLE),
@@ -158,6 +162,9 @@ CHOICES: dict[tuple[type[Any], str], tuple[str, ...]] = {
     (Approve, "user"): _USERS,
     (Stop, "user"): _USERS,
     (FaultReset, "user"): _USERS,
+    (DriveCall, "drive"): DRIVE_NAMES,
+    (DriveCall, "call"): DRIVE_CALLS,
+    (DriveCall, "user"): _USERS,
     (ResetAlarm, "user"): _USERS,
     (Kill, "service"): SERVICES,
     (MesCall, "call"): MES_CALLS,

@@ -18,7 +18,16 @@ DEFAULT_WITHIN_MS = 1000
 SIM_USERS = ("op1", "op2", "sup1", "admin", "viewer", "mes")
 
 # The services `kill` may name: the launcher's children, as run.json and the logs name them.
-SERVICES = ("cell.audit", "gateways.plc", "cell.approval", "jobs", "alarms", "gateways.mes", "web")
+SERVICES = (
+    "cell.audit",
+    "gateways.plc",
+    "gateways.canopen",
+    "cell.approval",
+    "jobs",
+    "alarms",
+    "gateways.mes",
+    "web",
+)
 
 # ROBOT_MODE (register 20) by name, as `expect.robot.mode` takes it.
 ROBOT_MODES = {
@@ -55,6 +64,8 @@ APPROVAL_STATES = (
 )
 
 # The job transitions a `job_call` step may ask for over the HTTP API.
+# The drive requests of the console (`POST /api/drives/{name}/{call}`), each behind approval.
+DRIVE_CALLS = ("enable", "disable", "fault-reset")
 JOB_CALLS = ("start", "revoke-start", "pause", "resume", "stop", "abort", "cancel", "clear")
 
 # The OPC UA calls a `mes` step may make, and the two link moves of the runner's client.
@@ -161,6 +172,16 @@ class FaultReset:
 
 
 @dataclass(frozen=True, slots=True)
+class DriveCall:
+    """Ask for a drive action as USER over the HTTP API (`drive_call = {drive, call, as}`);
+    it waits for a person's approval (`approve`), as the console's Drives panel does."""
+
+    drive: str = field(metadata=doc("a drive of the simulated cell"))
+    call: str = field(metadata=doc("one of " + ", ".join(DRIVE_CALLS)))
+    user: str = field(default="op1", metadata=doc("who asks (`as`)", key="as"))
+
+
+@dataclass(frozen=True, slots=True)
 class ResetAlarm:
     """Reset a latched alarm over the HTTP API (`reset_alarm = {key, as}`)."""
 
@@ -184,8 +205,19 @@ class MesCall:
 
 
 Action = (
-    Inject | Clear | Wait | CreateJob | JobCall | Approve | Stop | FaultReset | ResetAlarm | Kill
-) | MesCall
+    Inject
+    | Clear
+    | Wait
+    | CreateJob
+    | JobCall
+    | Approve
+    | Stop
+    | FaultReset
+    | DriveCall
+    | ResetAlarm
+    | Kill
+    | MesCall
+)
 
 
 # ----------------------------------------------------------------------------- expectations

@@ -1,5 +1,6 @@
 """The shared cell back to a clean state between drills: no fault, safe, every service up, the
-robot idle, no job of the drill left running, no pending approval, no latched alarm."""
+robot idle, every drive healthy, no job of the drill left running, no pending approval, no
+latched alarm."""
 
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ log = logging.getLogger(__name__)
 
 RESTORE_TIMEOUT_S = 30.0
 SUPERVISOR = "sup1"
+# Who asks for a drive's fault reset in a restore; the supervisor signs it (four eyes).
+DRIVE_REQUESTER = "op1"
 IDLE = 2
 _OPEN_STATES = ("NotAllowedToStart", "AllowedToStart", "Running", "Interrupted")
 
@@ -62,7 +65,11 @@ async def restore(
 
 
 def _problems(
-    recorder: Recorder, cell: CellHandle, pending: list[str], alarms: list[str]
+    recorder: Recorder,
+    cell: CellHandle,
+    pending: list[str],
+    alarms: list[str],
+    drives: list[str],
 ) -> list[str]:
     problems = []
     status = recorder.last("status") or {}
@@ -78,6 +85,8 @@ def _problems(
         problems.append("approvals pending: " + ", ".join(pending))
     if alarms:
         problems.append("alarms latched: " + ", ".join(alarms))
+    if drives:
+        problems.append("drives not healthy: " + "; ".join(drives))
     return problems
 
 
@@ -112,11 +121,13 @@ async def _restore(
     await _reject_pending(sessions, jobs)
     await _settle_alarms(sessions)
     while True:
+        await _reset_drives(sessions)
         pending = [
             a["id"] for a in await sessions.get_json("/api/approvals", params={"state": "pending"})
         ]
         latched = [a["key"] for a in await sessions.get_json("/api/alarms") if a.get("latched")]
-        problems = _problems(recorder, cell, pending, latched)
+        drives = await _drive_problems(sessions)
+        problems = _problems(recorder, cell, pending, latched, drives)
         if problems and loop.time() > deadline:
             return "not clean in time: " + "; ".join(problems)
         if not problems:
@@ -182,3 +193,30 @@ async def _settle_alarms(sessions: Sessions) -> None:
             f"/api/alarms/{quote(alarm['key'], safe='')}/ack",
             {"comment": f"{COMMENT}: cell restored"},
         )
+
+
+async def _drive_problems(sessions: Sessions) -> list[str]:
+    board = await sessions.get_json("/api/drives")
+    if not board.get("live"):
+        return ["drive state unknown"]
+    return [str(d["problem"]) for d in board.get("drives", []) if d.get("problem")]
+
+
+async def _reset_drives(sessions: Sessions) -> None:
+    """A drive the drill left faulted or heartbeat-lost gets a fault reset, asked by an operator
+    and signed by the supervisor, as at the console (a drive missing boots again by itself)."""
+    board = await sessions.get_json("/api/drives")
+    for drive in board.get("drives", []) if board.get("live") else []:
+        if "fault_reset" not in drive.get("actions", []):
+            continue
+        name = quote(str(drive["name"]), safe="")
+        asked = await sessions.call(DRIVE_REQUESTER, "POST", f"/api/drives/{name}/fault-reset", {})
+        if asked.status_code != 202:
+            continue  # not yet allowed (the fault is still there, safety not back): again later
+        async with seat(sessions, SUPERVISOR):
+            await sessions.call(
+                SUPERVISOR,
+                "POST",
+                f"/api/approvals/{asked.json()['approval_id']}/approve",
+                {"password": f"{SUPERVISOR}-sim", "comment": f"{COMMENT}: cell restored"},
+            )

@@ -12,6 +12,7 @@ from drills._model import (
     Clear,
     ConsoleShows,
     CreateJob,
+    DriveCall,
     Expect,
     FaultReset,
     Holds,
@@ -75,6 +76,8 @@ def _action_words(step: Step) -> str:
             return f"stop as {does.user}"
         case FaultReset():
             return f"fault_reset as {does.user}"
+        case DriveCall():
+            return f"drive_call {does.call} {does.drive} as {does.user}"
         case ResetAlarm():
             return f"reset_alarm {does.key} as {does.user}"
         case Kill():

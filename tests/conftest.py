@@ -97,7 +97,10 @@ def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings
 
     PLC data may be 500 ms old before it reads as stale (200 ms by default): these cells run
     beside Chromium, other cells and pytest on two cores, and a stall of a few hundred ms would
-    trip safety mid-run (seen in CI). The default limit is what tests/gateways/plc checks."""
+    trip safety mid-run (seen in CI). The default limit is what tests/gateways/plc checks. For
+    the same reason a drive's heartbeat may be 1.5 s old before it is lost (300 ms by default)
+    and a copy of the drive board 1 s old: a stall of the mock or the gateway on loaded cores
+    latched a heartbeat loss of both drives nobody injected, and that cell then ran no job."""
     # A fresh folder every time (mode 0700), short enough for a Unix socket path; a name made
     # of the pid and a free port collided once, when the kernel handed the same port out twice.
     control_dir = Path(tempfile.mkdtemp(prefix="cell-test-", dir="/tmp"))
@@ -113,6 +116,8 @@ def make_sim_settings(state_dir: Path, plc_protocol: str = "modbus") -> Settings
         mockplc_control=str(control_dir / "control.sock"),
         plc_protocol=plc_protocol,
         plc_data_age_limit_ms=500,
+        canopen_heartbeat_timeout_ms=1500,
+        canopen_data_age_limit_ms=1000,
     )
 
 
@@ -205,6 +210,10 @@ def cell_run_command(settings: Settings) -> list[str]:
         settings.mockplc_control,
         "--plc-data-age-ms",
         str(settings.plc_data_age_limit_ms),
+        "--canopen-heartbeat-ms",
+        str(settings.canopen_heartbeat_timeout_ms),
+        "--canopen-data-age-ms",
+        str(settings.canopen_data_age_limit_ms),
     ]
 
 

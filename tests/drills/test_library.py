@@ -20,6 +20,7 @@ import pytest
 from playwright.async_api import ConsoleMessage, Page
 
 from drills._library import library
+from drills._model import SERVICES
 from tests.conftest import ROOT
 
 REPORT_DIR = ROOT / "build" / "drill-report"
@@ -79,7 +80,7 @@ def test_the_library_is_complete() -> None:
     for name in ("estop-mid-cycle", "modbus-exception-storm", "service-crash-mid-approval"):
         assert name in names
     kills = [n for n in names if n.startswith("kill-") and n.endswith("-mid-cycle")]
-    assert len(kills) == 7, "SIGKILL of each of the seven services mid-cycle"
+    assert len(kills) == len(SERVICES), "SIGKILL of each service mid-cycle"
 
 
 def test_every_standard_drill_passes(library_run: LibraryRun) -> None:

@@ -112,6 +112,7 @@ bench: setup
 	$(BIN)/python -m bench.confinement
 	$(BIN)/python -m bench.drills
 	$(BIN)/python -m bench.canopen
+	$(BIN)/python -m bench.drive_alarms
 
 docs: setup
 	$(BIN)/cell docs authority --write docs/architecture.md

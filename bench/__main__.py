@@ -20,6 +20,7 @@ from bench._support import (
     estop_latencies,
     pct,
     print_table,
+    reset_latched_alarms,
     safety_state,
     select_durations,
     sim_settings,
@@ -97,6 +98,10 @@ async def _bench(rounds: int) -> list[tuple[str, str, str]]:
                 f"{med / bare_read_s:.0f} x bare read",
             )
         )
+
+        # The e-stops latched their alarm, which holds every approval until a person resets
+        # it: the supervisor does, at the console, as after a real e-stop.
+        await reset_latched_alarms(f"http://127.0.0.1:{settings.web_port}")
 
         # Approval to program running: from the second person's signature (password check
         # included) to the lease's run() answered, which the gateway answers once ROBOT_MODE is

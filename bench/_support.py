@@ -63,6 +63,7 @@ def sim_settings(prefix: str) -> Settings:
         web_port=free_port(),
         opcua_port=free_port(),
         plc_port=free_port(),
+        mockplc_can_port=free_port(),
         mockplc_control=str(control_dir / "control.sock"),
     )
 
@@ -136,3 +137,19 @@ async def select_durations(
         if not result.accepted:
             raise RuntimeError(f"select refused in the bench: {result}")
     return durations
+
+
+async def reset_latched_alarms(console_url: str) -> None:
+    """Reset every latched alarm as the sim's supervisor at the console (seat, then reset)."""
+    from drills._actions import seat
+    from drills._observe_console import Sessions
+
+    sessions = Sessions(console_url)
+    try:
+        for alarm in await sessions.get_json("/api/alarms"):
+            if alarm.get("latched"):
+                async with seat(sessions, "sup1"):
+                    path = f"/api/alarms/{alarm['key']}/reset"
+                    await sessions.call("sup1", "POST", path, {"comment": "bench"})
+    finally:
+        await sessions.aclose()

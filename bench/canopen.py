@@ -120,7 +120,7 @@ def _bare_sdo(host: str, port: int, bus: str, count: int) -> list[float]:
     # TCP_NODELAY as the gateway's bus has it, so the two differ only in the gateway's layers.
     network.connect(interface="socketcand", host=host, port=port, channel=bus, tcp_tune=True)
     try:
-        node = canopen.RemoteNode(2, ObjectDictionary())
+        node = canopen.RemoteNode(2, ObjectDictionary())  # type: ignore[no-untyped-call]
         network.add_node(node)
         node.sdo.MAX_RETRIES = 1
         samples: list[float] = []

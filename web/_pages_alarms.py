@@ -63,6 +63,8 @@ EVENT_TEXT: dict[str, str] = {
     "return_to_service": "Returned to service",
     "chattering": "Chattering",
     "chattering_ended": "Chattering ended",
+    "cause_changed": "Its cause changed (a new code, text or priority)",
+    "restored": "Carried over a restart of the alarm service",
 }
 
 # The alarm engine refuses a shelve longer than one shift (EngineSettings.shelve_max_s, 8 h),

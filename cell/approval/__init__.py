@@ -18,6 +18,8 @@ from cell.approval._approvalpolicy import (
 )
 from cell.approval._cli import add_user_commands, run_user_command
 from cell.approval._db import StoreError
+from cell.approval._drivechecks import drive_action_precondition, own_alarm_keys
+from cell.approval._drivecommands import DriveCommands, DrivePort
 from cell.approval._frames import CommandPort, FrameIssuer
 from cell.approval._identity import (
     NO_USERS,
@@ -43,6 +45,8 @@ from cell.approval._passwordlimits import (
 from cell.approval._preconditions import (
     alarm_precondition,
     cell_precondition,
+    drive_problems,
+    drives_precondition,
     fault_reset_precondition,
     positively_stopped,
 )
@@ -68,6 +72,8 @@ __all__ = [
     "CommandPort",
     "CredentialUse",
     "CycleLease",
+    "DriveCommands",
+    "DrivePort",
     "ExecutionLog",
     "FrameIssuer",
     "GuardPolicy",
@@ -94,9 +100,13 @@ __all__ = [
     "approvals_db_path",
     "cell_precondition",
     "default_hasher",
+    "drive_action_precondition",
+    "drive_problems",
+    "drives_precondition",
     "fault_reset_precondition",
     "identity_db_path",
     "normalize_user_name",
+    "own_alarm_keys",
     "positively_stopped",
     "run_user_command",
     "sim_hasher",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 import pytest
@@ -36,8 +36,6 @@ from cell._drivetypes import Cia402State, DriveBoard, DriveSnapshot, NmtState
 from cell._jobtypes import JobOrder, JobStatus, Transition, TransitionResult
 from jobs import JobBook, JobOrderControl, JobStore, Sequencer
 from jobs._driveasks import DriveActionAsker
-from tests.cell.approval.drives_support import tolerant, tolerant_cell
-from tests.conftest import RunningCell, make_sim_settings
 
 ACCEPTED = CommandResult(CommandOutcome.ACCEPTED, "")
 OPERATOR = Actor(service="web", person="olga", terminal="console-1")
@@ -462,17 +460,3 @@ async def harness(store_path: Path, clock: FakeClock) -> AsyncIterator[Harness]:
         yield running
     finally:
         await running.close()
-
-
-@pytest.fixture
-def sim_settings(tmp_path: Path, plc_protocol: str) -> Settings:
-    """Settings for one test's simulated cell, drive supervision tolerant of loaded cores (the
-    drives hold the cell: a heartbeat loss latched by a stall would hold every job test)."""
-    return tolerant(make_sim_settings(tmp_path / "state", plc_protocol))
-
-
-@pytest.fixture
-def running_cell(sim_settings: Settings, tmp_path: Path) -> Iterator[RunningCell]:
-    """`cell run --sim` in a subprocess for one test, with those settings."""
-    with tolerant_cell(sim_settings, tmp_path) as cell:
-        yield cell

@@ -30,7 +30,6 @@ from cell import (
     RobotMode,
     SafetyReason,
     SafetySnapshot,
-    Settings,
     Signature,
     StopCause,
 )
@@ -47,8 +46,6 @@ from cell.approval import (
     LoginLimits,
     ProgramTiming,
 )
-from tests.cell.approval.drives_support import tolerant, tolerant_cell
-from tests.conftest import RunningCell, make_sim_settings
 
 PROGRAMS = (1, 2, 3, 4, 5)
 EXPIRY_S = 600.0
@@ -384,17 +381,3 @@ def approve(person: str = "op2", password: str | None = None, comment: str = "")
 def reject(person: str = "op2", comment: str = "not now") -> Signature:
     """A signature rejecting as `person`."""
     return Signature(person, f"{person}-sim", "reject", comment, "console-2")
-
-
-@pytest.fixture
-def sim_settings(tmp_path: Path, plc_protocol: str) -> Settings:
-    """Settings for one test's simulated cell, drive supervision tolerant of loaded cores (the
-    drives hold the cell: a heartbeat loss latched by a stall would hold every job test)."""
-    return tolerant(make_sim_settings(tmp_path / "state", plc_protocol))
-
-
-@pytest.fixture
-def running_cell(sim_settings: Settings, tmp_path: Path) -> Iterator[RunningCell]:
-    """`cell run --sim` in a subprocess for one test, with those settings."""
-    with tolerant_cell(sim_settings, tmp_path) as cell:
-        yield cell

@@ -5,14 +5,12 @@ action through the console and sign it."""
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 
-from cell import Settings
 from tests.cell_flow import Operators
 from tests.conftest import RunningCell, make_sim_settings, start_cell, wait_for
 from tests.mockplc_client import MockPlc
@@ -22,46 +20,14 @@ FAULT_RESET_BIT = 0x0080
 NODES = {"conveyor": 2, "gripper": 3}
 
 
-# Two cores shared by several test cells stall for hundreds of ms at times: the default 300 ms
-# heartbeat timeout latches a loss nobody injected (seen: both drives at once), and since drives
-# hold the cell, that cell then runs no job until a fault reset. Tests not about heartbeat timing
-# give the drives this much (and their board the data age to match).
-HEARTBEAT_TIMEOUT_MS = 1500
-DRIVE_DATA_AGE_MS = 1000
-
-
-def tolerant(settings: Settings) -> Settings:
-    """Settings whose drive supervision loaded cores do not trip by themselves."""
-    return dataclasses.replace(
-        settings,
-        canopen_heartbeat_timeout_ms=HEARTBEAT_TIMEOUT_MS,
-        canopen_data_age_limit_ms=DRIVE_DATA_AGE_MS,
-    )
-
-
-def tolerant_config(folder: Path) -> Path:
-    """The same as a `--config` file for a `cell run --sim` subprocess."""
-    config = folder / "canopen-tolerant.toml"
-    config.write_text(
-        f"[canopen]\nheartbeat_timeout_ms = {HEARTBEAT_TIMEOUT_MS}\n"
-        f"data_age_limit_ms = {DRIVE_DATA_AGE_MS}\n"
-    )
-    return config
-
-
-@contextlib.contextmanager
-def tolerant_cell(settings: Settings, folder: Path) -> Iterator[RunningCell]:
-    """`cell run --sim` with the tolerant drive supervision; the `running_cell` of these tests."""
-    extra = ("--config", str(tolerant_config(folder)))
-    with start_cell(settings, folder / "cell-run.log", extra_args=extra) as cell:
-        yield cell
-
-
 @contextlib.contextmanager
 def drive_cell(folder: Path) -> Iterator[RunningCell]:
     """One simulated cell, its mock's CAN bus on a free port of its own, safe and with both
     drives healthy."""
-    with tolerant_cell(make_sim_settings(folder / "state"), folder) as c:
+    # make_sim_settings gives the drives a heartbeat timeout loaded cores do not trip by
+    # themselves: a loss latched by a stall would hold the cell (drives hold it) until a reset.
+    settings = make_sim_settings(folder / "state")
+    with start_cell(settings, folder / "cell-run.log") as c:
         wait_for(lambda: c.status()["safety"]["ok"], 30, what="a safe cell")
         wait_for(lambda: all_healthy(c), 30, what="both drives healthy")
         yield c

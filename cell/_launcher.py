@@ -32,6 +32,7 @@ from cell._authority import AUDIT, AUTHORITY, LAUNCHER, ServiceSpec, start_order
 from cell._caps import AuditWriterClient
 from cell._childproc import die_with_parent, exited, watch_children_on_the_loop
 from cell._config import Settings
+from cell._gc import collect_garbage
 from cell._launcher_drills import drill_host_for, own_server
 from cell._launcher_events import ALARMS, SupervisorEvents
 from cell._launcher_grants import GrantWrappers
@@ -128,6 +129,8 @@ class Launcher:
     async def __aenter__(self) -> Launcher:
         started = time.monotonic()
         watch_children_on_the_loop()
+        # Collections on this loop's thread only, never on a log or child thread (cell/_gc.py).
+        self._spawn(collect_garbage())
         self._ledger.note_unclean_stop(self._settings.state_path)
         self._settings.log_dir.mkdir(parents=True, exist_ok=True)
         self._users = self._service_users()

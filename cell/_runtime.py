@@ -28,6 +28,7 @@ from cell._caps import AuditWriterClient
 from cell._clock import Clock, SystemClock
 from cell._config import Settings
 from cell._errors import CapabilityError, CapabilityRevoked, rpc_call
+from cell._gc import collect_garbage, collect_on_the_loop_only
 from cell._logging import configure_logging
 from cell._logwriter import LineWriter, flush_forever
 from cell._sandbox import Confinement, UnconfinedRefused, confine
@@ -202,6 +203,7 @@ def run_service(
         raise TypeError("run_service takes either build or prepare")
     args = _parse_args(sys.argv[1:] if argv is None else argv)
     # Log lines wait in memory until the writer starts, once the process is confined.
+    collect_on_the_loop_only()  # before any thread starts (the log writer's)
     logs = configure_logging(name, start=False)
     settings = Settings.from_json(Path(args.settings).read_text())
     # Confined before anything else runs: no capability, no thread, no connection yet.
@@ -274,6 +276,7 @@ async def _serve(
     async with asyncio.TaskGroup() as group:
         tasks = ServiceTasks(group)
         tasks.create_task(_flush_logs_forever(log_writer))  # cancelled with the rest at the end
+        tasks.create_task(collect_garbage())  # on this loop's thread only (cell/_gc.py)
         context = ServiceContext(name, settings, SystemClock(), grants, tasks, confinement)
         tasks.create_task(grants.follow_revocations())
         async with build(context) as exports:

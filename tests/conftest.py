@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import gc
 import json
 import os
 import shutil
@@ -28,12 +29,22 @@ from playwright.async_api import Browser, Page, ViewportSize, async_playwright
 
 from cell import Settings
 from cell._childproc import watch_children_on_the_loop
+from cell._gc import collect_on_the_loop_only
 
 ROOT = Path(__file__).resolve().parent.parent
 
 # Tests run launchers and child processes in this very process: no watcher thread per child,
 # whose garbage collection could finalize Cap'n Proto objects off their loop (cell/_childproc.py).
 watch_children_on_the_loop()
+# The garbage collector runs on the main thread between tests (and on a launcher's loop), never
+# on a worker thread, where finalizing a Cap'n Proto object aborts pytest (cell/_gc.py).
+collect_on_the_loop_only()
+
+
+def pytest_runtest_teardown(item: pytest.Item) -> None:
+    """Collect the test's cyclic garbage on the main thread."""
+    gc.collect()
+
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [

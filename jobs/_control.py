@@ -97,13 +97,13 @@ class JobOrderControl:
                 )
                 return self._book.record_refusal(actor, transition, job_order_id, problem)
         if transition is Transition.PAUSE:
-            return await self._sequencer.pause(job_order_id, actor, reason)
+            return await self._sequencer.calls.pause(job_order_id, actor, reason)
         if transition is Transition.RESUME:
-            return await self._sequencer.resume(job_order_id, actor, reason)
+            return await self._sequencer.calls.resume(job_order_id, actor, reason)
         if transition is Transition.STOP:
-            return await self._sequencer.stop(job_order_id, actor, reason)
+            return await self._sequencer.calls.stop(job_order_id, actor, reason)
         if transition is Transition.ABORT:
-            return await self._sequencer.abort(job_order_id, actor, reason)
+            return await self._sequencer.calls.abort(job_order_id, actor, reason)
         return self._book.apply(job_order_id, transition, actor, reason)
 
     def jobs(self) -> list[JobStatus]:
@@ -142,7 +142,7 @@ class JobOrderControl:
             problem = validate_reason(reason)
         if not problem.ok:
             return problem
-        return await self._sequencer.cell_stopped(actor, reason)
+        return await self._sequencer.calls.cell_stopped(actor, reason)
 
     def results(self, job_order_id: str) -> JobStatus | None:
         """One job's results, cleared ones included; None for an id never stored."""

@@ -43,11 +43,12 @@ def drive_action_precondition(
 ) -> str:
     """Why `drive` may not be commanded `action` now, or "".
 
-    Every drive action needs a known drive on a board the service trusts, safety ok and the cell
-    in auto. Enable and fault reset also need the cell not running a cycle and no latched alarm
+    Every drive action needs a known drive on a board the service trusts. A disable needs
+    nothing more than the drive being there: switching a drive off is never held up, least of
+    all by an unsafe cell (a non-safe signal may switch things off, never on). Enable and fault
+    reset also need safety ok, the cell in auto and not running a cycle, and no latched alarm
     (a fault reset forgives the drive's own alarms: clearing their cause is what it is for);
     enable needs a healthy drive, fault reset a faulted drive or one whose heartbeat was lost.
-    A disable waits on nothing else: switching a drive off must not be held up.
     """
     if board is None:
         return "this cell has no drives configured"
@@ -58,15 +59,15 @@ def drive_action_precondition(
     if not board.bus_up:
         why = board.detail or "no drive state from gateways.canopen"
         return f"the drive state is unknown ({why})"
+    if action is ApprovalAction.DRIVE_DISABLE:
+        if not snapshot.present:
+            return f"drive {drive} (node {snapshot.node_id}) is missing"
+        return ""
     if not safety.ok:
         reasons = "; ".join(reason.text for reason in safety.reasons) or "unknown"
         return f"safety is not ok ({reasons})"
     if safety.mode is not CellMode.AUTO:
         return f"the cell is in {safety.mode.value}, not auto"
-    if action is ApprovalAction.DRIVE_DISABLE:
-        if not snapshot.present:
-            return f"drive {drive} (node {snapshot.node_id}) is missing"
-        return ""
     if not status.link_up or not status.known:
         return "no trusted cell status from the PLC"
     if cycle_running or status.moving:

@@ -302,7 +302,7 @@ async def test_a_fault_reset_forgives_only_the_drives_own_alarms(
         ("bus", "the drive state is unknown (nothing from gateways.canopen for 600 ms)"),
     ],
 )
-async def test_every_drive_action_waits_for_a_safe_cell_and_a_known_board(
+async def test_enable_and_reset_wait_for_a_safe_cell_and_a_known_board_a_disable_for_the_board(
     service: ApprovalService, cell: Cell, unsafe: tuple[str, str]
 ) -> None:
     kind, reason = unsafe
@@ -314,14 +314,17 @@ async def test_every_drive_action_waits_for_a_safe_cell_and_a_known_board(
         await cell.drives.publish(
             cell.drives.latest.lost("nothing from gateways.canopen for 600 ms")
         )
-    for action in (
-        ApprovalAction.DRIVE_ENABLE,
-        ApprovalAction.DRIVE_DISABLE,
-        ApprovalAction.DRIVE_FAULT_RESET,
-    ):
+    for action in (ApprovalAction.DRIVE_ENABLE, ApprovalAction.DRIVE_FAULT_RESET):
         outcome = await service.ask(drive_request(action))
         assert not outcome.accepted and outcome.reason == reason, action
     assert cell.drive_port.calls == []
+    # Switching a drive off is never held up by an unsafe cell; only a board nobody trusts
+    # (the drive cannot be reached through it) stops it.
+    off = await service.ask(drive_request(ApprovalAction.DRIVE_DISABLE))
+    if kind == "bus":
+        assert not off.accepted and off.reason == reason
+    else:
+        assert off.accepted, off.reason
 
 
 async def test_a_state_that_changed_after_the_request_is_caught_at_signing(

@@ -49,7 +49,8 @@ from mockplc._faultargs import fault_spec, parse_fault_args
 from mockplc._faulttable import FAULT_SPECS
 from mockplc._faulttypes import FaultError, FaultKind, FaultParam, FaultSpec
 from mockplc._journal import JOURNAL_CAPACITY, CommandJournal, JournalEntry
-from mockplc._plc import ControlReply, MockPlc, MockPlcConfig, MockPlcStatistics
+from mockplc._plc import MockPlc
+from mockplc._plctypes import ControlReply, MockPlcConfig, MockPlcStatistics
 from mockplc._programs import PROGRAMS, ProgramSpec
 from mockplc._registers import (
     MAP_VERSION_VALUE,

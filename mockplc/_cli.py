@@ -19,7 +19,8 @@ from mockplc._faultargs import args_from_words, fault_spec
 from mockplc._faulttable import FAULT_SPECS
 from mockplc._faulttypes import FaultError
 from mockplc._opcua_security import MockOpcUaSecurity, MockSecurityError, read_user_file
-from mockplc._plc import MockPlc, MockPlcConfig
+from mockplc._plc import MockPlc
+from mockplc._plctypes import MockPlcConfig
 from mockplc._socketcand import DEFAULT_BUS_NAME, DEFAULT_CAN_PORT
 
 _log = logging.getLogger("mockplc")

@@ -107,6 +107,7 @@ from cell._drivetypes import (
     DriveSnapshot,
     NmtState,
     cia402_state,
+    push_period_s,
 )
 from cell._errors import CapabilityError, CapabilityRevoked, RemoteFailure, ServiceUnavailable
 from cell._feed import Feed
@@ -292,6 +293,7 @@ __all__ = [
     "mirror_drives",
     "mirror_safety",
     "mirror_status",
+    "push_period_s",
     "run_service",
     "schema",
     "sort_for_operator",

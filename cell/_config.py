@@ -117,7 +117,7 @@ class Settings:
     # consumer heartbeat time; the drives produce every 100 ms).
     canopen_heartbeat_timeout_ms: int = 300
     # `[canopen] data_age_limit_ms`: a consumer's copy of the drive state older than this reads
-    # as unknown (the gateway re-sends it every 100 ms), as safety snapshots are aged.
+    # as unknown (the gateway re-sends it four times within it), as safety snapshots are aged.
     canopen_data_age_limit_ms: int = 500
     # `[canopen] sdo_timeout_s`: one SDO request's answer time (canopen retries once).
     canopen_sdo_timeout_s: float = 0.3

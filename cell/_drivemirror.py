@@ -1,9 +1,9 @@
 """A consumer's copy of the drive board, aged on its own clock as safety is: fail closed.
 
-The CANopen gateway re-sends its board every DRIVE_PUSH_PERIOD_S with a newer check time; a copy
-older than the data-age limit, a revoked grant or a gateway that does not answer reads as a board
-on which every drive is unknown (not present, no heartbeat), so nothing that needs a drive goes
-on.
+The CANopen gateway re-sends its board four times within the data-age limit (`push_period_s`)
+with a newer check time; a copy older than the limit, a revoked grant or a gateway that does not
+answer reads as a board on which every drive is unknown (not present, no heartbeat), so nothing
+that needs a drive goes on.
 """
 
 from __future__ import annotations

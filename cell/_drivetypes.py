@@ -11,8 +11,17 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, replace
 
-# How often the gateway re-sends an unchanged board (its check time moved on).
+# How often the gateway re-sends an unchanged board (its check time moved on), at the most.
 DRIVE_PUSH_PERIOD_S = 0.1
+
+
+def push_period_s(data_age_limit_ms: int) -> float:
+    """How often the gateway re-sends an unchanged board: four times within the consumers'
+    data-age limit (0.125 s at the 500 ms default), never more often than DRIVE_PUSH_PERIOD_S.
+    Each re-send crosses the launcher to five holders; more often would only cost CPU."""
+    return max(DRIVE_PUSH_PERIOD_S, data_age_limit_ms / 4000)
+
+
 # `DriveSnapshot.heartbeat_age_ms` when no heartbeat was ever heard.
 NEVER_HEARD_MS = 0xFFFFFFFF
 

@@ -50,16 +50,18 @@ struct DriveBoard {
   source @3 :Text;
   # Which bus (`socketcand://127.0.0.1:29536/can0`, `socketcan:can0`).
   checkedAtMonoNs @4 :Int64;
-  # CLOCK_MONOTONIC when the gateway last stood behind this board; it sends the board again every
-  # 100 ms with this moved on, and a consumer treats one older than its data-age limit as unknown
-  # (every drive not ok). 0 when never checked.
+  # CLOCK_MONOTONIC when the gateway last stood behind this board; it sends the board again four
+  # times within the data-age limit (every 125 ms at the 500 ms default, never more often than
+  # every 100 ms) with this moved on, and a consumer treats one older than its data-age limit as
+  # unknown (every drive not ok). 0 when never checked.
   detail @5 :Text;
 }
 
 interface DriveSink {
   # Holding this cap lets its holder push drive boards to the sink's owner; nothing else.
   push @0 (board :DriveBoard) -> ();
-  # Called on every change and every 100 ms with the same revision and a newer check time.
+  # Called on every change and, between changes, with the same revision and a newer check time
+  # four times within the data-age limit.
 }
 
 interface DriveStatus {

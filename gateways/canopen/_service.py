@@ -26,6 +26,7 @@ from cell import (
     drive_nodes,
     mirror_safety,
     mirror_status,
+    push_period_s,
     unknown_safety,
 )
 from gateways.canopen._bus import BusConfig
@@ -97,6 +98,7 @@ async def build(context: ServiceContext) -> AsyncIterator[Exports]:
         heartbeat_timeout_ms=settings.canopen_heartbeat_timeout_ms,
         sdo_timeout_s=settings.canopen_sdo_timeout_s,
         on_board=board.publish,
+        push_period_s=push_period_s(settings.canopen_data_age_limit_ms),
     ) as supervisor:
         executor = DriveCommandExecutor(
             supervisor,

@@ -94,10 +94,16 @@ contracts: setup
 # temporary folder, so the two cores stay busy; both pytests must pass. The lease test mostly
 # waits (a job in 30 s cycles held for a minute: 150 s of sleeping); the drill library (`cell
 # drill run --all`, about 2 minutes) leaves its report in build/drill-report/; the crash loop,
-# the alarm end-to-end tests, the PLC fuzzer and the abandoned MES clients take 4 to 5 minutes.
+# the alarm end-to-end tests, the PLC fuzzer and the abandoned MES clients take 4 to 5 minutes;
+# the drives' tests against cells of their own, the safety fault kinds and the MES method fuzzer
+# another 6 or so (the rest had grown to 35 minutes alone).
 WAIT_TESTS := tests/cell/approval/test_lease_lifetime_live.py tests/drills/test_library.py \
 	tests/cell/test_crash_loop.py tests/alarms/test_end_to_end.py \
-	tests/gateways/plc/test_fuzz_plc.py tests/gateways/mes/test_abandoned_clients.py
+	tests/gateways/plc/test_fuzz_plc.py tests/gateways/mes/test_abandoned_clients.py \
+	tests/gateways/canopen tests/cell/approval/test_drives_live.py \
+	tests/jobs/test_drive_hold_live.py tests/web/test_drives_live.py \
+	tests/alarms/test_drive_end_to_end.py tests/gateways/mes/test_drive_components_cell.py \
+	tests/cell/test_fault_kinds.py tests/gateways/mes/test_fuzz_methods.py
 pytest: setup
 	@tmp=$$(mktemp -d); 	$(BIN)/pytest -q -p no:cacheprovider --durations=10 --basetemp="$$tmp/pytest" $(WAIT_TESTS) 		> "$$tmp/beside.log" 2>&1 & beside=$$!; 	$(BIN)/pytest -q --durations=25 $(addprefix --ignore=,$(WAIT_TESTS)); rest=$$?; 	wait $$beside; waited=$$?; 	echo "--- $(WAIT_TESTS), run beside the rest:"; cat "$$tmp/beside.log"; rm -rf "$$tmp"; 	test $$rest = 0 && test $$waited = 0
 
